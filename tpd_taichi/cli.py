@@ -1,0 +1,157 @@
+"""Command line: ``tpd run``, ``tpd validate``, ``tpd info``.
+
+Exit codes: 0 done, 2 bad input (scene, arguments, files), 3 simulation failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+from pathlib import Path
+
+from . import __version__
+from .scene import SceneError, load_scene
+
+EXIT_OK, EXIT_INPUT, EXIT_SIM = 0, 2, 3
+DEFAULT_SCENE = Path(__file__).resolve().parent / "scenes" / "quickstart.toml"
+
+
+def _err(msg: str) -> None:
+    print(f"tpd: error: {msg}", file=sys.stderr)
+
+
+def _default_scene() -> Path:
+    """The quickstart scene: ./scenes/quickstart.toml in a checkout, else the packaged copy."""
+    local = Path("scenes/quickstart.toml")
+    return local if local.is_file() else DEFAULT_SCENE
+
+
+def cmd_run(a) -> int:
+    scene_path = Path(a.scene) if a.scene else _default_scene()
+    try:
+        scene = load_scene(scene_path)
+    except SceneError as e:
+        _err(str(e))
+        return EXIT_INPUT
+    out = None
+    if not a.no_output:
+        root = Path(a.output) if a.output else Path(scene.output["directory"]) / scene.name
+        out = root / "run.h5"
+        if out.exists() and not a.force:
+            _err(f"{out} exists; pass --force to overwrite it (or -o DIR)")
+            return EXIT_INPUT
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+            probe = root / ".tpd-write-test"
+            probe.write_bytes(b"")
+            probe.unlink()
+        except OSError as e:
+            _err(f"output folder {root} is not writable: {e}")
+            return EXIT_INPUT
+    from .simulation import Simulation, SimulationError
+
+    log = (lambda *m: None) if a.quiet else (lambda *m: print(*m, file=sys.stderr))
+    log(f"tpd {__version__}: scene {scene.name} ({scene_path})")
+    t0 = time.perf_counter()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("default")
+            sim = Simulation(scene, arch=a.arch, threads=a.threads, output=out, force=a.force,
+                             max_steps=a.max_steps, progress=not a.quiet)
+            log(f"  {sim.n} particles, dt_mech = {sim.dt_mech:.3g} s "
+                f"({sim.checks['dt_mech_over_rayleigh']:.2f} of the Rayleigh time), arch {sim.arch}")
+            sim.run()
+    except SceneError as e:
+        _err(str(e))
+        return EXIT_INPUT
+    except SimulationError as e:
+        _err(str(e))
+        if out is not None:
+            print(f"partial run file (status 'failed'): {out}", file=sys.stderr)
+        return EXIT_SIM
+    except FileExistsError as e:
+        _err(str(e))
+        return EXIT_INPUT
+    wall = time.perf_counter() - t0
+    if not a.quiet:
+        for name, s in sim.stage_log.items():
+            rate = sim.n * s["steps"] / s["wall_time"] if s["wall_time"] > 0 else float("nan")
+            print(f"  {name:<8s} {s['steps']:>9d} steps  {s['t_end'] - s['t_start']:.4g} s "
+                  f"simulated  {s['wall_time']:.2f} s wall  {rate:.3g} particle-steps/s  "
+                  f"{s['reason']}", file=sys.stderr)
+        for k in ("biot_max", "dt_heat", "dt_heat_over_limit", "eq7_ratio_max"):
+            if k in sim.checks:
+                print(f"  check {k} = {sim.checks[k]:.4g}", file=sys.stderr)
+        print(f"done in {wall:.1f} s wall, {sim.steps} steps, "
+              f"{sim.n * sim.steps / wall:.3g} particle-steps/s", file=sys.stderr)
+    print(f"output: {out}" if out is not None else "output: none (--no-output)")
+    return EXIT_OK
+
+
+def cmd_validate(a) -> int:
+    try:
+        scene = load_scene(a.scene)
+        from .builder import build_bed
+
+        bed = build_bed(scene)
+    except SceneError as e:
+        _err(str(e))
+        return EXIT_INPUT
+    print(f"{a.scene}: ok ({len(bed.r)} particles, box {bed.width:.4g} x {bed.height:.4g} m, "
+          f"stages {', '.join(s.name for s in scene.stages)})")
+    return EXIT_OK
+
+
+def cmd_info(a) -> int:
+    from .io import info
+
+    try:
+        print(info(a.run))
+    except (OSError, ValueError, KeyError) as e:
+        _err(f"{a.run}: {e}")
+        return EXIT_INPUT
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="tpd", description="Thermal Particle Dynamics in Taichi")
+    p.add_argument("--version", action="version", version=f"tpd {__version__}")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="run a scene (default: the quickstart scene)")
+    r.add_argument("scene", nargs="?", help="scene TOML file")
+    r.add_argument("-o", "--output", metavar="DIR", help="output folder (run.h5 goes inside)")
+    r.add_argument("--arch", default="cpu", choices=("cpu", "cuda", "vulkan", "gpu"))
+    r.add_argument("--threads", type=int, metavar="N", help="CPU threads (default: all)")
+    r.add_argument("--max-steps", type=int, metavar="N", help="cap the steps of each stage")
+    r.add_argument("--no-output", action="store_true", help="write no run file")
+    r.add_argument("--force", action="store_true", help="overwrite an existing run file")
+    r.add_argument("--quiet", action="store_true", help="no progress bars or summary")
+    r.set_defaults(func=cmd_run)
+    v = sub.add_parser("validate", help="check a scene without running it")
+    v.add_argument("scene")
+    v.set_defaults(func=cmd_validate)
+    i = sub.add_parser("info", help="summarise a run file")
+    i.add_argument("run")
+    i.set_defaults(func=cmd_info)
+    return p
+
+
+def main(argv=None) -> int:
+    p = build_parser()
+    try:
+        a = p.parse_args(argv)
+    except SystemExit as e:
+        return EXIT_INPUT if e.code not in (0, None) else EXIT_OK
+    if getattr(a, "threads", None) is not None and a.threads < 1:
+        _err(f"--threads: got {a.threads}; expected an integer >= 1")
+        return EXIT_INPUT
+    if getattr(a, "max_steps", None) is not None and a.max_steps < 1:
+        _err(f"--max-steps: got {a.max_steps}; expected an integer >= 1")
+        return EXIT_INPUT
+    return a.func(a)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

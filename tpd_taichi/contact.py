@@ -1,0 +1,157 @@
+"""Contact mechanics: Hertz normal force, restitution-tuned damping, Mindlin tangential spring.
+
+Formulas are small ``@ti.func``s on scalars (testable alone); the host-side helpers mix
+material pairs and calibrate the damping coefficient. Conventions for a pair (i, j): the unit
+normal ``n`` points from j to i, the overlap is ``delta = r_i + r_j - |x_i - x_j| > 0``, the
+tangent is ``t = (-n_y, n_x)``.
+
+Models and assumptions:
+
+* ``normal_hertz``: Hertz (1882) elastic contact of two spheres, F = 4/3 E* sqrt(R*) delta^(3/2),
+  applied to the cross-section disks of the cylinders as most 2-D DEM codes do (Johnson,
+  *Contact Mechanics*, 1985, ch. 4; doi:10.1017/CBO9781139171731). The true line contact of
+  parallel cylinders is a different law (logarithmic force-approach); it is not this one.
+* ``contact_radius_hertz``: a = (3 F R* / (4 E*))^(1/3) from the *elastic* force and the real
+  modulus (Vargas & McCarthy, AIChE J. 47(5):1052, 2001, doi:10.1002/aic.690470511, Eq. 2).
+* ``damping_restitution``: viscoelastic dashpot eta = c sqrt(m* k_n) delta^(1/4) (the
+  Tsuji, Tanaka & Ishida 1992 form, doi:10.1016/0032-5910(92)88030-L). With it the restitution
+  coefficient does not depend on impact speed; ``damping_coefficient(e)`` solves the
+  dimensionless contact ODE so that a single bounce has exactly the requested e. The total
+  normal force is clipped at zero (no adhesion), which the calibration includes.
+* ``tangential_mindlin``: Mindlin (1949) no-slip stiffness k_t = 8 G* sqrt(R* delta) on an
+  incremental tangential displacement (history per contact), a dashpot with the same
+  coefficient c, and a Coulomb cap |F_t| <= mu F_n (slip resets the spring to the cap).
+  Mindlin-Deresiewicz load-history effects are not modelled.
+"""
+
+
+import functools
+import math
+
+import numpy as np
+import taichi as ti
+
+
+# ---------------------------------------------------------------------------- formulas
+@ti.func
+def normal_hertz(delta, r_eff, e_eff):
+    """Elastic Hertz normal force (N) for overlap delta (m), R* (m), E* (Pa)."""
+    return 4.0 / 3.0 * e_eff * ti.sqrt(r_eff) * delta * ti.sqrt(delta)
+
+
+@ti.func
+def contact_radius_hertz(fn_elastic, r_eff, e_eff):
+    """Contact radius a (m) = (3 F R* / (4 E*))^(1/3) from the elastic normal force (N)."""
+    return ti.pow(ti.max(0.75 * fn_elastic * r_eff / e_eff, 0.0), 1.0 / 3.0)
+
+
+@ti.func
+def damping_restitution(c, m_eff, e_eff, r_eff, delta, v_n):
+    """Normal dashpot force (N): -c sqrt(m* k_n) delta^(1/4) v_n, k_n = 4/3 E* sqrt(R*).
+
+    v_n > 0 means the pair separates; the force then pulls (it is clipped with the elastic part).
+    """
+    k_n = 4.0 / 3.0 * e_eff * ti.sqrt(r_eff)
+    return -c * ti.sqrt(m_eff * k_n) * ti.sqrt(ti.sqrt(delta)) * v_n
+
+
+@ti.func
+def tangential_mindlin(xi, v_t, dt, c, m_eff, g_eff, r_eff, delta, mu, fn):
+    """Mindlin spring + dashpot with a Coulomb cap.
+
+    Args: xi: tangential spring displacement (m) before the step; v_t: tangential slip velocity
+    (m/s); dt (s); c: damping coefficient (-); m_eff (kg); G* (Pa); R* (m); delta (m);
+    mu (-); fn: total normal force (N, >= 0).
+
+    Returns: (F_t along t in N, updated xi in m).
+    """
+    k_t = 8.0 * g_eff * ti.sqrt(r_eff * delta)
+    xi_new = xi + v_t * dt
+    ft = -k_t * xi_new - c * ti.sqrt(m_eff * k_t) * v_t
+    cap = mu * fn
+    if ti.abs(ft) > cap:
+        ft = ti.math.sign(ft) * cap
+        xi_new = -ft / k_t if k_t > 0 else 0.0
+    return ft, xi_new
+
+
+# ---------------------------------------------------------------------------- host side
+def effective_modulus(e1: float, nu1: float, e2: float, nu2: float) -> float:
+    """E* (Pa): 1/E* = (1 - nu1^2)/E1 + (1 - nu2^2)/E2 (Johnson 1985, Eq. 4.22)."""
+    return 1.0 / ((1.0 - nu1 ** 2) / e1 + (1.0 - nu2 ** 2) / e2)
+
+
+def effective_shear_modulus(g1: float, nu1: float, g2: float, nu2: float) -> float:
+    """G* (Pa): 1/G* = (2 - nu1)/G1 + (2 - nu2)/G2 (Mindlin 1949)."""
+    return 1.0 / ((2.0 - nu1) / g1 + (2.0 - nu2) / g2)
+
+
+def effective_radius(r1: float, r2: float | None) -> float:
+    """R* (m): 1/R* = 1/r1 + 1/r2; a flat wall (r2 None) gives R* = r1."""
+    return r1 if r2 is None else r1 * r2 / (r1 + r2)
+
+
+def hertz_force(delta: float, r_eff: float, e_eff: float) -> float:
+    """NumPy twin of :func:`normal_hertz` for host-side checks (N)."""
+    return 4.0 / 3.0 * e_eff * math.sqrt(r_eff) * max(delta, 0.0) ** 1.5
+
+
+def _restitution_of(c: np.ndarray, h: float = 2e-3) -> np.ndarray:
+    """Restitution of the dimensionless contact s'' = -s^1.5 - c s^(1/4) s' (force >= 0).
+
+    Starts at s = 0, s' = 1; returns the exit speed. Vectorised over c, RK4 with step h.
+    """
+    c = np.asarray(c, dtype=float)
+
+    def acc(s, u):
+        sp = np.maximum(s, 0.0)
+        f = -(sp ** 1.5) - c * sp ** 0.25 * u
+        return np.minimum(f, 0.0)  # no adhesion: total force stays repulsive
+
+    s = np.zeros_like(c)
+    u = np.ones_like(c)
+    out = np.full_like(c, np.nan)
+    live = np.ones(c.shape, bool)
+    for _ in range(int(40.0 / h)):
+        k1s, k1u = u, acc(s, u)
+        k2s, k2u = u + 0.5 * h * k1u, acc(s + 0.5 * h * k1s, u + 0.5 * h * k1u)
+        k3s, k3u = u + 0.5 * h * k2u, acc(s + 0.5 * h * k2s, u + 0.5 * h * k2u)
+        k4s, k4u = u + h * k3u, acc(s + h * k3s, u + h * k3u)
+        s_new = s + h / 6.0 * (k1s + 2 * k2s + 2 * k3s + k4s)
+        u_new = u + h / 6.0 * (k1u + 2 * k2u + 2 * k3u + k4u)
+        ended = live & (s_new <= 0.0)
+        # exit speed at s = 0 by linear interpolation within the last step
+        frac = s / np.where(s - s_new > 0, s - s_new, 1.0)
+        out[ended] = -(u + frac * (u_new - u))[ended]
+        live &= ~ended
+        s, u = s_new, u_new
+        if not live.any():
+            break
+    out[live] = 0.0  # never left: fully damped
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def damping_coefficient(e: float) -> float:
+    """Dimensionless dashpot coefficient c that gives restitution e for the Hertz contact.
+
+    Solves the contact ODE numerically (independent of impact speed and material, see module
+    docstring). e = 1 gives 0.
+    """
+    if not 0.0 < e <= 1.0:
+        raise ValueError(f"restitution must be in (0, 1], got {e}")
+    if e >= 1.0:
+        return 0.0
+    lo, hi = 0.0, 1.0
+    while _restitution_of(np.array([hi]))[0] > e:
+        lo, hi = hi, hi * 2.0
+        if hi > 1e4:
+            return hi
+    for _ in range(4):  # vectorised bracketing: 33 points per round
+        cs = np.linspace(lo, hi, 33)
+        es = _restitution_of(cs)
+        k = int(np.searchsorted(-es, -e))  # es decreases with c
+        k = min(max(k, 1), len(cs) - 1)
+        lo, hi = cs[k - 1], cs[k]
+    es = _restitution_of(np.array([lo, hi]))
+    return float(lo + (es[0] - e) / (es[0] - es[1]) * (hi - lo)) if es[0] != es[1] else float(lo)

@@ -1,0 +1,561 @@
+"""The Taichi engine: particle and wall fields, the fused contact pass and the integrators.
+
+Order of operations of one coupled step (velocity Verlet, dt = dt_mech):
+
+1. ``drift``: v += dt/2 F/m, omega += dt/2 tau/I, x += dt v; the top wall moves with its servo
+   speed; NaN, a particle leaving the box, or a move beyond skin/2 (rebuild) is flagged.
+2. neighbour rebuild when flagged (cell list by counting sort, Verlet list).
+3. ``interact``: one fused gather pass: per particle, every listed neighbour and the four walls
+   give normal force (Hertz + dashpot), tangential force (Mindlin + Coulomb, only when the scene
+   has friction), torque, and, only in heating stages, the heat flow Q_i = sum_j H_ij (T_j - T_i)
+   with H from the elastic force. Wall forces and wall heat flows are reduced per wall.
+4. ``kick``: v += dt/2 F/m, omega += dt/2 tau/I, explicit T += dt Q / C (heating stages only);
+   the piston servo updates its speed from the force error.
+
+A frozen heat stage compiles the touching pairs once into a CSR network (j, H) and then runs
+``frozen_step`` only: T_new = T + dt/C (sum_j H (T_j - T) + wall terms), no search, no forces.
+
+Walls: left x = 0, right x = width, bottom y = 0, top y = y_top (a fixed wall or the piston);
+normals point into the bed. A wall contact uses the same laws with R* = r_i and m* = m_i.
+Fields are f64 (SI units) throughout; temperatures and heat sums are always f64.
+"""
+
+
+import numpy as np
+import taichi as ti
+
+from . import conduction
+from .contact import (contact_radius_hertz, damping_restitution, normal_hertz,
+                      tangential_mindlin)
+from .neighbors import NeighborList
+
+WALL_NORMALS = ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))  # left, right, bottom, top
+TOP = 3
+PARALLEL_MIN = 4000   # beds this large run one parallel launch per step; smaller ones batch
+FROZEN_UNROLL = 16    # frozen passes per parallel launch (even)
+
+# failure codes written by kernels: code * (n + 1) + particle
+FAIL_NAN, FAIL_OVERLAP, FAIL_LEFT_BOX = 1, 2, 3
+FAIL_TEXT = {FAIL_NAN: "non-finite position or velocity",
+             FAIL_OVERLAP: "overlap beyond contact.max_overlap of the radius",
+             FAIL_LEFT_BOX: "particle left the box"}
+
+
+@ti.data_oriented
+class Engine:
+    """Fields and kernels for one bed. Built by :class:`~tpd_taichi.simulation.Simulation`.
+
+    Args:
+        n: particle count. x, r, T: initial positions (N,2) m, radii (N,) m, temperatures (N,) K.
+        mass, inertia, heat_cap: (N,) kg, kg m^2, J/K. mat: (N,) material index.
+        pair: dict of (M, M) tables E (Pa, E*), Ereal (Pa), G (Pa, G*), mu, c (damping), kh.
+        wall: dict of (4, M) tables with the same keys for wall-particle pairs.
+        width, height: box (m). gravity (m/s^2). friction: tangential law on.
+        conductance: registry keyword. skin (m), capacity: neighbour list. max_overlap (-).
+    """
+
+    def __init__(self, *, x, r, T, mass, inertia, heat_cap, mat, pair, wall, width, height,
+                 gravity, friction, conductance, skin, capacity, max_overlap):
+        n = len(r)
+        self.n = n
+        self.friction = bool(friction)
+        self.cond = conduction.REGISTRY[conductance]
+        self.width, self.height, self.gravity = float(width), float(height), float(gravity)
+        self.max_overlap = float(max_overlap)
+        self.skin = float(skin)
+        nm = pair["E"].shape[0]
+        vec = ti.types.vector(2, ti.f64)
+        self.x = ti.Vector.field(2, ti.f64, n)      # position (m)
+        self.v = ti.Vector.field(2, ti.f64, n)      # velocity (m/s)
+        self.f = ti.Vector.field(2, ti.f64, n)      # force incl. gravity (N)
+        self.omega = ti.field(ti.f64, n)            # angular velocity about z (rad/s)
+        self.tau = ti.field(ti.f64, n)              # torque (N m)
+        self.T = ti.field(ti.f64, n)                # temperature (K)
+        self.T2 = ti.field(ti.f64, n)               # frozen-step ping-pong buffer (K)
+        self.Q = ti.field(ti.f64, n)                # net heat flow into the particle (W)
+        self.r = ti.field(ti.f64, n)                # radius (m)
+        self.m = ti.field(ti.f64, n)                # mass (kg)
+        self.inv_m = ti.field(ti.f64, n)
+        self.inv_I = ti.field(ti.f64, n)
+        self.inv_C = ti.field(ti.f64, n)            # 1 / heat capacity (K/J)
+        self.mat = ti.field(ti.i32, n)
+        self.pE = ti.field(ti.f64, (nm, nm))
+        self.pEreal = ti.field(ti.f64, (nm, nm))
+        self.pG = ti.field(ti.f64, (nm, nm))
+        self.pmu = ti.field(ti.f64, (nm, nm))
+        self.pc = ti.field(ti.f64, (nm, nm))
+        self.pkh = ti.field(ti.f64, (nm, nm))
+        self.wE = ti.field(ti.f64, (4, nm))
+        self.wEreal = ti.field(ti.f64, (4, nm))
+        self.wG = ti.field(ti.f64, (4, nm))
+        self.wmu = ti.field(ti.f64, (4, nm))
+        self.wc = ti.field(ti.f64, (4, nm))
+        self.wkh = ti.field(ti.f64, (4, nm))
+        self.xi_w = ti.field(ti.f64, (n, 4) if self.friction else (1, 1))  # wall history (m)
+        self.wall_pos = ti.field(ti.f64, 4)         # x of left/right, y of bottom/top (m)
+        self.v_top = ti.field(ti.f64, ())           # piston speed along +y (m/s)
+        self.piston_on = ti.field(ti.i32, ())       # 1: servo active
+        self.piston_target = ti.field(ti.f64, ())   # target force on the bed (N)
+        self.piston_vmax = ti.field(ti.f64, ())     # servo speed cap (m/s)
+        self.wall_force = ti.Vector.field(2, ti.f64, 4)  # force of each wall on the bed (N)
+        self.wall_T = ti.field(ti.f64, 4)           # wall temperature (K)
+        self.wall_on = ti.field(ti.i32, 4)          # 1: the wall passes heat
+        self.wall_q = ti.field(ti.f64, 4)           # heat flow from each wall into the bed (W)
+        self.wall_energy = ti.field(ti.f64, 4)      # heat passed since the start (J)
+        self.fail = ti.field(ti.i32, ())
+        self.fail_count = ti.field(ti.i32, ())
+        self.fail_step = ti.field(ti.i64, ())
+        self.step_no = ti.field(ti.i64, ())         # coupled steps done (the failure clock)
+        self.damping = ti.field(ti.f64, ())         # background viscous damping rate (1/s)
+        self.wall_Hsum = ti.field(ti.f64, n)        # frozen: sum of active wall H (W/K)
+        self.parallel = n >= PARALLEL_MIN
+        cell = 2.0 * float(np.max(r)) + self.skin if n else 1.0
+        self.nl = NeighborList(max(n, 1), capacity, width, height, cell, self.skin, self.friction)
+        # frozen network (CSR), allocated by freeze()
+        self._frozen = None
+        self._contact_buf = None
+
+        if n == 0:
+            return
+        self.x.from_numpy(np.asarray(x, np.float64))
+        self.r.from_numpy(np.asarray(r, np.float64))
+        self.T.from_numpy(np.asarray(T, np.float64))
+        self.m.from_numpy(np.asarray(mass, np.float64))
+        self.inv_m.from_numpy(1.0 / np.asarray(mass, np.float64))
+        self.inv_I.from_numpy(1.0 / np.asarray(inertia, np.float64))
+        self.inv_C.from_numpy(1.0 / np.asarray(heat_cap, np.float64))
+        self.mat.from_numpy(np.asarray(mat, np.int32))
+        for name, fld in (("E", self.pE), ("Ereal", self.pEreal), ("G", self.pG),
+                          ("mu", self.pmu), ("c", self.pc), ("kh", self.pkh)):
+            fld.from_numpy(np.asarray(pair[name], np.float64))
+        for name, fld in (("E", self.wE), ("Ereal", self.wEreal), ("G", self.wG),
+                          ("mu", self.wmu), ("c", self.wc), ("kh", self.wkh)):
+            fld.from_numpy(np.asarray(wall[name], np.float64))
+        self.wall_pos.from_numpy(np.array([0.0, width, 0.0, height]))
+        self._vec = vec
+        self.nl.build(self.x, self.r)
+
+    # ------------------------------------------------------------------ contact geometry
+    @ti.func
+    def wall_gap(self, w: ti.template(), p):
+        """Distance (m) from the centre p to wall w along the wall's inward normal."""
+        g = 0.0
+        if ti.static(w == 0):
+            g = p[0] - self.wall_pos[0]
+        elif ti.static(w == 1):
+            g = self.wall_pos[1] - p[0]
+        elif ti.static(w == 2):
+            g = p[1] - self.wall_pos[2]
+        else:
+            g = self.wall_pos[3] - p[1]
+        return g
+
+    @ti.func
+    def flag(self, code, i):
+        if ti.atomic_add(self.fail_count[None], 1) == 0:  # the first failure names the step
+            self.fail_step[None] = self.step_no[None]
+        ti.atomic_max(self.fail[None], code * (self.n + 1) + i)
+
+    # ------------------------------------------------------------------ coupled step
+    @ti.func
+    def drift(self, dt):
+        half_skin2 = 0.25 * self.skin * self.skin
+        for i in range(self.n):
+            self.v[i] += 0.5 * dt * self.f[i] * self.inv_m[i]
+            self.omega[i] += 0.5 * dt * self.tau[i] * self.inv_I[i]
+            self.x[i] += dt * self.v[i]
+            p = self.x[i]
+            if not (ti.abs(p[0]) < 1e30 and ti.abs(p[1]) < 1e30):  # also false for NaN
+                self.flag(FAIL_NAN, i)
+            elif p[0] < self.wall_pos[0] or p[0] > self.wall_pos[1] or p[1] < self.wall_pos[2] \
+                    or p[1] > self.height + self.r[i]:
+                self.flag(FAIL_LEFT_BOX, i)
+            d = p - self.nl.x_ref[i]
+            if d.dot(d) > half_skin2:
+                self.nl.rebuild[None] = 1
+        self.wall_pos[TOP] += dt * self.v_top[None]
+
+    @ti.func
+    def interact(self, dt, heat: ti.template()):
+        for w in ti.static(range(4)):
+            self.wall_force[w] = ti.Vector([0.0, 0.0])
+            if ti.static(heat):
+                self.wall_q[w] = 0.0
+        for i in range(self.n):
+            xi_, vi, wi, ri, mi, Ti = self.x[i], self.v[i], self.omega[i], self.r[i], \
+                self.m[i], self.T[i]
+            ma = self.mat[i]
+            F = ti.Vector([0.0, -self.gravity * mi]) - self.damping[None] * mi * vi
+            tq = 0.0
+            q = 0.0
+            for k in range(self.nl.count[i]):
+                j = self.nl.nbr[i, k]
+                d = xi_ - self.x[j]
+                rj = self.r[j]
+                rsum = ri + rj
+                dist2 = d.dot(d)
+                if dist2 < rsum * rsum:
+                    dist = ti.sqrt(dist2)
+                    nrm = d / dist
+                    delta = rsum - dist
+                    mb = self.mat[j]
+                    reff = ri * rj / rsum
+                    meff = mi * self.m[j] / (mi + self.m[j])
+                    e_eff = self.pE[ma, mb]
+                    fe = normal_hertz(delta, reff, e_eff)
+                    vrel = vi - self.v[j]
+                    fn = ti.max(fe + damping_restitution(self.pc[ma, mb], meff, e_eff, reff,
+                                                         delta, vrel.dot(nrm)), 0.0)
+                    F += fn * nrm
+                    if ti.static(self.friction):
+                        t = ti.Vector([-nrm[1], nrm[0]])
+                        vt = vrel.dot(t) - (ri * wi + rj * self.omega[j])
+                        ft, xnew = tangential_mindlin(self.nl.xi[i, k], vt, dt, self.pc[ma, mb],
+                                                      meff, self.pG[ma, mb], reff, delta,
+                                                      self.pmu[ma, mb], fn)
+                        self.nl.xi[i, k] = xnew
+                        F += ft * t
+                        tq -= ri * ft
+                    if ti.static(heat):
+                        a = contact_radius_hertz(fe, reff, self.pEreal[ma, mb])
+                        q += self.cond(a, self.pkh[ma, mb], fe) * (self.T[j] - Ti)
+                    if delta > self.max_overlap * ti.min(ri, rj):
+                        self.flag(FAIL_OVERLAP, i)
+                elif ti.static(self.friction):
+                    self.nl.xi[i, k] = 0.0
+            for w in ti.static(range(4)):
+                delta = ri - self.wall_gap(w, xi_)
+                if delta > 0.0:
+                    nrm = ti.Vector(WALL_NORMALS[w])
+                    vw = ti.Vector([0.0, 0.0])
+                    if ti.static(w == TOP):
+                        vw = ti.Vector([0.0, self.v_top[None]])
+                    e_eff = self.wE[w, ma]
+                    fe = normal_hertz(delta, ri, e_eff)
+                    vrel = vi - vw
+                    fn = ti.max(fe + damping_restitution(self.wc[w, ma], mi, e_eff, ri, delta,
+                                                         vrel.dot(nrm)), 0.0)
+                    Fw = fn * nrm
+                    if ti.static(self.friction):
+                        t = ti.Vector([-nrm[1], nrm[0]])
+                        vt = vrel.dot(t) - ri * wi
+                        ft, xnew = tangential_mindlin(self.xi_w[i, w], vt, dt, self.wc[w, ma], mi,
+                                                      self.wG[w, ma], ri, delta, self.wmu[w, ma],
+                                                      fn)
+                        self.xi_w[i, w] = xnew
+                        Fw += ft * t
+                        tq -= ri * ft
+                    F += Fw
+                    self.wall_force[w] += Fw
+                    if ti.static(heat):
+                        if self.wall_on[w]:
+                            a = contact_radius_hertz(fe, ri, self.wEreal[w, ma])
+                            qw = self.cond(a, self.wkh[w, ma], fe) * (self.wall_T[w] - Ti)
+                            q += qw
+                            self.wall_q[w] += qw
+                    if delta > self.max_overlap * ri:
+                        self.flag(FAIL_OVERLAP, i)
+                elif ti.static(self.friction):
+                    self.xi_w[i, w] = 0.0
+            self.f[i] = F
+            self.tau[i] = tq
+            if ti.static(heat):
+                self.Q[i] = q
+
+    @ti.func
+    def kick(self, dt, heat: ti.template()):
+        for i in range(self.n):
+            self.v[i] += 0.5 * dt * self.f[i] * self.inv_m[i]
+            self.omega[i] += 0.5 * dt * self.tau[i] * self.inv_I[i]
+            if ti.static(heat):
+                self.T[i] += dt * self.Q[i] * self.inv_C[i]
+        if ti.static(heat):
+            for w in ti.static(range(4)):
+                self.wall_energy[w] += dt * self.wall_q[w]
+        self.step_no[None] += 1
+        if self.piston_on[None]:
+            target = self.piston_target[None]
+            err = (target + self.wall_force[TOP][1]) / target  # bed pushes up: -wall_force.y
+            self.v_top[None] = -self.piston_vmax[None] * ti.min(ti.max(err, -1.0), 1.0)
+
+    @ti.kernel
+    def _steps_serial(self, dt: ti.f64, nsteps: ti.i32, heat: ti.template()) -> ti.i32:
+        # small beds: one launch runs many steps (the loops are serial inside the while)
+        s = 0
+        while s < nsteps and self.fail[None] == 0 and self.nl.overflow[None] == 0:
+            self.drift(dt)
+            self.nl.update(self.x, self.r)
+            self.interact(dt, heat)
+            self.kick(dt, heat)
+            s += 1
+        return s
+
+    @ti.kernel
+    def _step_parallel(self, dt: ti.f64, heat: ti.template()):
+        # large beds: one launch per step, each phase a parallel loop
+        self.drift(dt)
+        self.nl.update(self.x, self.r)
+        self.interact(dt, heat)
+        self.kick(dt, heat)
+
+    @ti.kernel
+    def _interact_kernel(self, dt: ti.f64, heat: ti.template()):
+        self.interact(dt, heat)
+
+    def step(self, dt: float, nsteps: int, heat: bool) -> int:
+        """Advance up to nsteps coupled steps of dt (s); stops early on a failure flag.
+
+        Returns the steps done. Forces must be current (see prime()).
+        """
+        if not self.parallel:
+            return int(self._steps_serial(dt, nsteps, heat))
+        for k in range(nsteps):
+            self._step_parallel(dt, heat)
+        return nsteps
+
+    def prime(self, dt: float, heat: bool) -> None:
+        """Compute forces (and heat flows) for the current state before stepping."""
+        self.nl.build(self.x, self.r)
+        self._interact_kernel(dt, heat)
+
+    # ------------------------------------------------------------------ frozen network
+    @ti.kernel
+    def _count_contacts(self, cnt: ti.template()):
+        for i in range(self.n):
+            c = 0
+            for k in range(self.nl.count[i]):
+                j = self.nl.nbr[i, k]
+                d = self.x[i] - self.x[j]
+                rsum = self.r[i] + self.r[j]
+                if d.dot(d) < rsum * rsum:
+                    c += 1
+            cnt[i] = c
+
+    @ti.kernel
+    def _fill_network(self, off: ti.template(), fj: ti.template(), fH: ti.template(),
+                      wH: ti.template()):
+        for i in range(self.n):
+            c = off[i]
+            ri, ma = self.r[i], self.mat[i]
+            for k in range(self.nl.count[i]):
+                j = self.nl.nbr[i, k]
+                d = self.x[i] - self.x[j]
+                rj = self.r[j]
+                rsum = ri + rj
+                if d.dot(d) < rsum * rsum:
+                    delta = rsum - ti.sqrt(d.dot(d))
+                    mb = self.mat[j]
+                    reff = ri * rj / rsum
+                    fe = normal_hertz(delta, reff, self.pE[ma, mb])
+                    a = contact_radius_hertz(fe, reff, self.pEreal[ma, mb])
+                    fj[c] = j
+                    fH[c] = self.cond(a, self.pkh[ma, mb], fe)
+                    c += 1
+            for w in ti.static(range(4)):
+                delta = ri - self.wall_gap(w, self.x[i])
+                h = 0.0
+                if delta > 0.0:
+                    fe = normal_hertz(delta, ri, self.wE[w, ma])
+                    a = contact_radius_hertz(fe, ri, self.wEreal[w, ma])
+                    h = self.cond(a, self.wkh[w, ma], fe)
+                wH[i, w] = h
+
+    def freeze(self) -> dict:
+        """Compile the touching pairs into a fixed network of conductances (CSR).
+
+        Returns:
+            dict with numpy arrays: offsets (N+1), j, H (W/K), wall_H (N, 4) (W/K).
+        """
+        n = self.n
+        self.nl.build(self.x, self.r)
+        cnt = ti.field(ti.i32, n)
+        self._count_contacts(cnt)
+        c = cnt.to_numpy()
+        off = np.zeros(n + 1, np.int32)
+        np.cumsum(c, out=off[1:])
+        nnz = max(int(off[-1]), 1)
+        f_off = ti.field(ti.i32, n + 1)
+        f_off.from_numpy(off)
+        fj = ti.field(ti.i32, nnz)
+        fH = ti.field(ti.f64, nnz)
+        wH = ti.field(ti.f64, (n, 4))
+        self._fill_network(f_off, fj, fH, wH)
+        wall_H = wH.to_numpy()
+        self._frozen = (f_off, fj, fH, wH)
+        self.set_wall_heating(self.wall_on.to_numpy())
+        return dict(offsets=off, j=fj.to_numpy()[:off[-1]], H=fH.to_numpy()[:off[-1]],
+                    wall_H=wall_H)
+
+    @ti.func
+    def _frozen_pass(self, src: ti.template(), dst: ti.template(), dt, off: ti.template(),
+                     fj: ti.template(), fH: ti.template(), wH: ti.template()):
+        for i in range(self.n):
+            Ti = src[i]
+            q = 0.0
+            for c in range(off[i], off[i + 1]):
+                q += fH[c] * (src[fj[c]] - Ti)
+            if self.wall_Hsum[i] > 0.0:  # few particles touch an active wall
+                for w in ti.static(range(4)):
+                    if self.wall_on[w] and wH[i, w] > 0.0:
+                        qw = wH[i, w] * (self.wall_T[w] - Ti)
+                        q += qw
+                        ti.atomic_add(self.wall_energy[w], dt * qw)
+            dst[i] = Ti + dt * q * self.inv_C[i]
+
+    @ti.kernel
+    def _frozen_serial(self, dt: ti.f64, nsteps: ti.i32, off: ti.template(), fj: ti.template(),
+                       fH: ti.template(), wH: ti.template()):
+        ti.loop_config(serialize=True)
+        for s in range(nsteps // 2):
+            self._frozen_pass(self.T, self.T2, dt, off, fj, fH, wH)
+            self._frozen_pass(self.T2, self.T, dt, off, fj, fH, wH)
+
+    @ti.kernel
+    def _frozen_parallel(self, dt: ti.f64, off: ti.template(), fj: ti.template(),
+                         fH: ti.template(), wH: ti.template()):
+        for _ in ti.static(range(FROZEN_UNROLL // 2)):  # one launch, many parallel passes
+            self._frozen_pass(self.T, self.T2, dt, off, fj, fH, wH)
+            self._frozen_pass(self.T2, self.T, dt, off, fj, fH, wH)
+
+    @ti.kernel
+    def _frozen_one(self, dt: ti.f64, off: ti.template(), fj: ti.template(),
+                    fH: ti.template(), wH: ti.template()):
+        self._frozen_pass(self.T, self.T2, dt, off, fj, fH, wH)
+
+    def set_wall_heating(self, active) -> None:
+        """Switch walls' heat flow on (active: 4 bools); updates the frozen wall sums."""
+        self.wall_on.from_numpy(np.asarray(active, np.int32))
+        if self._frozen is not None:
+            wH = self._frozen[3].to_numpy()
+            self.wall_Hsum.from_numpy((wH * np.asarray(active, bool)[None, :]).sum(axis=1))
+
+    def frozen_steps(self, dt: float, nsteps: int) -> None:
+        """nsteps explicit Euler steps of the frozen network (T ends in self.T)."""
+        off, fj, fH, wH = self._frozen
+        k = 0
+        if not self.parallel:
+            self._frozen_serial(dt, nsteps, off, fj, fH, wH)
+            k = nsteps - nsteps % 2
+        else:
+            while nsteps - k >= FROZEN_UNROLL:
+                self._frozen_parallel(dt, off, fj, fH, wH)
+                k += FROZEN_UNROLL
+            while nsteps - k >= 2:
+                self._frozen_parallel_pair(dt, off, fj, fH, wH)
+                k += 2
+        if k < nsteps:
+            self._frozen_one(dt, off, fj, fH, wH)
+            self.T.copy_from(self.T2)
+
+    @ti.kernel
+    def _frozen_parallel_pair(self, dt: ti.f64, off: ti.template(), fj: ti.template(),
+                              fH: ti.template(), wH: ti.template()):
+        self._frozen_pass(self.T, self.T2, dt, off, fj, fH, wH)
+        self._frozen_pass(self.T2, self.T, dt, off, fj, fH, wH)
+
+    def frozen_wall_flow(self) -> np.ndarray:
+        """Instantaneous heat flow (W) from each wall into the bed for the current T."""
+        if self._frozen is None:
+            return self.wall_q.to_numpy()
+        wH = self._frozen[3].to_numpy()
+        T = self.T.to_numpy()
+        on = self.wall_on.to_numpy().astype(bool)
+        q = (wH * (self.wall_T.to_numpy()[None, :] - T[:, None])).sum(axis=0)
+        return np.where(on, q, 0.0)
+
+    # ------------------------------------------------------------------ diagnostics
+    @ti.kernel
+    def kinetic_energy(self) -> ti.f64:
+        e = 0.0
+        for i in range(self.n):
+            e += 0.5 * self.m[i] * self.v[i].dot(self.v[i]) + \
+                0.5 * self.omega[i] ** 2 / self.inv_I[i]
+        return e
+
+    @ti.kernel
+    def _contacts(self, heat_T: ti.i32, cnt: ti.template(), ci: ti.template(),
+                  cj: ti.template(), cfn: ti.template(), cft: ti.template(), ca: ti.template(),
+                  cH: ti.template(), cq: ti.template()):
+        for i in range(self.n):
+            xi_, ri, ma = self.x[i], self.r[i], self.mat[i]
+            for k in range(self.nl.count[i]):
+                j = self.nl.nbr[i, k]
+                if j > i:
+                    d = xi_ - self.x[j]
+                    rj = self.r[j]
+                    rsum = ri + rj
+                    if d.dot(d) < rsum * rsum:
+                        dist = ti.sqrt(d.dot(d))
+                        nrm = d / dist
+                        delta = rsum - dist
+                        mb = self.mat[j]
+                        reff = ri * rj / rsum
+                        meff = self.m[i] * self.m[j] / (self.m[i] + self.m[j])
+                        fe = normal_hertz(delta, reff, self.pE[ma, mb])
+                        vrel = self.v[i] - self.v[j]
+                        fn = ti.max(fe + damping_restitution(self.pc[ma, mb], meff,
+                                                             self.pE[ma, mb], reff, delta,
+                                                             vrel.dot(nrm)), 0.0)
+                        ft = 0.0
+                        if ti.static(self.friction):
+                            k_t = 8.0 * self.pG[ma, mb] * ti.sqrt(reff * delta)
+                            ft = -k_t * self.nl.xi[i, k]
+                            cap = self.pmu[ma, mb] * fn
+                            ft = ti.min(ti.max(ft, -cap), cap)
+                        a = contact_radius_hertz(fe, reff, self.pEreal[ma, mb])
+                        H = self.cond(a, self.pkh[ma, mb], fe)
+                        s = ti.atomic_add(cnt[None], 1)
+                        ci[s], cj[s], cfn[s], cft[s], ca[s], cH[s] = i, j, fn, ft, a, H
+                        cq[s] = H * (self.T[j] - self.T[i])  # heat from j into i (W)
+
+    def contacts(self) -> dict:
+        """Touching particle pairs, each once (i < j), sorted by (i, j).
+
+        Returns: dict of numpy arrays i, j; fn, ft (N); a (m); H (W/K); q (W, from j into i).
+        """
+        if self._contact_buf is None:  # allocated once: new fields would recompile the kernel
+            cap = max(self.n * self.nl.capacity // 2 + 1, 1)
+            self._contact_buf = (ti.field(ti.i32, ()), [ti.field(ti.i32, cap), ti.field(ti.i32, cap)]
+                                 + [ti.field(ti.f64, cap) for _ in range(5)])
+        cnt, arrs = self._contact_buf
+        cnt[None] = 0
+        if self.n:
+            self._contacts(0, cnt, *arrs)
+        m = cnt[None]
+        out = {k: a.to_numpy()[:m] for k, a in zip(("i", "j", "fn", "ft", "a", "H", "q"), arrs)}
+        order = np.lexsort((out["j"], out["i"]))
+        return {k: v[order] for k, v in out.items()}
+
+    def wall_contacts(self, wall_temperature: np.ndarray, wall_active: np.ndarray) -> dict:
+        """Particle-wall contacts: i, wall (0 left, 1 right, 2 bottom, 3 top), fn (N), a (m),
+        H (W/K), q (W, from the wall into the particle; 0 where the wall is insulated)."""
+        x, r, T, mat = self.x.to_numpy(), self.r.to_numpy(), self.T.to_numpy(), self.mat.to_numpy()
+        pos = self.wall_pos.to_numpy()
+        gaps = np.stack([x[:, 0] - pos[0], pos[1] - x[:, 0], x[:, 1] - pos[2], pos[3] - x[:, 1]],
+                        axis=1)
+        delta = r[:, None] - gaps
+        i, w = np.nonzero(delta > 0)
+        d = delta[i, w]
+        E = self.wE.to_numpy()[w, mat[i]]
+        Er = self.wEreal.to_numpy()[w, mat[i]]
+        kh = self.wkh.to_numpy()[w, mat[i]]
+        fe = 4.0 / 3.0 * E * np.sqrt(r[i]) * d ** 1.5
+        a = np.cbrt(0.75 * fe * r[i] / Er)
+        H = conduction_numpy(self.cond, a, kh, fe)
+        q = np.where(wall_active[w], H * (wall_temperature[w] - T[i]), 0.0)
+        return dict(i=i.astype(np.int64), wall=w.astype(np.int64), fn=fe, a=a, H=H, q=q)
+
+    def read_failure(self):
+        """(code, particle, step) of the recorded failure, or None. step counts coupled steps
+        from 1 (the step during which it happened)."""
+        v = self.fail[None]
+        if v == 0:
+            return None
+        return v // (self.n + 1), v % (self.n + 1), int(self.fail_step[None]) + 1
+
+
+def conduction_numpy(func, a, kh, fn):
+    """Host evaluation of a registry conductance (NumPy twin used for output only)."""
+    if func is conduction.conductance_radius:
+        return 2.0 * kh * a
+    raise NotImplementedError(func)

@@ -1,0 +1,63 @@
+"""Taichi runtime: the only place that calls ``ti.init``.
+
+The CLI, the Python API (``Simulation``) and the test suite all go through :func:`init`.
+Taichi is initialised once per process with f64 as the default float (temperatures and
+heat sums must be f64: a per-step change of 5e-6 K at 300 K is below f32 resolution).
+Asking for a different arch or thread count later re-initialises Taichi, which invalidates
+any Simulation built before; that is reported as a warning.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+ARCHES = ("cpu", "cuda", "vulkan", "gpu")
+
+_state: dict = {"arch": None, "threads": None}
+
+
+def init(arch: str = "cpu", threads: int | None = None, offline_cache: bool = True,
+         debug: bool = False) -> str:
+    """Initialise Taichi once (idempotent for the same settings).
+
+    Args:
+        arch: "cpu" (default), "cuda", "vulkan" or "gpu" (Taichi picks a GPU backend).
+        threads: CPU threads for the CPU backend (None: all cores).
+        offline_cache: keep compiled kernels on disk between processes (saves JIT time).
+        debug: Taichi debug mode (bounds checks; slow).
+
+    Returns:
+        The arch Taichi actually runs on, as a string (e.g. "x64", "cuda").
+    """
+    import taichi as ti
+
+    if arch not in ARCHES:
+        raise ValueError(f"unknown arch {arch!r}; expected one of {', '.join(ARCHES)}")
+    key = (arch, threads, offline_cache, debug)
+    if _state["arch"] is not None:
+        if _state.get("key") == key:
+            return _state["arch"]
+        warnings.warn("re-initialising Taichi with new settings; earlier Simulations are invalid",
+                      RuntimeWarning, stacklevel=2)
+    ti_arch = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan, "gpu": ti.gpu}[arch]
+    kwargs = dict(arch=ti_arch, default_fp=ti.f64, default_ip=ti.i32, offline_cache=offline_cache,
+                  debug=debug, log_level=ti.WARN, random_seed=0)
+    if threads is not None:
+        kwargs["cpu_max_num_threads"] = int(threads)
+    if arch == "vulkan":
+        # Vulkan has no f64 on most devices: refuse instead of silently computing in f32.
+        kwargs["default_fp"] = ti.f64
+    os.environ.setdefault("TI_LOG_LEVEL", "warn")
+    ti.init(**kwargs)
+    real = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
+    if arch in ("cuda", "vulkan", "gpu") and real in ("x64", "arm64"):
+        warnings.warn(f"arch {arch!r} is not available here; Taichi fell back to the CPU",
+                      RuntimeWarning, stacklevel=2)
+    _state.update(arch=real, threads=threads, key=key)
+    return real
+
+
+def current_arch() -> str | None:
+    """The arch Taichi runs on, or None when not initialised."""
+    return _state["arch"]

@@ -1,0 +1,673 @@
+"""Scene files: TOML -> validated, frozen dataclasses.
+
+A scene says what is simulated: materials (SI units), particles, the box and its four walls
+(mechanical and thermal roles), the contact and conductance models, the time steps, an ordered
+list of stages and the outputs. Validation reports every problem at once, each with the file,
+the key path, the bad value and what was expected; unknown keys are rejected with the nearest
+valid name. The schema below is also the scene reference (``docs/scene-reference.md`` is
+generated from it by :func:`reference_markdown`).
+
+All quantities are SI: m, kg, s, K, N, Pa, W/(m K), J/(kg K).
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+G_STANDARD = 9.80665  # m/s^2, converts a load in kg to N
+
+WALL_NAMES = ("left", "right", "bottom", "top")
+
+#: Handbook 304 stainless steel at room temperature (see shared physics notes, section 6).
+#: friction and restitution are typical values for steel on steel, not measured for the paper.
+PRESETS: dict[str, dict[str, float]] = {
+    "ss304": dict(density=8000.0, youngs_modulus=193e9, poisson_ratio=0.29, friction=0.3,
+                  restitution=0.6, conductivity=16.2, heat_capacity=500.0),
+}
+
+
+class SceneError(ValueError):
+    """A scene that cannot be run. ``problems`` lists every message (file, key, value, expected)."""
+
+    def __init__(self, problems: list[str]):
+        self.problems = list(problems)
+        super().__init__("invalid scene:\n  " + "\n  ".join(self.problems))
+
+
+# --------------------------------------------------------------------------------------------
+# Schema
+# --------------------------------------------------------------------------------------------
+_REQUIRED = object()
+
+
+@dataclass(frozen=True)
+class Key:
+    """One scene key: its type, default, unit, allowed values and documentation."""
+
+    kind: str  # "float", "int", "bool", "str", "float|auto", "path"
+    doc: str
+    default: Any = _REQUIRED
+    unit: str = ""
+    choices: tuple = ()
+    gt: float | None = None  # value must be > gt
+    ge: float | None = None  # value must be >= ge
+    le: float | None = None  # value must be <= le
+
+
+def _f(doc, default=_REQUIRED, unit="", **kw):
+    return Key("float", doc, default, unit, **kw)
+
+
+MATERIAL_KEYS = {
+    "preset": Key("str", "start from a preset; the keys below override it", None,
+                  choices=tuple(PRESETS)),
+    "density": _f("solid density", _REQUIRED, "kg/m^3", gt=0),
+    "youngs_modulus": _f("Young's modulus E", _REQUIRED, "Pa", gt=0),
+    "poisson_ratio": _f("Poisson ratio nu", _REQUIRED, "-", ge=-0.99, le=0.5),
+    "friction": _f("Coulomb friction coefficient mu (pair value: geometric mean)", 0.3, "-", ge=0),
+    "restitution": _f("normal coefficient of restitution e (pair value: geometric mean)", 0.5,
+                      "-", gt=0, le=1),
+    "conductivity": _f("thermal conductivity k_s", _REQUIRED, "W/(m K)", ge=0),
+    "heat_capacity": _f("specific heat capacity c", _REQUIRED, "J/(kg K)", gt=0),
+}
+
+PARTICLE_KEYS = {
+    "material": Key("str", "name of a [materials] entry"),
+    "length": _f("cylinder length L (dimension 2: mass rho pi r^2 L)", _REQUIRED, "m", gt=0),
+    "radius": _f("mean particle radius (ignored for generate.kind = 'file')", None, "m", gt=0),
+    "radius_spread": _f("relative half-width of a uniform radius distribution: r in "
+                        "radius*(1 +- spread)", 0.0, "-", ge=0, le=0.9),
+    "initial_temperature": _f("initial temperature of every particle (a file's T column "
+                              "overrides it)", 300.0, "K", gt=0),
+}
+
+GENERATE_KEYS = {
+    "kind": Key("str", "how particles are placed", "hex", choices=("hex", "random", "file")),
+    "nx": Key("int", "hex: particles per row", None, ge=1),
+    "ny": Key("int", "hex: number of rows", None, ge=1),
+    "spacing": _f("hex: centre spacing in units of the largest diameter", 1.01, "-", ge=1.0),
+    "jitter": _f("hex: random position jitter, fraction of the free gap", 0.5, "-", ge=0, le=1),
+    "count": Key("int", "random: number of particles", None, ge=1),
+    "fill_height": _f("random: height of the region filled (default: the box height)", None,
+                      "m", gt=0),
+    "file": Key("path", "file: CSV (header x,y,r[,T]) or HDF5 (datasets x,y,r[,T] or a run "
+                "file's last frame), relative to the scene file", None),
+}
+
+BOX_KEYS = {
+    "width": _f("inner width (x from 0 to width); default: fits a hex lattice", None, "m", gt=0),
+    "height": _f("inner height (y from 0 to height); default: fits a hex lattice with room "
+                 "above", None, "m", gt=0),
+}
+
+WALL_KEYS = {
+    "mechanics": Key("str", "fixed wall, or a load-controlled piston (top wall only)", "fixed",
+                     choices=("fixed", "piston")),
+    "load_N": _f("piston: target force on the bed", None, "N", gt=0),
+    "load_kg": _f("piston: target load as a mass (force = load_kg * 9.80665)", None, "kg", gt=0),
+    "max_speed": _f("piston: largest servo speed; speed = max_speed * clip(force error / "
+                    "target, -1, 1)", 0.05, "m/s", gt=0),
+    "thermal": Key("str", "insulated (no heat flow) or a fixed temperature passing heat through "
+                   "the contact conductance", "insulated", choices=("insulated", "fixed")),
+    "temperature": _f("fixed: wall temperature", None, "K", gt=0),
+    "on_at": _f("fixed: switch-on time, on the heat clock (time spent in heat stages); "
+                "insulated before", 0.0, "s", ge=0),
+    "material": Key("str", "wall material (a [materials] entry); default: the particles'", None),
+}
+
+CONTACT_KEYS = {
+    "normal": Key("str", "normal law: Hertz (sphere law F = 4/3 E* sqrt(R*) delta^1.5 applied "
+                  "to the disks)", "hertz", choices=("hertz",)),
+    "tangential": Key("str", "tangential law: Mindlin no-slip spring with a Coulomb cap, or "
+                      "frictionless", "mindlin", choices=("mindlin", "none")),
+    "damping": Key("str", "normal (and tangential) dashpot tuned to the restitution "
+                   "coefficient", "restitution", choices=("restitution",)),
+    "conductance": Key("str", "contact conductance law (registry in tpd_taichi.conduction)",
+                       "radius", choices=("radius",)),
+    "max_overlap": _f("overlap / radius that counts as a blow-up (SimulationError)", 0.05, "-",
+                      gt=0, le=1),
+}
+
+NEIGHBOR_KEYS = {
+    "skin": _f("Verlet skin as a fraction of the mean radius", 0.3, "-", gt=0, le=2),
+    "capacity": Key("int", "neighbour slots per particle (overflow is an error naming the "
+                    "particle)", 16, ge=4),
+}
+
+TIME_KEYS = {
+    "dt_mech": Key("float|auto", "mechanical step, or 'auto' = mech_fraction * Rayleigh time",
+                   "auto", "s", gt=0),
+    "mech_fraction": _f("auto mechanical step as a fraction of the Rayleigh-wave time", 0.2,
+                        "-", gt=0, le=1),
+    "dt_heat": Key("float|auto", "frozen heat step, or 'auto' = heat_fraction * min_i C_i / "
+                   "sum_j H_ij", "auto", "s", gt=0),
+    "heat_fraction": _f("auto heat step as a fraction of the explicit stability limit "
+                        "min_i C_i / sum_j H_ij", 0.1, "-", gt=0, le=1),
+    "force": Key("bool", "accept steps above the stability limits (otherwise refused)", False),
+}
+
+STAGE_KEYS = {
+    "name": Key("str", "stage name (default: its kind; must be unique)", None),
+    "kind": Key("str", "pack: settle under gravity; load: drive the piston to its target; "
+                "heat: switch wall temperatures on and conduct", _REQUIRED,
+                choices=("pack", "load", "heat")),
+    "ke_threshold": _f("pack/load: stop when the mean kinetic energy per particle is below "
+                       "this (default 1e-7 m g d of a mean particle)", None, "J", gt=0),
+    "tolerance": _f("load: stop when |piston force - target| / target is below this", 0.01,
+                    "-", gt=0),
+    "max_time": _f("pack/load: simulated time limit (a warning if the criterion is not met)",
+                   0.5, "s", gt=0),
+    "damping": _f("pack/load: background viscous damping rate gamma (force -gamma m v); it "
+                  "vanishes at rest, so the static force network is unchanged", 0.0, "1/s", ge=0),
+    "duration": _f("heat: simulated duration", None, "s", gt=0),
+    "mechanics": Key("str", "heat: frozen = the contact network is fixed and only T is "
+                     "integrated; coupled = full DEM every step", "frozen",
+                     choices=("frozen", "coupled")),
+    "frames": Key("int", "frames written over the stage (evenly spaced; the stage end is "
+                  "always written); 0 = only the end", 1, ge=0),
+    "series_every": Key("int", "steps between time-series samples", 100, ge=1),
+}
+
+OUTPUT_KEYS = {
+    "directory": Key("path", "output root; the run goes to <directory>/<name>/run.h5 (relative "
+                     "to the working directory)", "outputs"),
+    "velocities": Key("bool", "store v and omega in frames", False),
+    "contacts": Key("bool", "store per-contact fields (i, j, fn, ft, a, H, q) in frames", True),
+}
+
+TOP_KEYS = {
+    "name": Key("str", "scene name (default: the file stem)", None),
+    "dimension": Key("int", "2 = a monolayer of cylinders (only 2 is implemented)", 2,
+                     choices=(2,)),
+    "seed": Key("int", "random seed for generation", 0, ge=0),
+    "gravity": Key("float", "gravitational acceleration, acting along -y", G_STANDARD,
+                   "m/s^2", ge=0),
+}
+
+TABLES = {
+    "": TOP_KEYS, "particles": PARTICLE_KEYS, "particles.generate": GENERATE_KEYS,
+    "box": BOX_KEYS, "contact": CONTACT_KEYS, "neighbors": NEIGHBOR_KEYS, "time": TIME_KEYS,
+    "output": OUTPUT_KEYS,
+}
+
+
+# --------------------------------------------------------------------------------------------
+# Resolved scene
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Material:
+    """A solid material (SI)."""
+
+    name: str
+    density: float
+    youngs_modulus: float
+    poisson_ratio: float
+    friction: float
+    restitution: float
+    conductivity: float
+    heat_capacity: float
+
+    @property
+    def shear_modulus(self) -> float:
+        return self.youngs_modulus / (2.0 * (1.0 + self.poisson_ratio))
+
+
+@dataclass(frozen=True)
+class Generate:
+    kind: str
+    nx: int | None
+    ny: int | None
+    spacing: float
+    jitter: float
+    count: int | None
+    fill_height: float | None
+    file: str | None
+
+
+@dataclass(frozen=True)
+class Particles:
+    material: str
+    length: float
+    radius: float | None
+    radius_spread: float
+    initial_temperature: float
+    generate: Generate
+
+
+@dataclass(frozen=True)
+class Wall:
+    name: str
+    mechanics: str
+    load: float | None  # N
+    max_speed: float
+    thermal: str
+    temperature: float | None
+    on_at: float
+    material: str
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    kind: str
+    ke_threshold: float | None
+    tolerance: float
+    max_time: float
+    damping: float
+    duration: float | None
+    mechanics: str
+    frames: int
+    series_every: int
+
+    @property
+    def heats(self) -> bool:
+        return self.kind == "heat"
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A validated scene. Build with :func:`load_scene` or :meth:`Scene.from_dict`."""
+
+    name: str
+    dimension: int
+    seed: int
+    gravity: float
+    materials: dict
+    particles: Particles
+    box: dict
+    walls: dict
+    contact: dict
+    neighbors: dict
+    time: dict
+    stages: tuple
+    output: dict
+    source: str | None = None
+    resolved: dict = field(default_factory=dict, repr=False)
+
+    @staticmethod
+    def from_dict(d: dict, source: str | None = None, base_dir: str | None = None) -> "Scene":
+        """Validate a scene dictionary (the TOML file's schema) and resolve defaults.
+
+        Args:
+            d: the parsed scene.
+            source: file name used in error messages (default "<dict>").
+            base_dir: folder that relative particle files are resolved against.
+
+        Raises:
+            SceneError: listing every problem found.
+        """
+        return _build(d, source or "<dict>", base_dir or os.getcwd())
+
+    def to_toml(self) -> str:
+        """The resolved scene (defaults filled in) as TOML text."""
+        import tomli_w
+
+        return tomli_w.dumps(_strip_none(self.resolved))
+
+    def replace(self, **changes) -> "Scene":
+        """A new validated scene with dotted-key overrides, e.g. ``{"walls.top.load_kg": 10}``."""
+        d = _strip_none(copy.deepcopy(self.resolved))
+        for dotted, value in changes.items():
+            set_dotted(d, dotted, value)
+        for w in WALL_NAMES:  # a new load in one unit replaces the other
+            for new, old in (("load_kg", "load_N"), ("load_N", "load_kg")):
+                if f"walls.{w}.{new}" in changes and old in d.get("walls", {}).get(w, {}):
+                    d["walls"][w].pop(old)
+        return _build(d, self.source or "<dict>", os.getcwd())
+
+
+def set_dotted(d: dict, dotted: str, value) -> None:
+    """Set ``d["a"]["b"] = value`` for ``dotted = "a.b"`` (creating tables)."""
+    parts = dotted.split(".")
+    for p in parts[:-1]:
+        d = d.setdefault(p, {})
+    d[parts[-1]] = value
+
+
+def load_scene(path: str | os.PathLike) -> Scene:
+    """Read and validate a TOML scene file.
+
+    Raises:
+        SceneError: the file is missing, not TOML, or has invalid keys (all listed at once).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise SceneError([f"{p}: scene file not found"])
+    try:
+        d = tomllib.loads(p.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise SceneError([f"{p}: not valid TOML: {e}"]) from None
+    d.setdefault("name", p.stem)
+    return _build(d, str(p), str(p.parent.resolve()))
+
+
+def _strip_none(d):
+    if isinstance(d, dict):
+        return {k: _strip_none(v) for k, v in d.items() if v is not None}
+    if isinstance(d, list):
+        return [_strip_none(v) for v in d]
+    return d
+
+
+# --------------------------------------------------------------------------------------------
+# Validation
+# --------------------------------------------------------------------------------------------
+class _Checker:
+    def __init__(self, source: str):
+        self.source = source
+        self.problems: list[str] = []
+
+    def err(self, path: str, msg: str) -> None:
+        self.problems.append(f"{self.source}: {path or '<top>'}: {msg}")
+
+    def unknown(self, path: str, key: str, valid) -> None:
+        near = difflib.get_close_matches(key, list(valid), n=1, cutoff=0.5)
+        hint = f"; did you mean {near[0]!r}?" if near else f"; valid keys: {', '.join(valid)}"
+        self.err(_join(path, key), f"unknown key{hint}")
+
+    def table(self, path: str, raw, keys: dict[str, Key], subtables=()) -> dict:
+        """Check one table against its keys; return the resolved values (defaults filled)."""
+        if raw is None:
+            raw = {}
+        if not isinstance(raw, dict):
+            self.err(path, f"expected a table, got {raw!r}")
+            raw = {}
+        out = {}
+        for k in raw:
+            if k not in keys and k not in subtables:
+                self.unknown(path, k, list(keys) + list(subtables))
+        for k, spec in keys.items():
+            kp = _join(path, k)
+            if k not in raw:
+                if spec.default is _REQUIRED:
+                    self.err(kp, f"missing; expected {_expect(spec)}")
+                    out[k] = None
+                else:
+                    out[k] = spec.default
+                continue
+            out[k] = self.value(kp, raw[k], spec)
+        return out
+
+    def value(self, kp: str, v, spec: Key):
+        bad = f"got {v!r}; expected {_expect(spec)}"
+        kind = spec.kind
+        if kind == "float|auto":
+            if v == "auto":
+                return v
+            kind = "float"
+        if kind == "float":
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                self.err(kp, bad)
+                return None
+            v = float(v)
+        elif kind == "int":
+            if isinstance(v, bool) or not isinstance(v, int):
+                self.err(kp, bad)
+                return None
+        elif kind == "bool":
+            if not isinstance(v, bool):
+                self.err(kp, bad)
+                return None
+        elif kind in ("str", "path"):
+            if not isinstance(v, str):
+                self.err(kp, bad)
+                return None
+        if spec.choices and v not in spec.choices:
+            near = difflib.get_close_matches(str(v), [str(c) for c in spec.choices], n=1)
+            hint = f" (did you mean {near[0]!r}?)" if near else ""
+            self.err(kp, f"got {v!r}; expected one of {', '.join(map(repr, spec.choices))}{hint}")
+            return None
+        if kind in ("float", "int"):
+            if spec.gt is not None and not v > spec.gt:
+                self.err(kp, bad)
+                return None
+            if spec.ge is not None and not v >= spec.ge:
+                self.err(kp, bad)
+                return None
+            if spec.le is not None and not v <= spec.le:
+                self.err(kp, bad)
+                return None
+        return v
+
+
+def _join(path: str, key) -> str:
+    return f"{path}.{key}" if path else str(key)
+
+
+def _expect(spec: Key) -> str:
+    kind = {"float": "a number", "int": "an integer", "bool": "true or false",
+            "str": "a string", "path": "a file path (string)",
+            "float|auto": "a number or 'auto'"}[spec.kind]
+    if spec.choices:
+        return "one of " + ", ".join(map(repr, spec.choices))
+    bounds = []
+    if spec.gt is not None:
+        bounds.append(f"> {spec.gt:g}")
+    if spec.ge is not None:
+        bounds.append(f">= {spec.ge:g}")
+    if spec.le is not None:
+        bounds.append(f"<= {spec.le:g}")
+    unit = f" in {spec.unit}" if spec.unit and spec.unit != "-" else ""
+    return kind + unit + (" " + " and ".join(bounds) if bounds else "")
+
+
+def _build(d: dict, source: str, base_dir: str) -> Scene:
+    ck = _Checker(source)
+    if not isinstance(d, dict):
+        raise SceneError([f"{source}: expected a table at the top level"])
+    d = copy.deepcopy(d)
+    subtables = ("materials", "particles", "box", "walls", "contact", "neighbors", "time",
+                 "stages", "output")
+    top = ck.table("", d, TOP_KEYS, subtables)
+    if top["name"] is None:
+        top["name"] = Path(source).stem if source != "<dict>" else "scene"
+
+    # materials
+    materials: dict[str, Material] = {}
+    raw_mats = d.get("materials")
+    resolved_mats = {}
+    if not isinstance(raw_mats, dict) or not raw_mats:
+        ck.err("materials", "missing; expected at least one [materials.NAME] table "
+               f"(presets: {', '.join(PRESETS)})")
+        raw_mats = {}
+    for mname, mraw in raw_mats.items():
+        mp = f"materials.{mname}"
+        if isinstance(mraw, dict) and mraw.get("preset") in PRESETS:
+            mraw = {**PRESETS[mraw["preset"]], **mraw}
+        vals = ck.table(mp, mraw, MATERIAL_KEYS)
+        vals.pop("preset", None)
+        resolved_mats[mname] = vals
+        if all(v is not None for v in vals.values()):
+            materials[mname] = Material(name=mname, **vals)
+
+    # particles
+    praw = d.get("particles")
+    if praw is None:
+        ck.err("particles", "missing; expected a [particles] table")
+    pvals = ck.table("particles", praw, PARTICLE_KEYS, ("generate",))
+    graw = praw.get("generate") if isinstance(praw, dict) else None
+    gvals = ck.table("particles.generate", graw, GENERATE_KEYS)
+    pm = pvals.get("material")
+    if pm is not None and pm not in raw_mats:
+        ck.err("particles.material", f"got {pm!r}; expected one of the [materials] names "
+               f"({', '.join(raw_mats) or 'none defined'})")
+    kind = gvals.get("kind")
+    if kind == "hex":
+        for k in ("nx", "ny"):
+            if gvals[k] is None:
+                ck.err(f"particles.generate.{k}", "missing; expected an integer >= 1 for "
+                       "kind = 'hex'")
+    if kind == "random" and gvals["count"] is None:
+        ck.err("particles.generate.count", "missing; expected an integer >= 1 for kind = 'random'")
+    if kind in ("hex", "random") and pvals.get("radius") is None and "radius" not in (praw or {}):
+        ck.err("particles.radius", f"missing; expected a number in m > 0 for generate.kind = "
+               f"{kind!r}")
+    if kind == "file":
+        f = gvals.get("file")
+        if f is None:
+            ck.err("particles.generate.file", "missing; expected a CSV or HDF5 file path for "
+                   "kind = 'file'")
+        else:
+            fp = Path(f) if os.path.isabs(f) else Path(base_dir) / f
+            if not fp.is_file():
+                ck.err("particles.generate.file", f"got {f!r}: file not found (looked for {fp})")
+            gvals["file"] = str(fp)
+
+    # box
+    bvals = ck.table("box", d.get("box"), BOX_KEYS)
+    if kind in ("random", "file"):
+        for k in ("width", "height"):
+            if bvals[k] is None:
+                ck.err(f"box.{k}", f"missing; expected a number in m > 0 (required for "
+                       f"generate.kind = {kind!r})")
+
+    # walls
+    wraw = d.get("walls", {})
+    if not isinstance(wraw, dict):
+        ck.err("walls", f"expected a table with {', '.join(WALL_NAMES)}, got {wraw!r}")
+        wraw = {}
+    for wn in wraw:
+        if wn not in WALL_NAMES:
+            ck.unknown("walls", wn, WALL_NAMES)
+    walls: dict[str, Wall] = {}
+    resolved_walls = {}
+    for wn in WALL_NAMES:
+        wp = f"walls.{wn}"
+        wv = ck.table(wp, wraw.get(wn), WALL_KEYS)
+        if wv["material"] is None:
+            wv["material"] = pm
+        elif wv["material"] not in raw_mats:
+            ck.err(f"{wp}.material", f"got {wv['material']!r}; expected one of the [materials] "
+                   f"names ({', '.join(raw_mats)})")
+        load = None
+        if wv["mechanics"] == "piston":
+            if wn != "top":
+                ck.err(f"{wp}.mechanics", "got 'piston'; only the top wall can be a piston")
+            if (wv["load_N"] is None) == (wv["load_kg"] is None):
+                ck.err(f"{wp}.load_N", "expected exactly one of load_N (N) or load_kg (kg) for a "
+                       "piston")
+            else:
+                load = wv["load_N"] if wv["load_N"] is not None else wv["load_kg"] * G_STANDARD
+        elif wv["load_N"] is not None or wv["load_kg"] is not None:
+            ck.err(f"{wp}.load_N", "a load needs mechanics = 'piston'")
+        if wv["thermal"] == "fixed" and wv["temperature"] is None:
+            ck.err(f"{wp}.temperature", "missing; expected a number in K > 0 for thermal = 'fixed'")
+        if wv["thermal"] == "insulated" and wv["temperature"] is not None:
+            ck.err(f"{wp}.temperature", "a temperature needs thermal = 'fixed'")
+        resolved_walls[wn] = {k: v for k, v in wv.items()}
+        walls[wn] = Wall(name=wn, mechanics=wv["mechanics"], load=load,
+                         max_speed=wv["max_speed"], thermal=wv["thermal"],
+                         temperature=wv["temperature"], on_at=wv["on_at"],
+                         material=wv["material"])
+
+    cvals = ck.table("contact", d.get("contact"), CONTACT_KEYS)
+    nvals = ck.table("neighbors", d.get("neighbors"), NEIGHBOR_KEYS)
+    tvals = ck.table("time", d.get("time"), TIME_KEYS)
+    ovals = ck.table("output", d.get("output"), OUTPUT_KEYS)
+
+    # stages
+    sraw = d.get("stages")
+    stages = []
+    resolved_stages = []
+    if not isinstance(sraw, list) or not sraw:
+        ck.err("stages", "missing; expected an array of [[stages]] tables (kind = pack, load or "
+               "heat)")
+        sraw = []
+    seen = set()
+    for n, s in enumerate(sraw):
+        sp = f"stages[{n}]"
+        sv = ck.table(sp, s, STAGE_KEYS)
+        if sv["name"] is None:
+            sv["name"] = sv["kind"] or f"stage{n}"
+        if sv["name"] in seen:
+            ck.err(f"{sp}.name", f"got {sv['name']!r}; stage names must be unique")
+        seen.add(sv["name"])
+        if sv["kind"] == "heat" and sv["duration"] is None:
+            ck.err(f"{sp}.duration", "missing; expected a number in s > 0 for kind = 'heat'")
+        if sv["kind"] == "load" and walls.get("top") and walls["top"].mechanics != "piston":
+            ck.err(f"{sp}.kind", "a load stage needs walls.top.mechanics = 'piston'")
+        resolved_stages.append(sv)
+        if sv["kind"] is not None:
+            stages.append(Stage(**sv))
+
+    if ck.problems:
+        raise SceneError(ck.problems)
+
+    resolved = dict(top)
+    resolved["materials"] = resolved_mats
+    resolved["particles"] = {**pvals, "generate": gvals}
+    resolved["box"] = bvals
+    resolved["walls"] = resolved_walls
+    resolved["contact"] = cvals
+    resolved["neighbors"] = nvals
+    resolved["time"] = tvals
+    resolved["stages"] = resolved_stages
+    resolved["output"] = ovals
+    return Scene(name=top["name"], dimension=top["dimension"], seed=top["seed"],
+                 gravity=top["gravity"], materials=materials,
+                 particles=Particles(material=pm, length=pvals["length"],
+                                     radius=pvals["radius"],
+                                     radius_spread=pvals["radius_spread"],
+                                     initial_temperature=pvals["initial_temperature"],
+                                     generate=Generate(**gvals)),
+                 box=bvals, walls=walls, contact=cvals, neighbors=nvals, time=tvals,
+                 stages=tuple(stages), output=ovals, source=source, resolved=resolved)
+
+
+# --------------------------------------------------------------------------------------------
+# Reference documentation
+# --------------------------------------------------------------------------------------------
+def reference_markdown() -> str:
+    """The scene reference (every key, unit, default) as Markdown, generated from the schema."""
+    lines = ["# Scene file reference", "",
+             "Generated from `tpd_taichi/scene.py` by `python -m tpd_taichi.scene > "
+             "docs/scene-reference.md`; a test checks it is current.", "",
+             "All quantities are SI. `required` marks keys without a default. Unknown keys are "
+             "errors.", ""]
+    sections = [("Top level", "", TOP_KEYS), ("[materials.NAME]", "materials.NAME", MATERIAL_KEYS),
+                ("[particles]", "particles", PARTICLE_KEYS),
+                ("[particles.generate]", "particles.generate", GENERATE_KEYS),
+                ("[box]", "box", BOX_KEYS),
+                ("[walls.left], [walls.right], [walls.bottom], [walls.top]", "walls.NAME",
+                 WALL_KEYS),
+                ("[contact]", "contact", CONTACT_KEYS), ("[neighbors]", "neighbors", NEIGHBOR_KEYS),
+                ("[time]", "time", TIME_KEYS), ("[[stages]]", "stages[n]", STAGE_KEYS),
+                ("[output]", "output", OUTPUT_KEYS)]
+    for title, _, keys in sections:
+        lines += [f"## {title}", "", "| key | unit | default | meaning |", "|---|---|---|---|"]
+        for k, spec in keys.items():
+            if spec.default is _REQUIRED:
+                dflt = "required"
+            elif spec.default is None:
+                dflt = "-"
+            else:
+                dflt = f"`{spec.default!r}`".replace("'", '"')
+            choices = (" One of " + ", ".join(f"`{c}`" for c in spec.choices) + ".") \
+                if spec.choices else ""
+            lines.append(f"| `{k}` | {spec.unit or ''} | {dflt} | {spec.doc}.{choices} |")
+        lines.append("")
+    lines += ["## Presets", "", "| preset | " + " | ".join(MATERIAL_KEYS.keys() - {"preset"}) + " |"]
+    return "\n".join(lines[:-1]) + "\n" + _preset_table()
+
+
+def _preset_table() -> str:
+    keys = [k for k in MATERIAL_KEYS if k != "preset"]
+    rows = ["| preset | " + " | ".join(keys) + " |", "|" + "---|" * (len(keys) + 1)]
+    for name, vals in PRESETS.items():
+        rows.append(f"| `{name}` | " + " | ".join(f"{vals[k]:g}" for k in keys) + " |")
+    return "\n".join(rows) + "\n"
+
+
+if __name__ == "__main__":  # pragma: no cover
+    print(reference_markdown(), end="")

@@ -1,0 +1,529 @@
+"""Simulation: builds the model from a scene, runs its stages, exposes the Python API.
+
+Stages (run in scene order):
+
+* ``pack``: settle under gravity with the top wall parked at the box top; done when the mean
+  kinetic energy per particle is below ``ke_threshold`` and the walls carry the bed's weight
+  within ``tolerance`` (vertical force balance).
+* ``load``: the top wall drops onto the highest particle and servos to the target force; done
+  when |F_piston - target| / target < ``tolerance``, the force balance holds and the kinetic
+  energy is below ``ke_threshold``. Later coupled stages keep the load.
+* ``heat``: fixed-temperature walls switch on (at their ``on_at`` on the heat clock) and heat
+  flows for ``duration``. ``frozen``: the contact network is compiled once and only the
+  temperatures are integrated (explicit Euler at dt_heat); ``coupled``: full DEM with explicit
+  heat at dt_mech.
+
+A pack or load stage that reaches ``max_time`` without meeting its criterion ends with a
+warning (recorded as ``converged = False`` in the run file). Instability (NaN, an overlap beyond
+``contact.max_overlap`` of the radius, a particle leaving the box, a temperature outside the
+bounds set by the initial and wall temperatures) raises :class:`SimulationError` naming the step
+and the particle.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time as _time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__, runtime
+from .builder import build_bed
+from .contact import damping_coefficient, effective_modulus, effective_shear_modulus
+from .conduction import pair_conductivity
+from .scene import WALL_NAMES, Scene, SceneError
+from .timescales import rayleigh_time
+
+
+class SimulationError(RuntimeError):
+    """The run became unphysical. Attributes: step, particle (or None), reason, time."""
+
+    def __init__(self, reason: str, step: int, particle: int | None = None, time: float = 0.0,
+                 stage: str = ""):
+        self.reason, self.step, self.particle, self.time, self.stage = \
+            reason, step, particle, time, stage
+        who = f", particle {particle}" if particle is not None else ""
+        super().__init__(f"simulation failed in stage {stage!r} at step {step} (t = {time:.6g} s"
+                         f"{who}): {reason}")
+
+
+class Simulation:
+    """One bed, built from a :class:`~tpd_taichi.scene.Scene`.
+
+    Args:
+        scene: the validated scene.
+        arch: Taichi backend: "cpu" (default), "cuda", "vulkan" or "gpu".
+        threads: CPU threads (None: all cores).
+        output: run file path (HDF5) or None for no file.
+        force: overwrite an existing run file.
+        max_steps: cap on the steps of each stage (smoke tests); None for no cap.
+        progress: show a progress bar per stage (stderr).
+
+    Raises:
+        SceneError: the scene cannot be built (packing, time step above its stability limit).
+    """
+
+    def __init__(self, scene: Scene, arch: str = "cpu", threads: int | None = None,
+                 output: str | Path | None = None, force: bool = False,
+                 max_steps: int | None = None, progress: bool = False):
+        self.scene = scene
+        self.arch = runtime.init(arch, threads)
+        self.max_steps = max_steps
+        self.progress = progress
+        self.callbacks: list = []
+        self.time = 0.0        # simulated time (s)
+        self.heat_time = 0.0   # time spent in heat stages (s): the clock of walls' on_at
+        self.steps = 0
+        self.stage_name = "initial"
+        self.checks: dict = {}
+        self.stage_log: dict = {}
+        self._writer = None
+        self._mode = None
+        self._build(threads)
+        if output is not None:
+            self._open_output(Path(output), force)
+
+    # ------------------------------------------------------------------ building
+    def _build(self, threads) -> None:
+        from .engine import Engine
+
+        sc = self.scene
+        bed = build_bed(sc)
+        self.bed = bed
+        names = list(sc.materials)
+        self.material_names = names
+        mats = [sc.materials[n] for n in names]
+        pm = names.index(sc.particles.material)
+        n = len(bed.r)
+        L = sc.particles.length
+        mat_p = sc.materials[sc.particles.material]
+        self.mass = mat_p.density * math.pi * bed.r ** 2 * L          # kg, rho pi r^2 L
+        self.inertia = 0.5 * self.mass * bed.r ** 2                     # kg m^2, solid cylinder
+        self.heat_capacity = self.mass * mat_p.heat_capacity            # J/K
+        self.mat = np.full(n, pm, np.int32)
+        M = len(mats)
+        pair = {k: np.zeros((M, M)) for k in ("E", "Ereal", "G", "mu", "c", "kh")}
+        for a, ma in enumerate(mats):
+            for b, mb in enumerate(mats):
+                self._fill(pair, (a, b), ma, mb)
+        wall = {k: np.zeros((4, M)) for k in ("E", "Ereal", "G", "mu", "c", "kh")}
+        for w, wn in enumerate(WALL_NAMES):
+            mw = sc.materials[sc.walls[wn].material]
+            for a, ma in enumerate(mats):
+                self._fill(wall, (w, a), ma, mw)
+        self.friction = sc.contact["tangential"] == "mindlin" and \
+            (pair["mu"].max() > 0 or wall["mu"].max() > 0)
+
+        # mechanical step against the Rayleigh-wave time of the smallest particle
+        r_min = float(bed.r.min()) if n else 1.0
+        dt_r = rayleigh_time(r_min, mat_p.density, mat_p.youngs_modulus, mat_p.poisson_ratio)
+        t = sc.time
+        dt = t["mech_fraction"] * dt_r if t["dt_mech"] == "auto" else float(t["dt_mech"])
+        if dt > dt_r and not t["force"]:
+            raise SceneError([f"{sc.source}: time.dt_mech: got {dt:.4g} s; expected <= the "
+                              f"Rayleigh-wave time {dt_r:.4g} s (r = {r_min:.4g} m); set "
+                              "time.force = true to run anyway"])
+        self.dt_mech = dt
+        self.checks.update(dt_mech=dt, dt_rayleigh=dt_r, dt_mech_over_rayleigh=dt / dt_r)
+        r_mean = float(bed.r.mean()) if n else 1.0
+        skin = sc.neighbors["skin"] * r_mean
+        self.engine = Engine(x=bed.x, r=bed.r, T=bed.T, mass=self.mass, inertia=self.inertia,
+                             heat_cap=self.heat_capacity, mat=self.mat, pair=pair, wall=wall,
+                             width=bed.width, height=bed.height, gravity=sc.gravity,
+                             friction=self.friction, conductance=sc.contact["conductance"],
+                             skin=skin, capacity=sc.neighbors["capacity"],
+                             max_overlap=sc.contact["max_overlap"])
+        self.n = n
+        T0 = bed.T if n else np.array([sc.particles.initial_temperature])
+        fixed = [sc.walls[w].temperature for w in WALL_NAMES if sc.walls[w].thermal == "fixed"]
+        self.T_bounds = (min(T0.min(), *fixed) if fixed else T0.min(),
+                         max(T0.max(), *fixed) if fixed else T0.max())
+        self.weight = float(self.mass.sum() * sc.gravity)
+        wt = np.array([sc.walls[w].temperature or 0.0 for w in WALL_NAMES])
+        self.engine.wall_T.from_numpy(wt)
+        if threads == 1:
+            self.engine.parallel = False
+
+    @staticmethod
+    def _fill(tab, idx, ma, mb) -> None:
+        e = effective_modulus(ma.youngs_modulus, ma.poisson_ratio, mb.youngs_modulus,
+                              mb.poisson_ratio)
+        tab["E"][idx] = e
+        tab["Ereal"][idx] = e
+        tab["G"][idx] = effective_shear_modulus(ma.shear_modulus, ma.poisson_ratio,
+                                                mb.shear_modulus, mb.poisson_ratio)
+        tab["mu"][idx] = math.sqrt(ma.friction * mb.friction)
+        tab["c"][idx] = damping_coefficient(math.sqrt(ma.restitution * mb.restitution))
+        tab["kh"][idx] = pair_conductivity(ma.conductivity, mb.conductivity)
+
+    def _open_output(self, path: Path, force: bool) -> None:
+        from .io import RunWriter
+        import taichi as ti
+
+        w = RunWriter(path, force=force)
+        sc = self.scene
+        w.write_header(
+            meta=dict(tpd_version=__version__, taichi_version=".".join(map(str, ti.__version__)),
+                      arch=self.arch, scene_name=sc.name, n_particles=self.n,
+                      dimension=sc.dimension, python=sys.version.split()[0]),
+            scene_toml=sc.to_toml(),
+            particles=dict(r=self.bed.r, m=self.mass, C=self.heat_capacity, material=self.mat,
+                           materials=self.material_names),
+            stage_names=[s.name for s in sc.stages])
+        w.set_checks(self.checks)
+        self._writer = w
+        self.output = path
+
+    # ------------------------------------------------------------------ public API
+    def on_frame(self, callback) -> None:
+        """Call ``callback(sim, frame)`` at every output frame (frame: dict of arrays)."""
+        self.callbacks.append(callback)
+
+    def particles(self) -> dict:
+        """Particle state: x (N,2) m, v (N,2) m/s, omega (N,) rad/s, r (N,) m, m (N,) kg, T (N,) K."""
+        e = self.engine
+        return dict(x=e.x.to_numpy(), v=e.v.to_numpy(), omega=e.omega.to_numpy(),
+                    r=self.bed.r.copy(), m=self.mass.copy(), T=e.T.to_numpy())
+
+    def contacts(self) -> dict:
+        """Touching pairs, each once: i, j, fn (N), ft (N), a (m), H (W/K), q (W, j into i)."""
+        return self.engine.contacts()
+
+    def wall_contacts(self) -> dict:
+        """Particle-wall contacts: i, wall (0 left .. 3 top), fn (N), a (m), H (W/K), q (W)."""
+        return self.engine.wall_contacts(self.engine.wall_T.to_numpy(),
+                                         self.engine.wall_on.to_numpy().astype(bool))
+
+    def walls(self) -> dict:
+        """Walls: names, position (x of left/right, y of bottom/top, m), force on the bed (4,2)
+        N, temperature (K, NaN when insulated), active (bool), heat_flow (W into the bed),
+        heat_energy (J since the start)."""
+        e = self.engine
+        T = e.wall_T.to_numpy().copy()
+        insulated = np.array([self.scene.walls[w].thermal == "insulated" for w in WALL_NAMES])
+        T[insulated] = np.nan
+        return dict(names=WALL_NAMES, position=e.wall_pos.to_numpy(),
+                    force=e.wall_force.to_numpy(), temperature=T,
+                    active=e.wall_on.to_numpy().astype(bool), heat_flow=e.wall_q.to_numpy(),
+                    heat_energy=e.wall_energy.to_numpy())
+
+    def heat_stored(self) -> float:
+        """Sum of C_i T_i (J), summed exactly (math.fsum) in f64."""
+        return math.fsum(self.heat_capacity * self.engine.T.to_numpy())
+
+    def kinetic_energy(self) -> float:
+        """Translational + rotational kinetic energy (J)."""
+        return float(self.engine.kinetic_energy()) if self.n else 0.0
+
+    def step(self, n: int = 1, heat: bool = False) -> None:
+        """Advance n coupled DEM steps of dt_mech (explicit heat too when heat=True)."""
+        if self._mode != ("coupled", heat):
+            self.engine.prime(self.dt_mech, heat)
+            self._mode = ("coupled", heat)
+        self._advance_coupled(n, heat)
+
+    def run(self) -> None:
+        """Run every stage of the scene in order; write the run file if one was opened."""
+        try:
+            if self._writer is not None and self._writer.nframes == 0:
+                self._frame()
+            for st in self.scene.stages:
+                self.run_stage(st.name)
+        except BaseException as e:
+            self.close(f"failed: {e}" if not isinstance(e, KeyboardInterrupt) else "interrupted")
+            raise
+        self.close("complete")
+
+    def close(self, status: str = "complete") -> None:
+        """Close the run file (idempotent)."""
+        if self._writer is not None:
+            self._writer.close(status)
+            self._writer = None
+
+    def run_stage(self, name: str) -> dict:
+        """Run one stage by name; returns its log (steps, converged, reason, times)."""
+        st = next((s for s in self.scene.stages if s.name == name), None)
+        if st is None:
+            raise KeyError(f"no stage {name!r}; stages are "
+                           f"{', '.join(s.name for s in self.scene.stages)}")
+        self.stage_name = st.name
+        self.stage_index = [s.name for s in self.scene.stages].index(st.name)
+        t0, w0, s0 = self.time, _time.perf_counter(), self.steps
+        if self.n == 0:
+            info = dict(converged=True, reason="no particles")
+        elif st.kind in ("pack", "load"):
+            info = self._run_mech(st)
+        elif st.mechanics == "frozen":
+            info = self._run_frozen(st)
+        else:
+            info = self._run_coupled_heat(st)
+        info.update(kind=st.kind, t_start=t0, t_end=self.time, steps=self.steps - s0,
+                    wall_time=_time.perf_counter() - w0)
+        self.stage_log[st.name] = info
+        if self._writer is not None:
+            self._writer.stage(st.name, info)
+            self._writer.set_checks(self.checks)
+        self._frame()
+        if not info.get("converged", True):
+            warnings.warn(f"stage {st.name!r}: {info['reason']}", RuntimeWarning, stacklevel=2)
+        return info
+
+    # ------------------------------------------------------------------ stages
+    def _ke_threshold(self, st) -> float:
+        if st.ke_threshold is not None:
+            return st.ke_threshold
+        g = self.scene.gravity if self.scene.gravity > 0 else 9.80665
+        return 1e-7 * float(self.mass.mean()) * g * 2.0 * float(self.bed.r.mean())
+
+    def _run_mech(self, st) -> dict:
+        e = self.engine
+        top = self.scene.walls["top"]
+        if st.kind == "pack":
+            e.piston_on[None] = 0
+            e.v_top[None] = 0.0
+            if top.mechanics == "piston":  # park the piston at the top of the box
+                e.wall_pos[3] = self.bed.height
+        else:
+            x, r = e.x.to_numpy(), self.bed.r
+            e.wall_pos[3] = float(np.max(x[:, 1] + r))
+            e.v_top[None] = 0.0
+            e.piston_target[None] = top.load
+            e.piston_vmax[None] = top.max_speed
+            e.piston_on[None] = 1
+        dt = self.dt_mech
+        e.damping[None] = st.damping
+        e.prime(dt, False)
+        self._mode = ("coupled", False)
+        thr = self._ke_threshold(st)
+        max_steps = int(math.ceil(st.max_time / dt))
+        if self.max_steps is not None:
+            max_steps = min(max_steps, self.max_steps)
+        frame_every = max(max_steps // st.frames, 1) if st.frames else None
+        bar = self._bar(st, max_steps)
+        done, k, reason = False, 0, ""
+        chunk = st.series_every
+        while k < max_steps:
+            nstep = min(chunk, max_steps - k)
+            self._advance_coupled(nstep, False)
+            k += nstep
+            row = self._sample()
+            ke_mean = row["ke"] / self.n
+            wf = row["wall_force"]
+            balance = abs(wf[:, 1].sum() - self.weight) / max(self.weight + (top.load or 0.0)
+                                                             * (st.kind == "load"), 1e-300)
+            ok = ke_mean < thr and (self.weight == 0 or balance < st.tolerance)
+            if st.kind == "load":
+                err = abs(row["piston_force"] - top.load) / top.load
+                ok = ok and err < st.tolerance
+                if bar:
+                    bar.set_postfix_str(f"F/F_target={row['piston_force'] / top.load:.4f} "
+                                        f"KE/thr={ke_mean / thr:.2g}", refresh=False)
+            elif bar:
+                bar.set_postfix_str(f"KE/thr={ke_mean / thr:.2g} balance={balance:.2g}",
+                                    refresh=False)
+            if bar:
+                bar.update(nstep)
+            if ok:
+                done = True
+                reason = (f"converged: KE/particle {ke_mean:.3g} J < {thr:.3g} J, force balance "
+                          f"{balance:.2g}")
+                break
+            if frame_every and k % frame_every < chunk and k < max_steps:
+                self._frame()
+        if bar:
+            bar.close()
+        if not done:
+            capped = self.max_steps is not None and k >= self.max_steps
+            reason = ("stopped at --max-steps" if capped else
+                      f"not converged after {st.max_time:g} s (KE/particle {ke_mean:.3g} J, "
+                      f"threshold {thr:.3g} J, balance {balance:.3g}); raise max_time")
+        e.damping[None] = 0.0
+        if st.kind == "load":
+            self._contact_checks()
+        return dict(converged=done or (self.max_steps is not None and k >= self.max_steps),
+                    reason=reason, dt=dt, ke_threshold=thr)
+
+    def _contact_checks(self) -> None:
+        """Largest Biot number 2a/(pi r) (Eq. 6) of the loaded bed; warn above 0.1."""
+        c = self.engine.contacts()
+        if len(c["a"]) == 0:
+            return
+        r = self.bed.r
+        bi = float(np.max(2.0 * c["a"] / (math.pi * np.minimum(r[c["i"]], r[c["j"]]))))
+        self.checks["biot_max"] = bi
+        self.checks["contact_force_mean"] = float(np.mean(c["fn"]))
+        if bi > 0.1:
+            warnings.warn(f"largest Biot number 2a/(pi r) = {bi:.3g} > 0.1: the lumped-particle "
+                          "assumption (Vargas & McCarthy Eq. 6) is doubtful", RuntimeWarning,
+                          stacklevel=3)
+
+    def _heat_plan(self, st, dt):
+        """(nsteps, dt, frame steps, {step: walls switching on}) for a heat stage of step dt."""
+        nsteps = max(int(math.ceil(st.duration / dt * (1 - 1e-12))), 1)
+        dt = st.duration / nsteps
+        if self.max_steps is not None:
+            nsteps = min(nsteps, self.max_steps)
+        frames = {int(round(k * nsteps / st.frames)) for k in range(1, st.frames)} \
+            if st.frames else set()
+        switch: dict[int, list[int]] = {}
+        for w, wn in enumerate(WALL_NAMES):
+            wall = self.scene.walls[wn]
+            if wall.thermal == "fixed":
+                s = max(int(math.ceil((wall.on_at - self.heat_time) / dt - 1e-9)), 0)
+                if s < nsteps:
+                    switch.setdefault(s, []).append(w)
+        return nsteps, dt, {f for f in frames if 0 < f < nsteps}, switch
+
+    def _run_heat(self, st, advance, plan) -> dict:
+        nsteps, dt, frames, switch = plan
+        e = self.engine
+        bar = self._bar(st, nsteps)
+        k = 0
+        on = e.wall_on.to_numpy().astype(bool)
+        for target in sorted(set(frames) | set(switch) | {nsteps}):
+            while k < target:
+                nstep = min(st.series_every, target - k)
+                advance(nstep, dt)
+                self.heat_time += nstep * dt
+                k += nstep
+                self._sample(check_T=True)
+                if bar:
+                    bar.update(nstep)
+            if k in switch:
+                on[switch[k]] = True
+                e.set_wall_heating(on)
+            if k in frames:
+                self._frame()
+        if bar:
+            bar.close()
+        capped = self.max_steps is not None and nsteps == self.max_steps
+        return dict(converged=True, dt=dt,
+                    reason="stopped at --max-steps" if capped else "duration reached")
+
+    def _run_frozen(self, st) -> dict:
+        e = self.engine
+        e.v_top[None] = 0.0
+        e.piston_on[None] = 0
+        net = e.freeze()
+        off = net["offsets"]
+        sumH = np.add.reduceat(net["H"], off[:-1]) if len(net["H"]) else np.zeros(self.n)
+        sumH = np.where(np.diff(off) > 0, sumH, 0.0)
+        fixed = np.array([self.scene.walls[w].thermal == "fixed" for w in WALL_NAMES])
+        sumH = sumH + net["wall_H"][:, fixed].sum(axis=1)
+        C = self.heat_capacity
+        has = sumH > 0
+        limit = float(np.min(C[has] / sumH[has])) if has.any() else math.inf
+        t = self.scene.time
+        if t["dt_heat"] == "auto":
+            dt = t["heat_fraction"] * limit if math.isfinite(limit) else st.duration
+        else:
+            dt = float(t["dt_heat"])
+            if dt > limit and not t["force"]:
+                raise SceneError([f"{self.scene.source}: time.dt_heat: got {dt:.4g} s; expected "
+                                  f"<= the explicit stability limit min_i C_i / sum_j H_ij = "
+                                  f"{limit:.4g} s; set time.force = true to run anyway"])
+        dt = min(dt, st.duration)
+        plan = self._heat_plan(st, dt)
+        dt = plan[1]
+        Hmax = net["H"].max() if len(net["H"]) else 0.0
+        self.checks.update(dt_heat=dt, dt_heat_limit=limit, dt_heat_over_limit=dt / limit,
+                           eq7_ratio_max=float(Hmax * dt / C.min()) if self.n else 0.0,
+                           frozen_contacts=len(net["H"]) // 2)
+        k_s = self.scene.materials[self.scene.particles.material].conductivity
+        if len(net["H"]) and k_s > 0:
+            i_of = np.repeat(np.arange(self.n), np.diff(off))
+            bi = float(np.max(net["H"] / (k_s * math.pi * self.bed.r[i_of])))
+            self.checks["biot_max"] = bi
+        self._mode = ("frozen",)
+        return self._run_heat(st, self._advance_frozen, plan)
+
+    def _run_coupled_heat(self, st) -> dict:
+        dt = self.dt_mech
+        plan = self._heat_plan(st, dt)
+        self.engine.prime(plan[1], True)
+        self._mode = ("coupled", True)
+        return self._run_heat(st, lambda n, d: self._advance_coupled(n, True, d), plan)
+
+    # ------------------------------------------------------------------ stepping
+    def _advance_coupled(self, n: int, heat: bool, dt: float | None = None) -> None:
+        dt = self.dt_mech if dt is None else dt
+        e = self.engine
+        done = e.step(dt, n, heat)
+        self._check_failure()
+        self.steps += done
+        self.time += done * dt
+
+    def _advance_frozen(self, n: int, dt: float) -> None:
+        self.engine.frozen_steps(dt, n)
+        self.steps += n
+        self.time += n * dt
+
+    def _check_failure(self) -> None:
+        from .engine import FAIL_TEXT
+
+        e = self.engine
+        try:
+            e.nl.check_overflow()
+        except OverflowError as ex:
+            raise SimulationError(str(ex), int(e.step_no[None]), None, self.time,
+                                  self.stage_name) from None
+        f = e.read_failure()
+        if f is None:
+            return
+        code, i, step = f
+        x = e.x.to_numpy()[i]
+        raise SimulationError(f"{FAIL_TEXT.get(code, 'failure')} (x = {x.tolist()} m); the "
+                              f"step dt_mech = {self.dt_mech:.3g} s may be too large or the "
+                              "scene unstable", step, int(i), self.time, self.stage_name)
+
+    def _sample(self, check_T: bool = False) -> dict:
+        e = self.engine
+        T = e.T.to_numpy()
+        wf = e.wall_force.to_numpy()
+        row = dict(time=self.time, stage=self.stage_index, step=self.steps,
+                   ke=self.kinetic_energy(), heat_stored=math.fsum(self.heat_capacity * T),
+                   piston_y=float(e.wall_pos[3]), piston_force=float(-wf[3, 1]),
+                   wall_force=wf,
+                   wall_q=e.frozen_wall_flow() if self._mode == ("frozen",) else e.wall_q.to_numpy(),
+                   wall_energy=e.wall_energy.to_numpy())
+        if check_T and self.n:
+            lo, hi = self.T_bounds
+            span = max(hi - lo, 1.0)
+            bad = (T < lo - 1e-6 * span) | (T > hi + 1e-6 * span) | ~np.isfinite(T)
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                raise SimulationError(
+                    f"temperature {T[i]:.6g} K outside the bounds {lo:.6g}..{hi:.6g} K set by the "
+                    "initial and wall temperatures (maximum principle): the heat step is unstable "
+                    f"(dt_heat / limit = {self.checks.get('dt_heat_over_limit', float('nan')):.3g})",
+                    self.steps, i, self.time, self.stage_name)
+        if self._writer is not None:
+            self._writer.sample(row)
+        return row
+
+    def _frame(self) -> None:
+        sc = self.scene
+        e = self.engine
+        p = self.particles()
+        data = dict(x=p["x"], T=p["T"], walls=e.wall_pos.to_numpy())
+        if sc.output["velocities"]:
+            data.update(v=p["v"], omega=p["omega"])
+        attrs = dict(time=self.time, heat_time=self.heat_time, stage=self.stage_name,
+                     step=self.steps)
+        contacts = self.contacts() if sc.output["contacts"] and self.n else None
+        wcontacts = self.wall_contacts() if sc.output["contacts"] and self.n else None
+        if self._writer is not None:
+            self._writer.frame(attrs, data, contacts, wcontacts)
+        for cb in self.callbacks:
+            cb(self, {**attrs, **data, "contacts": contacts, "wall_contacts": wcontacts})
+
+    def _bar(self, st, total):
+        if not self.progress:
+            return None
+        from tqdm import tqdm
+
+        return tqdm(total=total, desc=f"{st.name:<8s}", unit="step", file=sys.stderr,
+                    dynamic_ncols=True, mininterval=0.5)
