@@ -115,6 +115,13 @@ def cmd_info(a) -> int:
     return EXIT_OK
 
 
+def cmd_reference(a) -> int:
+    from .scene import reference_markdown
+
+    print(reference_markdown(), end="")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tpd", description="Thermal Particle Dynamics in Taichi")
     p.add_argument("--version", action="version", version=f"tpd {__version__}")
@@ -135,6 +142,8 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("info", help="summarise a run file")
     i.add_argument("run")
     i.set_defaults(func=cmd_info)
+    sr = sub.add_parser("scene-reference", help="print the scene file reference (Markdown)")
+    sr.set_defaults(func=cmd_reference)
     return p
 
 

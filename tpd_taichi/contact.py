@@ -36,7 +36,14 @@ import taichi as ti
 @ti.func
 def normal_hertz(delta, r_eff, e_eff):
     """Elastic Hertz normal force (N) for overlap delta (m), R* (m), E* (Pa)."""
-    return 4.0 / 3.0 * e_eff * ti.sqrt(r_eff) * delta * ti.sqrt(delta)
+    return 4.0 / 3.0 * e_eff * ti.sqrt(r_eff * delta) * delta
+
+
+@ti.func
+def hertz_from_radius(a_geo, delta, e_eff):
+    """The same force from a_geo = sqrt(R* delta) (m), which the kernels compute once per pair:
+    F = 4/3 E* sqrt(R*) delta^(3/2) = 4/3 E* a_geo delta."""
+    return 4.0 / 3.0 * e_eff * a_geo * delta
 
 
 @ti.func
@@ -46,26 +53,34 @@ def contact_radius_hertz(fn_elastic, r_eff, e_eff):
 
 
 @ti.func
-def damping_restitution(c, m_eff, e_eff, r_eff, delta, v_n):
-    """Normal dashpot force (N): -c sqrt(m* k_n) delta^(1/4) v_n, k_n = 4/3 E* sqrt(R*).
-
-    v_n > 0 means the pair separates; the force then pulls (it is clipped with the elastic part).
-    """
-    k_n = 4.0 / 3.0 * e_eff * ti.sqrt(r_eff)
-    return -c * ti.sqrt(m_eff * k_n) * ti.sqrt(ti.sqrt(delta)) * v_n
+def contact_radius_scaled(a_geo, scale):
+    """contact_radius_hertz without the cube root: with F from the model modulus E*_m,
+    (3 F R* / (4 E*_real))^(1/3) = sqrt(R* delta) (E*_m / E*_real)^(1/3) = a_geo * scale, where
+    scale = (E*_m / E*_real)^(1/3) is a per-pair constant (1 without modulus softening)."""
+    return a_geo * scale
 
 
 @ti.func
-def tangential_mindlin(xi, v_t, dt, c, m_eff, g_eff, r_eff, delta, mu, fn):
+def damping_restitution(c, m_eff, e_eff, a_geo, v_n):
+    """Normal dashpot force (N): -c sqrt(m* k_n) delta^(1/4) v_n, k_n = 4/3 E* sqrt(R*),
+    written with a_geo = sqrt(R* delta): sqrt(m* k_n) delta^(1/4) = sqrt(m* 4/3 E* a_geo).
+
+    v_n > 0 means the pair separates; the force then pulls (it is clipped with the elastic part).
+    """
+    return -c * ti.sqrt(m_eff * 4.0 / 3.0 * e_eff * a_geo) * v_n
+
+
+@ti.func
+def tangential_mindlin(xi, v_t, dt, c, m_eff, g_eff, a_geo, mu, fn):
     """Mindlin spring + dashpot with a Coulomb cap.
 
     Args: xi: tangential spring displacement (m) before the step; v_t: tangential slip velocity
-    (m/s); dt (s); c: damping coefficient (-); m_eff (kg); G* (Pa); R* (m); delta (m);
+    (m/s); dt (s); c: damping coefficient (-); m_eff (kg); G* (Pa); a_geo = sqrt(R* delta) (m);
     mu (-); fn: total normal force (N, >= 0).
 
     Returns: (F_t along t in N, updated xi in m).
     """
-    k_t = 8.0 * g_eff * ti.sqrt(r_eff * delta)
+    k_t = 8.0 * g_eff * a_geo
     xi_new = xi + v_t * dt
     ft = -k_t * xi_new - c * ti.sqrt(m_eff * k_t) * v_t
     cap = mu * fn

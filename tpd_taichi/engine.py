@@ -25,7 +25,7 @@ import numpy as np
 import taichi as ti
 
 from . import conduction
-from .contact import (contact_radius_hertz, damping_restitution, normal_hertz,
+from .contact import (contact_radius_scaled, damping_restitution, hertz_from_radius,
                       tangential_mindlin)
 from .neighbors import NeighborList
 
@@ -48,7 +48,8 @@ class Engine:
     Args:
         n: particle count. x, r, T: initial positions (N,2) m, radii (N,) m, temperatures (N,) K.
         mass, inertia, heat_cap: (N,) kg, kg m^2, J/K. mat: (N,) material index.
-        pair: dict of (M, M) tables E (Pa, E*), Ereal (Pa), G (Pa, G*), mu, c (damping), kh.
+        pair: dict of (M, M) tables E (Pa, E* of the force law), As ((E*/E*_real)^(1/3), the
+            contact-radius scale), G (Pa, G*), mu, c (damping), kh (W/(m K)).
         wall: dict of (4, M) tables with the same keys for wall-particle pairs.
         width, height: box (m). gravity (m/s^2). friction: tangential law on.
         conductance: registry keyword. skin (m), capacity: neighbour list. max_overlap (-).
@@ -80,13 +81,13 @@ class Engine:
         self.inv_C = ti.field(ti.f64, n)            # 1 / heat capacity (K/J)
         self.mat = ti.field(ti.i32, n)
         self.pE = ti.field(ti.f64, (nm, nm))
-        self.pEreal = ti.field(ti.f64, (nm, nm))
+        self.pAs = ti.field(ti.f64, (nm, nm))      # (E*_model / E*_real)^(1/3)
         self.pG = ti.field(ti.f64, (nm, nm))
         self.pmu = ti.field(ti.f64, (nm, nm))
         self.pc = ti.field(ti.f64, (nm, nm))
         self.pkh = ti.field(ti.f64, (nm, nm))
         self.wE = ti.field(ti.f64, (4, nm))
-        self.wEreal = ti.field(ti.f64, (4, nm))
+        self.wAs = ti.field(ti.f64, (4, nm))
         self.wG = ti.field(ti.f64, (4, nm))
         self.wmu = ti.field(ti.f64, (4, nm))
         self.wc = ti.field(ti.f64, (4, nm))
@@ -125,10 +126,10 @@ class Engine:
         self.inv_I.from_numpy(1.0 / np.asarray(inertia, np.float64))
         self.inv_C.from_numpy(1.0 / np.asarray(heat_cap, np.float64))
         self.mat.from_numpy(np.asarray(mat, np.int32))
-        for name, fld in (("E", self.pE), ("Ereal", self.pEreal), ("G", self.pG),
+        for name, fld in (("E", self.pE), ("As", self.pAs), ("G", self.pG),
                           ("mu", self.pmu), ("c", self.pc), ("kh", self.pkh)):
             fld.from_numpy(np.asarray(pair[name], np.float64))
-        for name, fld in (("E", self.wE), ("Ereal", self.wEreal), ("G", self.wG),
+        for name, fld in (("E", self.wE), ("As", self.wAs), ("G", self.wG),
                           ("mu", self.wmu), ("c", self.wc), ("kh", self.wkh)):
             fld.from_numpy(np.asarray(wall[name], np.float64))
         self.wall_pos.from_numpy(np.array([0.0, width, 0.0, height]))
@@ -202,22 +203,23 @@ class Engine:
                     reff = ri * rj / rsum
                     meff = mi * self.m[j] / (mi + self.m[j])
                     e_eff = self.pE[ma, mb]
-                    fe = normal_hertz(delta, reff, e_eff)
+                    a_geo = ti.sqrt(reff * delta)
+                    fe = hertz_from_radius(a_geo, delta, e_eff)
                     vrel = vi - self.v[j]
-                    fn = ti.max(fe + damping_restitution(self.pc[ma, mb], meff, e_eff, reff,
-                                                         delta, vrel.dot(nrm)), 0.0)
+                    fn = ti.max(fe + damping_restitution(self.pc[ma, mb], meff, e_eff, a_geo,
+                                                         vrel.dot(nrm)), 0.0)
                     F += fn * nrm
                     if ti.static(self.friction):
                         t = ti.Vector([-nrm[1], nrm[0]])
                         vt = vrel.dot(t) - (ri * wi + rj * self.omega[j])
                         ft, xnew = tangential_mindlin(self.nl.xi[i, k], vt, dt, self.pc[ma, mb],
-                                                      meff, self.pG[ma, mb], reff, delta,
+                                                      meff, self.pG[ma, mb], a_geo,
                                                       self.pmu[ma, mb], fn)
                         self.nl.xi[i, k] = xnew
                         F += ft * t
                         tq -= ri * ft
                     if ti.static(heat):
-                        a = contact_radius_hertz(fe, reff, self.pEreal[ma, mb])
+                        a = contact_radius_scaled(a_geo, self.pAs[ma, mb])
                         q += self.cond(a, self.pkh[ma, mb], fe) * (self.T[j] - Ti)
                     if delta > self.max_overlap * ti.min(ri, rj):
                         self.flag(FAIL_OVERLAP, i)
@@ -231,17 +233,17 @@ class Engine:
                     if ti.static(w == TOP):
                         vw = ti.Vector([0.0, self.v_top[None]])
                     e_eff = self.wE[w, ma]
-                    fe = normal_hertz(delta, ri, e_eff)
+                    a_geo = ti.sqrt(ri * delta)
+                    fe = hertz_from_radius(a_geo, delta, e_eff)
                     vrel = vi - vw
-                    fn = ti.max(fe + damping_restitution(self.wc[w, ma], mi, e_eff, ri, delta,
+                    fn = ti.max(fe + damping_restitution(self.wc[w, ma], mi, e_eff, a_geo,
                                                          vrel.dot(nrm)), 0.0)
                     Fw = fn * nrm
                     if ti.static(self.friction):
                         t = ti.Vector([-nrm[1], nrm[0]])
                         vt = vrel.dot(t) - ri * wi
                         ft, xnew = tangential_mindlin(self.xi_w[i, w], vt, dt, self.wc[w, ma], mi,
-                                                      self.wG[w, ma], ri, delta, self.wmu[w, ma],
-                                                      fn)
+                                                      self.wG[w, ma], a_geo, self.wmu[w, ma], fn)
                         self.xi_w[i, w] = xnew
                         Fw += ft * t
                         tq -= ri * ft
@@ -249,7 +251,7 @@ class Engine:
                     self.wall_force[w] += Fw
                     if ti.static(heat):
                         if self.wall_on[w]:
-                            a = contact_radius_hertz(fe, ri, self.wEreal[w, ma])
+                            a = contact_radius_scaled(a_geo, self.wAs[w, ma])
                             qw = self.cond(a, self.wkh[w, ma], fe) * (self.wall_T[w] - Ti)
                             q += qw
                             self.wall_q[w] += qw
@@ -284,7 +286,8 @@ class Engine:
         s = 0
         while s < nsteps and self.fail[None] == 0 and self.nl.overflow[None] == 0:
             self.drift(dt)
-            self.nl.update(self.x, self.r)
+            if self.nl.rebuild[None]:
+                self.nl.update(self.x, self.r)
             self.interact(dt, heat)
             self.kick(dt, heat)
             s += 1
@@ -346,8 +349,9 @@ class Engine:
                     delta = rsum - ti.sqrt(d.dot(d))
                     mb = self.mat[j]
                     reff = ri * rj / rsum
-                    fe = normal_hertz(delta, reff, self.pE[ma, mb])
-                    a = contact_radius_hertz(fe, reff, self.pEreal[ma, mb])
+                    a_geo = ti.sqrt(reff * delta)
+                    fe = hertz_from_radius(a_geo, delta, self.pE[ma, mb])
+                    a = contact_radius_scaled(a_geo, self.pAs[ma, mb])
                     fj[c] = j
                     fH[c] = self.cond(a, self.pkh[ma, mb], fe)
                     c += 1
@@ -355,8 +359,9 @@ class Engine:
                 delta = ri - self.wall_gap(w, self.x[i])
                 h = 0.0
                 if delta > 0.0:
-                    fe = normal_hertz(delta, ri, self.wE[w, ma])
-                    a = contact_radius_hertz(fe, ri, self.wEreal[w, ma])
+                    a_geo = ti.sqrt(ri * delta)
+                    fe = hertz_from_radius(a_geo, delta, self.wE[w, ma])
+                    a = contact_radius_scaled(a_geo, self.wAs[w, ma])
                     h = self.cond(a, self.wkh[w, ma], fe)
                 wH[i, w] = h
 
@@ -491,18 +496,19 @@ class Engine:
                         mb = self.mat[j]
                         reff = ri * rj / rsum
                         meff = self.m[i] * self.m[j] / (self.m[i] + self.m[j])
-                        fe = normal_hertz(delta, reff, self.pE[ma, mb])
+                        a_geo = ti.sqrt(reff * delta)
+                        fe = hertz_from_radius(a_geo, delta, self.pE[ma, mb])
                         vrel = self.v[i] - self.v[j]
                         fn = ti.max(fe + damping_restitution(self.pc[ma, mb], meff,
-                                                             self.pE[ma, mb], reff, delta,
+                                                             self.pE[ma, mb], a_geo,
                                                              vrel.dot(nrm)), 0.0)
                         ft = 0.0
                         if ti.static(self.friction):
-                            k_t = 8.0 * self.pG[ma, mb] * ti.sqrt(reff * delta)
+                            k_t = 8.0 * self.pG[ma, mb] * a_geo
                             ft = -k_t * self.nl.xi[i, k]
                             cap = self.pmu[ma, mb] * fn
                             ft = ti.min(ti.max(ft, -cap), cap)
-                        a = contact_radius_hertz(fe, reff, self.pEreal[ma, mb])
+                        a = contact_radius_scaled(a_geo, self.pAs[ma, mb])
                         H = self.cond(a, self.pkh[ma, mb], fe)
                         s = ti.atomic_add(cnt[None], 1)
                         ci[s], cj[s], cfn[s], cft[s], ca[s], cH[s] = i, j, fn, ft, a, H
@@ -537,10 +543,9 @@ class Engine:
         i, w = np.nonzero(delta > 0)
         d = delta[i, w]
         E = self.wE.to_numpy()[w, mat[i]]
-        Er = self.wEreal.to_numpy()[w, mat[i]]
         kh = self.wkh.to_numpy()[w, mat[i]]
         fe = 4.0 / 3.0 * E * np.sqrt(r[i]) * d ** 1.5
-        a = np.cbrt(0.75 * fe * r[i] / Er)
+        a = np.sqrt(r[i] * d) * self.wAs.to_numpy()[w, mat[i]]
         H = conduction_numpy(self.cond, a, kh, fe)
         q = np.where(wall_active[w], H * (wall_temperature[w] - T[i]), 0.0)
         return dict(i=i.astype(np.int64), wall=w.astype(np.int64), fn=fe, a=a, H=H, q=q)

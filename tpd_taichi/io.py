@@ -168,7 +168,7 @@ def info(path: str | Path) -> str:
                  f"arch {a.get('arch')}",
                  f"  frames     {len(f['frames'])}",
                  f"  series     {f['series/time'].shape[0]} samples"]
-        for name, g in f["stages"].items():
+        for name, g in sorted(f["stages"].items(), key=lambda kv: kv[1].attrs.get("t_start", 0)):
             s = g.attrs
             lines.append(f"  stage {name:<10s} {s.get('kind')}: t = {s.get('t_start', 0):.6g} .. "
                          f"{s.get('t_end', float('nan')):.6g} s, {s.get('steps')} steps, "

@@ -631,7 +631,7 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
 def reference_markdown() -> str:
     """The scene reference (every key, unit, default) as Markdown, generated from the schema."""
     lines = ["# Scene file reference", "",
-             "Generated from `tpd_taichi/scene.py` by `python -m tpd_taichi.scene > "
+             "Generated from the schema in `tpd_taichi/scene.py` by `tpd scene-reference > "
              "docs/scene-reference.md`; a test checks it is current.", "",
              "All quantities are SI. `required` marks keys without a default. Unknown keys are "
              "errors.", ""]
@@ -657,8 +657,8 @@ def reference_markdown() -> str:
                 if spec.choices else ""
             lines.append(f"| `{k}` | {spec.unit or ''} | {dflt} | {spec.doc}.{choices} |")
         lines.append("")
-    lines += ["## Presets", "", "| preset | " + " | ".join(MATERIAL_KEYS.keys() - {"preset"}) + " |"]
-    return "\n".join(lines[:-1]) + "\n" + _preset_table()
+    lines += ["## Presets", ""]
+    return "\n".join(lines) + "\n" + _preset_table()
 
 
 def _preset_table() -> str:
@@ -668,6 +668,3 @@ def _preset_table() -> str:
         rows.append(f"| `{name}` | " + " | ".join(f"{vals[k]:g}" for k in keys) + " |")
     return "\n".join(rows) + "\n"
 
-
-if __name__ == "__main__":  # pragma: no cover
-    print(reference_markdown(), end="")

@@ -105,11 +105,11 @@ class Simulation:
         self.heat_capacity = self.mass * mat_p.heat_capacity            # J/K
         self.mat = np.full(n, pm, np.int32)
         M = len(mats)
-        pair = {k: np.zeros((M, M)) for k in ("E", "Ereal", "G", "mu", "c", "kh")}
+        pair = {k: np.zeros((M, M)) for k in ("E", "As", "G", "mu", "c", "kh")}
         for a, ma in enumerate(mats):
             for b, mb in enumerate(mats):
                 self._fill(pair, (a, b), ma, mb)
-        wall = {k: np.zeros((4, M)) for k in ("E", "Ereal", "G", "mu", "c", "kh")}
+        wall = {k: np.zeros((4, M)) for k in ("E", "As", "G", "mu", "c", "kh")}
         for w, wn in enumerate(WALL_NAMES):
             mw = sc.materials[sc.walls[wn].material]
             for a, ma in enumerate(mats):
@@ -137,22 +137,26 @@ class Simulation:
                              skin=skin, capacity=sc.neighbors["capacity"],
                              max_overlap=sc.contact["max_overlap"])
         self.n = n
-        T0 = bed.T if n else np.array([sc.particles.initial_temperature])
-        fixed = [sc.walls[w].temperature for w in WALL_NAMES if sc.walls[w].thermal == "fixed"]
-        self.T_bounds = (min(T0.min(), *fixed) if fixed else T0.min(),
-                         max(T0.max(), *fixed) if fixed else T0.max())
+        self._set_bounds(bed.T if n else np.array([sc.particles.initial_temperature]))
         self.weight = float(self.mass.sum() * sc.gravity)
         wt = np.array([sc.walls[w].temperature or 0.0 for w in WALL_NAMES])
         self.engine.wall_T.from_numpy(wt)
         if threads == 1:
             self.engine.parallel = False
 
+    def _set_bounds(self, T0) -> None:
+        """Bounds of the maximum principle: no temperature may leave [min, max] of the initial
+        and fixed wall temperatures (conduction creates no extremes)."""
+        sc = self.scene
+        fixed = [sc.walls[w].temperature for w in WALL_NAMES if sc.walls[w].thermal == "fixed"]
+        self.T_bounds = (min(float(T0.min()), *fixed), max(float(T0.max()), *fixed))
+
     @staticmethod
     def _fill(tab, idx, ma, mb) -> None:
         e = effective_modulus(ma.youngs_modulus, ma.poisson_ratio, mb.youngs_modulus,
                               mb.poisson_ratio)
         tab["E"][idx] = e
-        tab["Ereal"][idx] = e
+        tab["As"][idx] = 1.0  # (E*_model / E*_real)^(1/3): no modulus softening yet
         tab["G"][idx] = effective_shear_modulus(ma.shear_modulus, ma.poisson_ratio,
                                                 mb.shear_modulus, mb.poisson_ratio)
         tab["mu"][idx] = math.sqrt(ma.friction * mb.friction)
@@ -187,6 +191,21 @@ class Simulation:
         e = self.engine
         return dict(x=e.x.to_numpy(), v=e.v.to_numpy(), omega=e.omega.to_numpy(),
                     r=self.bed.r.copy(), m=self.mass.copy(), T=e.T.to_numpy())
+
+    def set_state(self, x=None, v=None, omega=None, T=None) -> None:
+        """Overwrite particle state (scripted experiments, tests): x (N,2) m, v (N,2) m/s,
+        omega (N,) rad/s, T (N,) K. Forces are recomputed before the next step."""
+        e = self.engine
+        for arr, fld, shape in ((x, e.x, (self.n, 2)), (v, e.v, (self.n, 2)),
+                                (omega, e.omega, (self.n,)), (T, e.T, (self.n,))):
+            if arr is not None:
+                a = np.asarray(arr, np.float64)
+                if a.shape != shape:
+                    raise ValueError(f"expected shape {shape}, got {a.shape}")
+                fld.from_numpy(a)
+        if T is not None:
+            self._set_bounds(np.asarray(T, np.float64))
+        self._mode = None
 
     def contacts(self) -> dict:
         """Touching pairs, each once: i, j, fn (N), ft (N), a (m), H (W/K), q (W, j into i)."""
