@@ -49,8 +49,10 @@ def worker(n: int, threads: int, mode: str, steps: int, frozen_steps: int) -> di
     sc = tp.Scene.from_dict(bed_scene(n))
     t0 = time.perf_counter()
     sim = tp.Simulation(sc, threads=threads)
-    if mode != "auto":
+    if mode in ("serial", "parallel"):
         sim.engine.parallel = mode == "parallel"
+    if mode == "celllist":  # no Verlet reuse: the cell list is rebuilt every substep
+        sim.engine.always_rebuild = True
     t_build = time.perf_counter() - t0
     t0 = time.perf_counter()
     sim.step(1, heat=True)
@@ -66,7 +68,8 @@ def worker(n: int, threads: int, mode: str, steps: int, frozen_steps: int) -> di
     t0 = time.perf_counter()
     e.frozen_steps(1e-3, frozen_steps)
     t_frozen = time.perf_counter() - t0
-    return dict(n=sim.n, threads=threads, mode="parallel" if e.parallel else "serial",
+    label = ("parallel" if e.parallel else "serial") + ("+cells" if e.always_rebuild else "")
+    return dict(n=sim.n, threads=threads, mode=label,
                 build_s=t_build, first_step_s=t_jit,
                 coupled=sim.n * steps / t_coupled, frozen=sim.n * frozen_steps / t_frozen,
                 rebuilds=e.nl.builds)
@@ -87,14 +90,16 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--sizes", type=int, nargs="+", default=[5000, 20000, 100000])
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
-    p.add_argument("--mode", default="auto", choices=("auto", "serial", "parallel"))
+    p.add_argument("--mode", default="auto", choices=("auto", "serial", "parallel", "celllist"),
+                   help="auto: the engine's choice; serial/parallel: force one launch mode; "
+                   "celllist: rebuild the cell list every step instead of reusing the Verlet list")
     p.add_argument("--worker", nargs=5, help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.worker:
         n, threads, mode, steps, fsteps = a.worker
         print(json.dumps(worker(int(n), int(threads), mode, int(steps), int(fsteps))))
         return
-    print(f"{'N':>7} {'thr':>3} {'mode':>8} {'coupled p-steps/s':>18} {'frozen p-steps/s':>17} "
+    print(f"{'N':>7} {'thr':>3} {'mode':>15} {'coupled p-steps/s':>18} {'frozen p-steps/s':>17} "
           f"{'JIT cold s':>10} {'JIT warm s':>10}")
     for n in a.sizes:
         steps = max(int(2e7 / n), 100)
@@ -104,7 +109,7 @@ def main() -> None:
             with tempfile.TemporaryDirectory() as cache:
                 cold = run_worker(args, cache)   # empty cache: compiles everything
                 warm = run_worker(args, cache)   # same cache: loads compiled kernels
-            print(f"{warm['n']:>7} {thr:>3} {warm['mode']:>8} {warm['coupled']:>18.3g} "
+            print(f"{warm['n']:>7} {thr:>3} {warm['mode']:>15} {warm['coupled']:>18.3g} "
                   f"{warm['frozen']:>17.3g} {cold['first_step_s']:>10.2f} "
                   f"{warm['first_step_s']:>10.2f}", flush=True)
 

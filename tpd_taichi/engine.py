@@ -31,7 +31,11 @@ from .neighbors import NeighborList
 
 WALL_NORMALS = ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))  # left, right, bottom, top
 TOP = 3
-PARALLEL_MIN = 4000   # beds this large run one parallel launch per step; smaller ones batch
+# A parallel Taichi launch costs about 100 us on the 2-core CI machine (thread wake-up), more
+# than a whole serial step of a 20k bed's frozen heat pass; measured in bench/throughput.py.
+# Beds below these sizes run many steps per launch in one serial loop, larger ones one parallel
+# launch per step (coupled) or per FROZEN_UNROLL passes (frozen).
+PARALLEL_MIN = 50000
 FROZEN_UNROLL = 16    # frozen passes per parallel launch (even)
 
 # failure codes written by kernels: code * (n + 1) + particle
@@ -110,6 +114,7 @@ class Engine:
         self.damping = ti.field(ti.f64, ())         # background viscous damping rate (1/s)
         self.wall_Hsum = ti.field(ti.f64, n)        # frozen: sum of active wall H (W/K)
         self.parallel = n >= PARALLEL_MIN
+        self.always_rebuild = False  # benchmark: rebuild the cell list every step (no skin reuse)
         cell = 2.0 * float(np.max(r)) + self.skin if n else 1.0
         self.nl = NeighborList(max(n, 1), capacity, width, height, cell, self.skin, self.friction)
         # frozen network (CSR), allocated by freeze()
@@ -286,6 +291,8 @@ class Engine:
         s = 0
         while s < nsteps and self.fail[None] == 0 and self.nl.overflow[None] == 0:
             self.drift(dt)
+            if ti.static(self.always_rebuild):
+                self.nl.rebuild[None] = 1
             if self.nl.rebuild[None]:
                 self.nl.update(self.x, self.r)
             self.interact(dt, heat)
@@ -297,6 +304,8 @@ class Engine:
     def _step_parallel(self, dt: ti.f64, heat: ti.template()):
         # large beds: one launch per step, each phase a parallel loop
         self.drift(dt)
+        if ti.static(self.always_rebuild):
+            self.nl.rebuild[None] = 1
         self.nl.update(self.x, self.r)
         self.interact(dt, heat)
         self.kick(dt, heat)

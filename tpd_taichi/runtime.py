@@ -9,7 +9,8 @@ any Simulation built before; that is reported as a warning.
 
 from __future__ import annotations
 
-import os
+import contextlib
+import io
 import warnings
 
 ARCHES = ("cpu", "cuda", "vulkan", "gpu")
@@ -45,11 +46,8 @@ def init(arch: str = "cpu", threads: int | None = None, offline_cache: bool = Tr
                   debug=debug, log_level=ti.WARN, random_seed=0)
     if threads is not None:
         kwargs["cpu_max_num_threads"] = int(threads)
-    if arch == "vulkan":
-        # Vulkan has no f64 on most devices: refuse instead of silently computing in f32.
-        kwargs["default_fp"] = ti.f64
-    os.environ.setdefault("TI_LOG_LEVEL", "warn")
-    ti.init(**kwargs)
+    with contextlib.redirect_stdout(io.StringIO()):  # ti.init prints its arch; we report it
+        ti.init(**kwargs)
     real = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
     if arch in ("cuda", "vulkan", "gpu") and real in ("x64", "arm64"):
         warnings.warn(f"arch {arch!r} is not available here; Taichi fell back to the CPU",

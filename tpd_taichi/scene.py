@@ -441,6 +441,11 @@ class _Checker:
         return v
 
 
+def _absent(raw, key) -> bool:
+    """True when a key is not given at all (an invalid given value is reported once, as such)."""
+    return not (isinstance(raw, dict) and key in raw)
+
+
 def _join(path: str, key) -> str:
     return f"{path}.{key}" if path else str(key)
 
@@ -505,20 +510,20 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
     kind = gvals.get("kind")
     if kind == "hex":
         for k in ("nx", "ny"):
-            if gvals[k] is None:
+            if _absent(graw, k):
                 ck.err(f"particles.generate.{k}", "missing; expected an integer >= 1 for "
                        "kind = 'hex'")
-    if kind == "random" and gvals["count"] is None:
+    if kind == "random" and _absent(graw, "count"):
         ck.err("particles.generate.count", "missing; expected an integer >= 1 for kind = 'random'")
-    if kind in ("hex", "random") and pvals.get("radius") is None and "radius" not in (praw or {}):
+    if kind in ("hex", "random") and _absent(praw, "radius"):
         ck.err("particles.radius", f"missing; expected a number in m > 0 for generate.kind = "
                f"{kind!r}")
     if kind == "file":
         f = gvals.get("file")
-        if f is None:
+        if _absent(graw, "file"):
             ck.err("particles.generate.file", "missing; expected a CSV or HDF5 file path for "
                    "kind = 'file'")
-        else:
+        elif f is not None:
             fp = Path(f) if os.path.isabs(f) else Path(base_dir) / f
             if not fp.is_file():
                 ck.err("particles.generate.file", f"got {f!r}: file not found (looked for {fp})")
@@ -528,7 +533,7 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
     bvals = ck.table("box", d.get("box"), BOX_KEYS)
     if kind in ("random", "file"):
         for k in ("width", "height"):
-            if bvals[k] is None:
+            if _absent(d.get("box"), k):
                 ck.err(f"box.{k}", f"missing; expected a number in m > 0 (required for "
                        f"generate.kind = {kind!r})")
 
@@ -561,7 +566,7 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
                 load = wv["load_N"] if wv["load_N"] is not None else wv["load_kg"] * G_STANDARD
         elif wv["load_N"] is not None or wv["load_kg"] is not None:
             ck.err(f"{wp}.load_N", "a load needs mechanics = 'piston'")
-        if wv["thermal"] == "fixed" and wv["temperature"] is None:
+        if wv["thermal"] == "fixed" and _absent(wraw.get(wn), "temperature"):
             ck.err(f"{wp}.temperature", "missing; expected a number in K > 0 for thermal = 'fixed'")
         if wv["thermal"] == "insulated" and wv["temperature"] is not None:
             ck.err(f"{wp}.temperature", "a temperature needs thermal = 'fixed'")
@@ -593,7 +598,7 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
         if sv["name"] in seen:
             ck.err(f"{sp}.name", f"got {sv['name']!r}; stage names must be unique")
         seen.add(sv["name"])
-        if sv["kind"] == "heat" and sv["duration"] is None:
+        if sv["kind"] == "heat" and _absent(s, "duration"):
             ck.err(f"{sp}.duration", "missing; expected a number in s > 0 for kind = 'heat'")
         if sv["kind"] == "load" and walls.get("top") and walls["top"].mechanics != "piston":
             ck.err(f"{sp}.kind", "a load stage needs walls.top.mechanics = 'piston'")

@@ -149,7 +149,7 @@ class Simulation:
         and fixed wall temperatures (conduction creates no extremes)."""
         sc = self.scene
         fixed = [sc.walls[w].temperature for w in WALL_NAMES if sc.walls[w].thermal == "fixed"]
-        self.T_bounds = (min(float(T0.min()), *fixed), max(float(T0.max()), *fixed))
+        self.T_bounds = (min([float(T0.min()), *fixed]), max([float(T0.max()), *fixed]))
 
     @staticmethod
     def _fill(tab, idx, ma, mb) -> None:
@@ -205,6 +205,8 @@ class Simulation:
                 fld.from_numpy(a)
         if T is not None:
             self._set_bounds(np.asarray(T, np.float64))
+        if x is not None:  # contacts() and frames read the list: make it current now
+            e.nl.build(e.x, e.r)
         self._mode = None
 
     def contacts(self) -> dict:
@@ -428,8 +430,8 @@ class Simulation:
         e.piston_on[None] = 0
         net = e.freeze()
         off = net["offsets"]
-        sumH = np.add.reduceat(net["H"], off[:-1]) if len(net["H"]) else np.zeros(self.n)
-        sumH = np.where(np.diff(off) > 0, sumH, 0.0)
+        owner = np.repeat(np.arange(self.n), np.diff(off))  # particle of each network entry
+        sumH = np.bincount(owner, weights=net["H"], minlength=self.n)
         fixed = np.array([self.scene.walls[w].thermal == "fixed" for w in WALL_NAMES])
         sumH = sumH + net["wall_H"][:, fixed].sum(axis=1)
         C = self.heat_capacity
@@ -453,13 +455,19 @@ class Simulation:
                            frozen_contacts=len(net["H"]) // 2)
         k_s = self.scene.materials[self.scene.particles.material].conductivity
         if len(net["H"]) and k_s > 0:
-            i_of = np.repeat(np.arange(self.n), np.diff(off))
-            bi = float(np.max(net["H"] / (k_s * math.pi * self.bed.r[i_of])))
+            bi = float(np.max(net["H"] / (k_s * math.pi * self.bed.r[owner])))
             self.checks["biot_max"] = bi
         self._mode = ("frozen",)
         return self._run_heat(st, self._advance_frozen, plan)
 
     def _run_coupled_heat(self, st) -> dict:
+        e = self.engine
+        top = self.scene.walls["top"]
+        if top.mechanics == "piston" and "load" in [self.stage_log.get(n, {}).get("kind")
+                                                    for n in self.stage_log]:
+            e.piston_target[None] = top.load  # keep the load while heating
+            e.piston_vmax[None] = top.max_speed
+            e.piston_on[None] = 1
         dt = self.dt_mech
         plan = self._heat_plan(st, dt)
         self.engine.prime(plan[1], True)

@@ -1,0 +1,118 @@
+"""Shared fixtures and scene builders for the tpd_taichi test suite.
+
+Taichi is initialised once per session on the CPU (f64). Scenes are built from dicts with
+:func:`make_scene`; particles can be given explicitly with :func:`particle_scene`, which writes
+a CSV (x, y, r, T) to a temporary folder (the initial packing must not overlap: overlaps for
+contact tests are created afterwards with ``Simulation.set_state``).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import tpd_taichi
+from tpd_taichi import runtime
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# 304 stainless steel (the ss304 preset, written out so the tests do not depend on it)
+SS304 = dict(density=8000.0, youngs_modulus=193e9, poisson_ratio=0.29, friction=0.3,
+             restitution=0.6, conductivity=16.2, heat_capacity=500.0)
+R0 = 1.5875e-3   # m, d = 1/8 in
+L0 = 6.35e-3     # m
+
+
+@pytest.fixture(scope="session", autouse=True)
+def taichi_cpu():
+    """Initialise Taichi once per test session (CPU, f64)."""
+    return runtime.init("cpu")
+
+
+def deep_update(d: dict, changes: dict) -> dict:
+    """Apply dotted-key overrides ``{"a.b": v}`` to a nested dict (in place); returns d."""
+    for dotted, value in changes.items():
+        parts = dotted.split(".")
+        t = d
+        for p in parts[:-1]:
+            t = t.setdefault(p, {})
+        t[parts[-1]] = value
+    return d
+
+
+BASE_SCENE = {
+    "name": "test",
+    "dimension": 2,
+    "seed": 1,
+    "materials": {"steel": {"preset": "ss304", "restitution": 0.3}},
+    "particles": {"material": "steel", "radius": R0, "length": L0,
+                  "initial_temperature": 300.0,
+                  "generate": {"kind": "hex", "nx": 4, "ny": 3, "spacing": 1.002,
+                               "jitter": 0.5}},
+    "walls": {"bottom": {"thermal": "fixed", "temperature": 350.0}},
+    "stages": [{"kind": "pack", "max_time": 0.01, "damping": 200.0},
+               {"kind": "heat", "mechanics": "frozen", "duration": 100.0, "frames": 2}],
+}
+
+
+def make_scene(overrides: dict | None = None, **kw) -> dict:
+    """A valid scene dict (small hex bed); ``overrides`` (and kw) are dotted keys."""
+    d = copy.deepcopy(BASE_SCENE)
+    deep_update(d, dict(overrides or {}, **kw))
+    return d
+
+
+def write_particles(path: Path, x, r, T=None) -> Path:
+    """Write a particle CSV (header x,y,r[,T])."""
+    x = np.asarray(x, float)
+    r = np.asarray(r, float)
+    with open(path, "w") as fh:
+        fh.write("x,y,r,T\n" if T is not None else "x,y,r\n")
+        for k in range(len(r)):
+            row = [x[k, 0], x[k, 1], r[k]] + ([T[k]] if T is not None else [])
+            fh.write(",".join(repr(float(v)) for v in row) + "\n")
+    return path
+
+
+def particle_scene(tmp_path: Path, x, r, T=None, width=0.05, height=0.05, material=None,
+                   walls=None, stages=None, gravity=0.0, **overrides) -> dict:
+    """A scene dict with explicit particles (CSV in tmp_path), insulated walls by default."""
+    f = write_particles(Path(tmp_path) / "particles.csv", x, r, T)
+    d = {
+        "name": "explicit",
+        "gravity": gravity,
+        "materials": {"steel": dict(material or SS304)},
+        "particles": {"material": "steel", "length": L0,
+                      "generate": {"kind": "file", "file": str(f)}},
+        "box": {"width": width, "height": height},
+        "walls": copy.deepcopy(walls or {}),
+        "stages": copy.deepcopy(stages or [{"kind": "heat", "mechanics": "frozen",
+                                            "duration": 1.0}]),
+    }
+    deep_update(d, overrides)
+    return d
+
+
+def simulation(d: dict, **kw):
+    """Build a Simulation from a scene dict."""
+    from tpd_taichi.simulation import Simulation
+
+    return Simulation(tpd_taichi.Scene.from_dict(d), arch="cpu", **kw)
+
+
+# ---------------------------------------------------------------- closed forms (host side)
+def e_star(E1, nu1, E2, nu2):
+    """1/E* = (1 - nu1^2)/E1 + (1 - nu2^2)/E2."""
+    return 1.0 / ((1 - nu1 ** 2) / E1 + (1 - nu2 ** 2) / E2)
+
+
+def hertz_F(delta, R, E):
+    return 4.0 / 3.0 * E * math.sqrt(R) * delta ** 1.5
+
+
+def harmonic_k(k1, k2):
+    return 2.0 * k1 * k2 / (k1 + k2)

@@ -1,0 +1,208 @@
+"""Command line: exit codes, files written, ``tpd info``, ``tpd validate``, every shipped scene
+runs a few steps, and the run file is complete and self-consistent."""
+
+import math
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import tomli_w
+
+import tpd_taichi
+from tpd_taichi.cli import main
+
+from conftest import ROOT, make_scene
+
+SCENES = sorted((ROOT / "scenes").glob("*.toml"))
+SHIPPED = SCENES + sorted((ROOT / "tpd_taichi" / "scenes").glob("*.toml"))
+BIG = 5000          # scenes with more particles than this run their smoke test only with -m slow
+
+# a small run with known frame and series counts:
+#   pack: 6000 steps (the bottom row lands: gaps <= 5 um fall in < 1 ms), series_every 2000
+#     -> 3 samples; frames = 3 -> 3 frames (a threshold of 1e-30 J: it cannot converge early)
+#   heat (coupled, 40 steps of dt_mech), series_every 10, frames = 4 -> 4 samples, 4 frames
+#   (coupled, not frozen: a frozen stage after a short pack trips the reduceat bug, see
+#   tests/physics/test_heat_balance.py::test_frozen_stage_with_trailing_rattler)
+#   + the initial frame
+N_PACK = 6000
+SMALL = make_scene({
+    "time.dt_mech": 3e-7,
+    "stages": [{"kind": "pack", "max_time": N_PACK * 3e-7 * (1 - 1e-9), "frames": 3,
+                "series_every": 2000, "ke_threshold": 1e-30, "damping": 200.0},
+               {"kind": "heat", "mechanics": "coupled", "duration": 40 * 3e-7, "frames": 4,
+                "series_every": 10}],
+    "output.velocities": True,
+})
+
+
+def _write(path: Path, d: dict) -> Path:
+    path.write_text(tomli_w.dumps(d))
+    return path
+
+
+def _count(d):
+    g = d["particles"]["generate"]
+    return g["nx"] * g["ny"] if g.get("kind", "hex") == "hex" else g.get("count", 0)
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("cli")
+    scene = _write(tmp / "small.toml", SMALL)
+    out = tmp / "out"
+    rc = main(["run", str(scene), "-o", str(out), "--quiet"])
+    return dict(rc=rc, scene=scene, out=out, h5=out / "run.h5")
+
+
+def test_run_exit_zero_and_file(small_run, capsys):
+    assert small_run["rc"] == 0
+    assert small_run["h5"].is_file()
+
+
+def test_run_file_layout_and_status(small_run):
+    with h5py.File(small_run["h5"], "r") as f:
+        assert f.attrs["status"] == "complete"
+        assert f.attrs["format"] == "tpd-run 1"
+        assert int(f.attrs["n_particles"]) == 12
+        assert {"frames", "scene", "series", "particles", "stages", "checks"} <= set(f)
+        # the stored scene is the resolved scene, valid and equal
+        text = f["scene"][()].decode() if isinstance(f["scene"][()], bytes) else f["scene"][()]
+        import tomllib
+        again = tpd_taichi.Scene.from_dict(tomllib.loads(text))
+        orig = tpd_taichi.load_scene(small_run["scene"])
+        assert again.stages == orig.stages and again.materials == orig.materials
+        C = np.asarray(f["particles/C"])
+        r = np.asarray(f["particles/r"])
+        assert np.allclose(C, 8000 * math.pi * r ** 2 * 6.35e-3 * 500, rtol=1e-14, atol=0)
+        st = f["stages"]
+        assert list(st) == ["heat", "pack"] or set(st) == {"pack", "heat"}
+        assert int(st["pack"].attrs["steps"]) == N_PACK
+        assert not st["pack"].attrs["converged"]
+        assert int(st["heat"].attrs["steps"]) == 40
+        frames = sorted(f["frames"])
+        assert frames == [f"{k:05d}" for k in range(len(frames))]
+        assert len(frames) == 1 + 3 + 4
+        times = [f["frames"][k].attrs["time"] for k in frames]
+        assert np.all(np.diff(times) > 0)
+        last = f["frames"][frames[-1]]
+        assert last.attrs["stage"] == "heat"
+        for k in ("x", "T", "v", "omega", "walls"):
+            assert k in last
+        assert last["x"].shape == (12, 2) and last["T"].shape == (12,)
+        assert {"i", "j", "fn", "ft", "a", "H", "q"} <= set(last["contacts"])
+        assert {"i", "wall", "fn", "a", "H", "q"} <= set(last["wall_contacts"])
+
+
+def test_run_file_series_consistent(small_run):
+    with h5py.File(small_run["h5"], "r") as f:
+        s = {k: np.asarray(v) for k, v in f["series"].items()}
+        n = len(s["time"])
+        assert n == 3 + 4
+        for k, v in s.items():
+            assert v.shape[0] == n, k
+        assert s["wall_force"].shape == (n, 4, 2) and s["wall_energy"].shape == (n, 4)
+        assert np.all(np.diff(s["time"]) > 0) and np.all(np.diff(s["step"]) > 0)
+        assert s["stage"].tolist() == [0] * (n - 4) + [1] * 4
+        assert s["step"][-1] == N_PACK + 40
+        # heat stored in the series = sum C T of the last frame (independent recomputation)
+        C = np.asarray(f["particles/C"])
+        T = np.asarray(f["frames"][sorted(f["frames"])[-1]]["T"])
+        assert s["heat_stored"][-1] == pytest.approx(math.fsum(C * T), rel=1e-14)
+        # and its change over the heat stage = the wall energy passed in it
+        k0 = n - 5
+        dE = s["heat_stored"][-1] - s["heat_stored"][k0]
+        assert dE > 0
+        assert dE == pytest.approx(s["wall_energy"][-1].sum() - s["wall_energy"][k0].sum(),
+                                   rel=1e-9)
+
+
+def test_info(small_run, capsys):
+    assert main(["info", str(small_run["h5"])]) == 0
+    out = capsys.readouterr().out
+    assert "complete" in out and "frames" in out and "pack" in out and "heat" in out
+
+
+def test_info_bad_file(tmp_path, capsys):
+    p = tmp_path / "x.h5"
+    with h5py.File(p, "w") as f:
+        f.attrs["format"] = "other"
+    assert main(["info", str(p)]) == 2
+    assert main(["info", str(tmp_path / "missing.h5")]) == 2
+
+
+def test_existing_output_needs_force(small_run, capsys):
+    before = small_run["h5"].stat().st_mtime_ns
+    assert main(["run", str(small_run["scene"]), "-o", str(small_run["out"]), "--quiet",
+                 "--max-steps", "5"]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert small_run["h5"].stat().st_mtime_ns == before
+    assert main(["run", str(small_run["scene"]), "-o", str(small_run["out"]), "--quiet",
+                 "--max-steps", "5", "--force"]) == 0
+    with h5py.File(small_run["h5"], "r") as f:
+        assert f.attrs["status"] == "complete"
+        assert int(f["stages/pack"].attrs["steps"]) == 5
+
+
+def test_missing_and_bad_scene(tmp_path, capsys):
+    assert main(["run", str(tmp_path / "nope.toml"), "--no-output", "--quiet"]) == 2
+    assert "nope.toml" in capsys.readouterr().err
+    bad = _write(tmp_path / "bad.toml", make_scene({"particles.raduis": 1.0}))
+    assert main(["run", str(bad), "--no-output", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "particles.raduis" in err and "'radius'" in err
+    assert main(["validate", str(bad)]) == 2
+
+
+def test_bad_arguments():
+    assert main(["run", "--max-steps", "0", "--no-output"]) == 2
+    assert main(["run", "--threads", "0", "--no-output"]) == 2
+    assert main(["frobnicate"]) == 2
+    assert main([]) == 2
+
+
+def test_simulation_failure_exit_3(tmp_path, capsys):
+    d = make_scene({"time.dt_mech": 1e-2, "time.force": True})
+    scene = _write(tmp_path / "blowup.toml", d)
+    out = tmp_path / "o"
+    assert main(["run", str(scene), "-o", str(out), "--quiet"]) == 3
+    err = capsys.readouterr().err
+    assert "simulation failed" in err and "pack" in err
+    with h5py.File(out / "run.h5", "r") as f:
+        assert f.attrs["status"].startswith("failed")
+
+
+def test_step_above_rayleigh_refused(tmp_path, capsys):
+    scene = _write(tmp_path / "big_dt.toml", make_scene({"time.dt_mech": 1e-2}))
+    assert main(["run", str(scene), "--no-output", "--quiet"]) == 2
+    assert "time.dt_mech" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: str(p.relative_to(ROOT)))
+def test_validate_shipped_scene(path, capsys):
+    assert main(["validate", str(path)]) == 0
+    assert "ok" in capsys.readouterr().out
+
+
+def test_packaged_quickstart_matches_checkout():
+    assert (ROOT / "tpd_taichi/scenes/quickstart.toml").read_text() == \
+        (ROOT / "scenes/quickstart.toml").read_text()
+
+
+def _smoke_params():
+    import tomllib
+    out = []
+    for p in SCENES:    # the packaged quickstart is the same file (test above)
+        n = _count(tomllib.loads(p.read_text()))
+        marks = [pytest.mark.slow] if n > BIG else []
+        out.append(pytest.param(p, marks=marks, id=str(p.relative_to(ROOT))))
+    return out
+
+
+@pytest.mark.parametrize("path", _smoke_params())
+def test_shipped_scene_runs_a_few_steps(path, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)          # a scene's default output folder must not be touched
+    assert main(["run", str(path), "--max-steps", "20", "--no-output", "--quiet"]) == 0
+    assert "output: none" in capsys.readouterr().out
+    assert not any(tmp_path.iterdir())

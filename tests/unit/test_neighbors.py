@@ -1,0 +1,128 @@
+"""Neighbour search against the O(N^2) oracle, including particles exactly on cell faces."""
+
+import numpy as np
+import pytest
+import taichi as ti
+
+from tpd_taichi.builder import find_pairs
+from tpd_taichi.neighbors import NeighborList, brute_force_pairs
+
+N, W, H = 240, 0.05, 0.04
+R_MEAN, SKIN = 1e-3, 0.3e-3
+R_MAX = 1.3 * R_MEAN
+
+
+@pytest.fixture(scope="module")
+def nl():
+    x = ti.Vector.field(2, ti.f64, N)
+    r = ti.field(ti.f64, N)
+    lst = NeighborList(N, 48, W, H, 2 * R_MAX + SKIN, SKIN, friction=False)
+
+    def build(xa, ra):
+        x.from_numpy(np.asarray(xa, np.float64))
+        r.from_numpy(np.asarray(ra, np.float64))
+        lst.build(x, r)
+        return lst.pairs()
+
+    build.list = lst
+    return build
+
+
+def _configs():
+    rng = np.random.default_rng(7)
+    out = {}
+    r = R_MEAN * (1 + 0.3 * rng.uniform(-1, 1, N))
+    out["uniform"] = (np.stack([rng.uniform(0, W, N), rng.uniform(0, H, N)], 1), r)
+    # clustered: everything in a corner, many pairs per particle
+    out["cluster"] = (np.stack([rng.uniform(0, W / 4, N), rng.uniform(0, H / 3, N)], 1), r)
+    # exactly on cell faces and box edges (cell edges are k * W / ncx, l * H / ncy)
+    ncx, ncy = int(W // (2 * R_MAX + SKIN)), int(H // (2 * R_MAX + SKIN))
+    cx = np.arange(ncx + 1) * (W / ncx)
+    cy = np.arange(ncy + 1) * (H / ncy)
+    gx, gy = np.meshgrid(cx, cy)
+    corners = np.stack([gx.ravel(), gy.ravel()], 1)          # cell corners and box corners
+    corners = corners[rng.permutation(len(corners))[:N // 3]]
+    k = N - len(corners)
+    on = np.concatenate([corners, np.stack([rng.choice(cx, k // 2), rng.uniform(0, H, k // 2)], 1),
+                         np.stack([rng.uniform(0, W, k - k // 2), rng.choice(cy, k - k // 2)],
+                                  1)])
+    assert on.shape == (N, 2)
+    out["cell_faces"] = (on, r)
+    # pairs at exactly the reach distance (excluded: strict <) and just inside it
+    rr = np.full(N, R_MEAN)
+    xs = []
+    for m in range(N // 2):
+        base = np.array([0.003 + (m % 10) * 0.0045, 0.003 + (m // 10) * 0.0035])
+        gap = 2 * R_MEAN + SKIN * (1.0 if m % 2 else 1 - 1e-9)
+        xs += [base, base + [gap, 0.0]]
+    out["at_reach"] = (np.array(xs), rr)
+    # identical dense lattice with spacing exactly 2 r (touching)
+    nx = 20
+    lat = np.array([[0.002 + 2 * R_MEAN * (q % nx), 0.002 + 2 * R_MEAN * (q // nx)]
+                    for q in range(N)])
+    out["lattice"] = (lat, rr)
+    return out
+
+
+CONFIGS = _configs()
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_cell_list_equals_brute_force(nl, name):
+    x, r = CONFIGS[name]
+    i, j = nl(x, r)
+    bi, bj = brute_force_pairs(x, r, SKIN)
+    assert len(bi) > 0
+    assert np.array_equal(i, bi) and np.array_equal(j, bj), name
+
+
+def test_list_is_symmetric_and_sorted(nl):
+    x, r = CONFIGS["cluster"]
+    nl(x, r)
+    lst = nl.list
+    nb, cnt = lst.nbr.to_numpy(), lst.count.to_numpy()
+    sets = [set(nb[a, :cnt[a]].tolist()) for a in range(N)]
+    for a in range(N):
+        row = nb[a, :cnt[a]]
+        assert np.all(np.diff(row) > 0)                 # sorted by j, no duplicates
+        assert a not in sets[a]
+        for b in row:
+            assert a in sets[b]                         # (i, j) and (j, i) both stored
+
+
+def test_overflow_names_particle():
+    n = 12
+    x = ti.Vector.field(2, ti.f64, n)
+    r = ti.field(ti.f64, n)
+    lst = NeighborList(n, 4, W, H, 2 * R_MAX + SKIN, SKIN, friction=False)
+    pos = np.zeros((n, 2)) + 0.02
+    pos[:, 0] += np.arange(n) * 1e-4          # all within reach of each other
+    x.from_numpy(pos)
+    r.from_numpy(np.full(n, R_MEAN))
+    with pytest.raises(OverflowError, match=r"particle \d+ has 11 neighbours.*capacity is 4"):
+        lst.build(x, r)
+
+
+@pytest.mark.parametrize("margin", [0.0, SKIN, -1e-9, 2e-3])
+@pytest.mark.parametrize("name", ["uniform", "cluster", "lattice", "at_reach"])
+def test_find_pairs_equals_brute_force(name, margin):
+    x, r = CONFIGS[name]
+    i, j = find_pairs(x, r, margin)
+    bi, bj = brute_force_pairs(x, r, margin)
+    assert np.array_equal(i, bi) and np.array_equal(j, bj)
+
+
+def test_find_pairs_small_inputs():
+    assert [len(a) for a in find_pairs(np.zeros((0, 2)), np.zeros(0))] == [0, 0]
+    assert [len(a) for a in find_pairs(np.zeros((1, 2)), np.ones(1))] == [0, 0]
+    i, j = find_pairs(np.array([[0.0, 0.0], [1.9, 0.0], [10.0, 0.0]]), np.ones(3))
+    assert i.tolist() == [0] and j.tolist() == [1]
+    i, j = find_pairs(np.array([[0.0, 0.0], [2.0, 0.0]]), np.ones(2))   # touching: not <
+    assert len(i) == 0
+
+
+def test_brute_force_oracle_by_hand():
+    x = np.array([[0.0, 0.0], [2.5, 0.0], [0.0, 2.55], [5.0, 5.0]])
+    r = np.ones(4)
+    i, j = brute_force_pairs(x, r, 0.6)
+    assert list(zip(i.tolist(), j.tolist())) == [(0, 1), (0, 2)]
