@@ -164,21 +164,60 @@ class Engine:
 
     # ------------------------------------------------------------------ coupled step
     @ti.func
+    def _start(self, i, dt):
+        """First half kick and drift of particle i; flags NaN, leaving the box, rebuild."""
+        self.v[i] += 0.5 * dt * self.f[i] * self.inv_m[i]
+        self.omega[i] += 0.5 * dt * self.tau[i] * self.inv_I[i]
+        self.x[i] += dt * self.v[i]
+        p = self.x[i]
+        if not (ti.abs(p[0]) < 1e30 and ti.abs(p[1]) < 1e30):  # also false for NaN
+            self.flag(FAIL_NAN, i)
+        elif p[0] < self.wall_pos[0] or p[0] > self.wall_pos[1] or p[1] < self.wall_pos[2] \
+                or p[1] > self.height + self.r[i]:
+            self.flag(FAIL_LEFT_BOX, i)
+        d = p - self.nl.x_ref[i]
+        if d.dot(d) > 0.25 * self.skin * self.skin:
+            self.nl.rebuild[None] = 1
+
+    @ti.func
+    def _finish(self, i, dt, heat: ti.template()):
+        """Second half kick of particle i and its explicit temperature update."""
+        self.v[i] += 0.5 * dt * self.f[i] * self.inv_m[i]
+        self.omega[i] += 0.5 * dt * self.tau[i] * self.inv_I[i]
+        if ti.static(heat):
+            self.T[i] += dt * self.Q[i] * self.inv_C[i]
+
+    @ti.func
+    def _finish_walls(self, dt, heat: ti.template()):
+        """Serial tail of a step: wall heat integral, step counter, piston servo speed."""
+        if ti.static(heat):
+            for w in ti.static(range(4)):
+                self.wall_energy[w] += dt * self.wall_q[w]
+        self.step_no[None] += 1
+        if self.piston_on[None]:
+            target = self.piston_target[None]
+            err = (target + self.wall_force[TOP][1]) / target  # bed pushes up: -wall_force.y
+            self.v_top[None] = -self.piston_vmax[None] * ti.min(ti.max(err, -1.0), 1.0)
+
+    @ti.func
     def drift(self, dt):
-        half_skin2 = 0.25 * self.skin * self.skin
         for i in range(self.n):
-            self.v[i] += 0.5 * dt * self.f[i] * self.inv_m[i]
-            self.omega[i] += 0.5 * dt * self.tau[i] * self.inv_I[i]
-            self.x[i] += dt * self.v[i]
-            p = self.x[i]
-            if not (ti.abs(p[0]) < 1e30 and ti.abs(p[1]) < 1e30):  # also false for NaN
-                self.flag(FAIL_NAN, i)
-            elif p[0] < self.wall_pos[0] or p[0] > self.wall_pos[1] or p[1] < self.wall_pos[2] \
-                    or p[1] > self.height + self.r[i]:
-                self.flag(FAIL_LEFT_BOX, i)
-            d = p - self.nl.x_ref[i]
-            if d.dot(d) > half_skin2:
-                self.nl.rebuild[None] = 1
+            self._start(i, dt)
+        self.wall_pos[TOP] += dt * self.v_top[None]
+
+    @ti.func
+    def kick(self, dt, heat: ti.template()):
+        for i in range(self.n):
+            self._finish(i, dt, heat)
+        self._finish_walls(dt, heat)
+
+    @ti.func
+    def kick_drift(self, dt, heat: ti.template()):
+        """kick of this step fused with the drift of the next (one pass over the particles)."""
+        for i in range(self.n):
+            self._finish(i, dt, heat)
+            self._start(i, dt)
+        self._finish_walls(dt, heat)
         self.wall_pos[TOP] += dt * self.v_top[None]
 
     @ti.func
@@ -269,44 +308,36 @@ class Engine:
             if ti.static(heat):
                 self.Q[i] = q
 
-    @ti.func
-    def kick(self, dt, heat: ti.template()):
-        for i in range(self.n):
-            self.v[i] += 0.5 * dt * self.f[i] * self.inv_m[i]
-            self.omega[i] += 0.5 * dt * self.tau[i] * self.inv_I[i]
-            if ti.static(heat):
-                self.T[i] += dt * self.Q[i] * self.inv_C[i]
-        if ti.static(heat):
-            for w in ti.static(range(4)):
-                self.wall_energy[w] += dt * self.wall_q[w]
-        self.step_no[None] += 1
-        if self.piston_on[None]:
-            target = self.piston_target[None]
-            err = (target + self.wall_force[TOP][1]) / target  # bed pushes up: -wall_force.y
-            self.v_top[None] = -self.piston_vmax[None] * ti.min(ti.max(err, -1.0), 1.0)
-
     @ti.kernel
     def _steps_serial(self, dt: ti.f64, nsteps: ti.i32, heat: ti.template()) -> ti.i32:
         # small beds: one launch runs many steps (the loops are serial inside the while)
+        self.drift(dt)
         s = 0
         while s < nsteps and self.fail[None] == 0 and self.nl.overflow[None] == 0:
-            self.drift(dt)
             if ti.static(self.always_rebuild):
                 self.nl.rebuild[None] = 1
             if self.nl.rebuild[None]:
                 self.nl.update(self.x, self.r)
             self.interact(dt, heat)
-            self.kick(dt, heat)
+            if s < nsteps - 1:
+                self.kick_drift(dt, heat)
+            else:
+                self.kick(dt, heat)
             s += 1
         return s
 
     @ti.kernel
-    def _step_parallel(self, dt: ti.f64, heat: ti.template()):
-        # large beds: one launch per step, each phase a parallel loop
+    def _drift_kernel(self, dt: ti.f64):
         self.drift(dt)
-        if ti.static(self.always_rebuild):
-            self.nl.rebuild[None] = 1
-        self.nl.update(self.x, self.r)
+
+    @ti.kernel
+    def _interact_kick_drift(self, dt: ti.f64, heat: ti.template()):
+        # large beds: one parallel launch per step (the rebuild test runs between launches)
+        self.interact(dt, heat)
+        self.kick_drift(dt, heat)
+
+    @ti.kernel
+    def _interact_kick(self, dt: ti.f64, heat: ti.template()):
         self.interact(dt, heat)
         self.kick(dt, heat)
 
@@ -319,10 +350,21 @@ class Engine:
 
         Returns the steps done. Forces must be current (see prime()).
         """
+        if nsteps <= 0:
+            return 0
         if not self.parallel:
             return int(self._steps_serial(dt, nsteps, heat))
+        nl = self.nl
+        self._drift_kernel(dt)
         for k in range(nsteps):
-            self._step_parallel(dt, heat)
+            if self.always_rebuild or nl.rebuild[None]:
+                nl._build_kernel(self.x, self.r)
+                if nl.overflow[None]:
+                    return k
+            if k < nsteps - 1:
+                self._interact_kick_drift(dt, heat)
+            else:
+                self._interact_kick(dt, heat)
         return nsteps
 
     def prime(self, dt: float, heat: bool) -> None:

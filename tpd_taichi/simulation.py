@@ -38,6 +38,13 @@ from .scene import WALL_NAMES, Scene, SceneError
 from .timescales import rayleigh_time
 
 
+def _warn_biot(bi: float) -> None:
+    if bi > 0.1:
+        warnings.warn(f"largest Biot number 2a/(pi r) = {bi:.3g} > 0.1: the lumped-particle "
+                      "assumption (Vargas & McCarthy Eq. 6) is doubtful", RuntimeWarning,
+                      stacklevel=4)
+
+
 class SimulationError(RuntimeError):
     """The run became unphysical. Attributes: step, particle (or None), reason, time."""
 
@@ -376,10 +383,7 @@ class Simulation:
         bi = float(np.max(2.0 * c["a"] / (math.pi * np.minimum(r[c["i"]], r[c["j"]]))))
         self.checks["biot_max"] = bi
         self.checks["contact_force_mean"] = float(np.mean(c["fn"]))
-        if bi > 0.1:
-            warnings.warn(f"largest Biot number 2a/(pi r) = {bi:.3g} > 0.1: the lumped-particle "
-                          "assumption (Vargas & McCarthy Eq. 6) is doubtful", RuntimeWarning,
-                          stacklevel=3)
+        _warn_biot(bi)
 
     def _heat_plan(self, st, dt):
         """(nsteps, dt, frame steps, {step: walls switching on}) for a heat stage of step dt."""
@@ -457,6 +461,7 @@ class Simulation:
         if len(net["H"]) and k_s > 0:
             bi = float(np.max(net["H"] / (k_s * math.pi * self.bed.r[owner])))
             self.checks["biot_max"] = bi
+            _warn_biot(bi)
         self._mode = ("frozen",)
         return self._run_heat(st, self._advance_frozen, plan)
 
