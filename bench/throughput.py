@@ -50,7 +50,7 @@ def worker(n: int, threads: int, mode: str, steps: int, frozen_steps: int) -> di
     t0 = time.perf_counter()
     sim = tp.Simulation(sc, threads=threads)
     if mode in ("serial", "parallel"):
-        sim.engine.parallel = mode == "parallel"
+        sim.engine.parallel = sim.engine.frozen_parallel = mode == "parallel"
     if mode == "celllist":  # no Verlet reuse: the cell list is rebuilt every substep
         sim.engine.always_rebuild = True
     t_build = time.perf_counter() - t0
@@ -68,7 +68,8 @@ def worker(n: int, threads: int, mode: str, steps: int, frozen_steps: int) -> di
     t0 = time.perf_counter()
     e.frozen_steps(1e-3, frozen_steps)
     t_frozen = time.perf_counter() - t0
-    label = ("parallel" if e.parallel else "serial") + ("+cells" if e.always_rebuild else "")
+    label = ("par" if e.parallel else "ser") + "/" + ("par" if e.frozen_parallel else "ser") \
+        + ("+cells" if e.always_rebuild else "")
     return dict(n=sim.n, threads=threads, mode=label,
                 build_s=t_build, first_step_s=t_jit,
                 coupled=sim.n * steps / t_coupled, frozen=sim.n * frozen_steps / t_frozen,

@@ -139,8 +139,15 @@ def _from_file(scene: Scene) -> Bed:
             x, r, T = _read_csv(path)
     except (OSError, ValueError, KeyError) as e:
         raise SceneError([f"{key}: {e}"]) from None
+    x, r = np.asarray(x, float), np.asarray(r, float).reshape(-1)
+    if x.ndim != 2 or x.shape[1] != 2 or len(x) != len(r) or len(r) == 0 or \
+            (T is not None and np.asarray(T).reshape(-1).shape != r.shape):
+        raise SceneError([f"{key}: expected x of shape (N, 2) (or x and y of length N), r and "
+                          f"optional T of length N >= 1; got x {x.shape}, r {r.shape}"
+                          + ("" if T is None else f", T {np.asarray(T).shape}")])
     if T is None:
         T = np.full(len(r), p.initial_temperature)
+    T = np.asarray(T, float).reshape(-1)
     bad = ~np.isfinite(x).all(axis=1) | ~np.isfinite(r) | (r <= 0) | ~np.isfinite(T) | (T <= 0)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])

@@ -96,10 +96,14 @@ def cmd_validate(a) -> int:
         from .builder import build_bed
 
         bed = build_bed(scene)
+        from .simulation import mechanical_step
+
+        dt, dt_r = mechanical_step(scene, bed)
     except SceneError as e:
         _err(str(e))
         return EXIT_INPUT
     print(f"{a.scene}: ok ({len(bed.r)} particles, box {bed.width:.4g} x {bed.height:.4g} m, "
+          f"dt_mech {dt:.3g} s = {dt / dt_r:.2f} of the Rayleigh time, "
           f"stages {', '.join(s.name for s in scene.stages)})")
     return EXIT_OK
 
@@ -112,6 +116,39 @@ def cmd_info(a) -> int:
     except (OSError, ValueError, KeyError) as e:
         _err(f"{a.run}: {e}")
         return EXIT_INPUT
+    return EXIT_OK
+
+
+def _size(text: str):
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+        if w < 64 or h < 64:
+            raise ValueError
+        return w, h
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT in pixels (>= 64), got "
+                                         f"{text!r}") from None
+
+
+def cmd_render(a) -> int:
+    from .render import RenderError, render_run
+
+    try:
+        res = render_run(a.run, frames=a.frames, what=a.what, movie=a.movie, fps=a.fps,
+                         size=a.size, out_dir=a.output, force=a.force, cmap=a.cmap,
+                         flux_cell=a.flux_cell, progress=not a.quiet)
+    except RenderError as e:
+        _err(str(e))
+        return EXIT_INPUT
+    if res["note"]:
+        print(res["note"], file=sys.stderr)
+    n = len(res["frames"])
+    if not a.quiet:
+        print(f"rendered {n} frame(s): rasterise {res['seconds_raster']:.2f} s, write/encode "
+              f"{res['seconds_encode']:.2f} s", file=sys.stderr)
+    first = res["files"][0]
+    print(f"output: {first}" if len(res["files"]) == 1 else
+          f"output: {len(res['files'])} files in {first.parent} ({first.name} ...)")
     return EXIT_OK
 
 
@@ -142,6 +179,22 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("info", help="summarise a run file")
     i.add_argument("run")
     i.set_defaults(func=cmd_info)
+    rd = sub.add_parser("render", help="render saved frames: PNGs, a panel, or a movie")
+    rd.add_argument("run", help="run file (run.h5)")
+    rd.add_argument("--frames", default=":", metavar="START:STOP:STEP",
+                    help="frame selection (Python slice over the saved frames; default all)")
+    rd.add_argument("--what", default="thermal", choices=("thermal", "chains", "flux", "panel"))
+    rd.add_argument("--movie", metavar="OUT.mp4|OUT.gif", help="write one movie instead of PNGs")
+    rd.add_argument("--fps", type=int, default=10)
+    rd.add_argument("--size", type=_size, default=(1280, 720), metavar="WxH")
+    rd.add_argument("--cmap", default="inferno", help="matplotlib colormap (default inferno)")
+    rd.add_argument("--flux-cell", type=float, metavar="M",
+                    help="average the heat-flow arrows over square cells of this size (m)")
+    rd.add_argument("-o", "--output", metavar="DIR", help="folder for PNGs (default: "
+                    "frames/ next to the run file)")
+    rd.add_argument("--force", action="store_true", help="overwrite existing images")
+    rd.add_argument("--quiet", action="store_true")
+    rd.set_defaults(func=cmd_render)
     sr = sub.add_parser("scene-reference", help="print the scene file reference (Markdown)")
     sr.set_defaults(func=cmd_reference)
     return p

@@ -35,8 +35,9 @@ TOP = 3
 # than a whole serial step of a 20k bed's frozen heat pass; measured in bench/throughput.py.
 # Beds below these sizes run many steps per launch in one serial loop, larger ones one parallel
 # launch per step (coupled) or per FROZEN_UNROLL passes (frozen).
-PARALLEL_MIN = 50000
-FROZEN_UNROLL = 16    # frozen passes per parallel launch (even)
+PARALLEL_MIN = 15000          # coupled DEM: 20k beds run 1.7x faster in parallel on 2 cores
+FROZEN_PARALLEL_MIN = 200000  # frozen heat: serial passes still win at 100k on 2 cores
+FROZEN_UNROLL = 16            # frozen passes per parallel launch (even)
 
 # failure codes written by kernels: code * (n + 1) + particle
 FAIL_NAN, FAIL_OVERLAP, FAIL_LEFT_BOX = 1, 2, 3
@@ -114,6 +115,7 @@ class Engine:
         self.damping = ti.field(ti.f64, ())         # background viscous damping rate (1/s)
         self.wall_Hsum = ti.field(ti.f64, n)        # frozen: sum of active wall H (W/K)
         self.parallel = n >= PARALLEL_MIN
+        self.frozen_parallel = n >= FROZEN_PARALLEL_MIN
         self.always_rebuild = False  # benchmark: rebuild the cell list every step (no skin reuse)
         cell = 2.0 * float(np.max(r)) + self.skin if n else 1.0
         self.nl = NeighborList(max(n, 1), capacity, width, height, cell, self.skin, self.friction)
@@ -158,9 +160,9 @@ class Engine:
 
     @ti.func
     def flag(self, code, i):
-        if ti.atomic_add(self.fail_count[None], 1) == 0:  # the first failure names the step
+        if ti.atomic_add(self.fail_count[None], 1) == 0:  # only the first failure is recorded
             self.fail_step[None] = self.step_no[None]
-        ti.atomic_max(self.fail[None], code * (self.n + 1) + i)
+            self.fail[None] = code * (self.n + 1) + i
 
     # ------------------------------------------------------------------ coupled step
     @ti.func
@@ -193,7 +195,6 @@ class Engine:
         if ti.static(heat):
             for w in ti.static(range(4)):
                 self.wall_energy[w] += dt * self.wall_q[w]
-        self.step_no[None] += 1
         if self.piston_on[None]:
             target = self.piston_target[None]
             err = (target + self.wall_force[TOP][1]) / target  # bed pushes up: -wall_force.y
@@ -207,6 +208,7 @@ class Engine:
 
     @ti.func
     def kick(self, dt, heat: ti.template()):
+        self.step_no[None] += 1  # before the loop: failures flagged from here belong to the next step
         for i in range(self.n):
             self._finish(i, dt, heat)
         self._finish_walls(dt, heat)
@@ -214,6 +216,7 @@ class Engine:
     @ti.func
     def kick_drift(self, dt, heat: ti.template()):
         """kick of this step fused with the drift of the next (one pass over the particles)."""
+        self.step_no[None] += 1
         for i in range(self.n):
             self._finish(i, dt, heat)
             self._start(i, dt)
@@ -224,8 +227,7 @@ class Engine:
     def interact(self, dt, heat: ti.template()):
         for w in ti.static(range(4)):
             self.wall_force[w] = ti.Vector([0.0, 0.0])
-            if ti.static(heat):
-                self.wall_q[w] = 0.0
+            self.wall_q[w] = 0.0
         for i in range(self.n):
             xi_, vi, wi, ri, mi, Ti = self.x[i], self.v[i], self.omega[i], self.r[i], \
                 self.m[i], self.T[i]
@@ -357,6 +359,8 @@ class Engine:
         nl = self.nl
         self._drift_kernel(dt)
         for k in range(nsteps):
+            if self.fail[None]:
+                return k
             if self.always_rebuild or nl.rebuild[None]:
                 nl._build_kernel(self.x, self.r)
                 if nl.overflow[None]:
@@ -368,9 +372,19 @@ class Engine:
         return nsteps
 
     def prime(self, dt: float, heat: bool) -> None:
-        """Compute forces (and heat flows) for the current state before stepping."""
+        """Compute forces for the current state before stepping (dt is not used: a zero step
+        leaves the tangential springs as they are)."""
         self.nl.build(self.x, self.r)
-        self._interact_kernel(dt, heat)
+        self._interact_kernel(0.0, heat)
+
+    @ti.kernel
+    def reset_history(self):
+        """Forget all tangential springs (after positions were overwritten)."""
+        if ti.static(self.friction):
+            for i, k in self.nl.xi:
+                self.nl.xi[i, k] = 0.0
+            for i, w in self.xi_w:
+                self.xi_w[i, w] = 0.0
 
     # ------------------------------------------------------------------ frozen network
     @ti.kernel
@@ -489,7 +503,7 @@ class Engine:
         """nsteps explicit Euler steps of the frozen network (T ends in self.T)."""
         off, fj, fH, wH = self._frozen
         k = 0
-        if not self.parallel:
+        if not self.frozen_parallel:
             self._frozen_serial(dt, nsteps, off, fj, fH, wH)
             k = nsteps - nsteps % 2
         else:

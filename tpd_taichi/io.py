@@ -154,6 +154,38 @@ def read_frame(path: str | Path, index: int = -1) -> dict:
         return out
 
 
+def frame_count(path: str | Path) -> int:
+    """Number of frames in a run file."""
+    with h5py.File(path, "r") as f:
+        return len(f["frames"])
+
+
+def run_context(path: str | Path) -> dict:
+    """What a renderer needs beyond a frame: ``box`` (W, H) m (from the first frame's walls) and
+    ``T_range``, the scene's temperature range (coldest and hottest of the initial and the
+    fixed-wall temperatures, K)."""
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # pragma: no cover
+        import tomli as tomllib
+    with h5py.File(path, "r") as f:
+        if f.attrs.get("format") != FORMAT:
+            raise ValueError(f"{path}: not a tpd run file (format {f.attrs.get('format')!r})")
+        text = f["scene"][()]
+        names = sorted(f["frames"].keys())
+        if not names:
+            raise ValueError(f"{path}: the run file has no frames")
+        T0 = np.asarray(f["frames"][names[0]]["T"])
+        walls = np.asarray(f["frames"][names[0]]["walls"])
+    d = tomllib.loads(text.decode() if isinstance(text, bytes) else str(text))
+    temps = [w["temperature"] for w in d.get("walls", {}).values()
+             if w.get("thermal") == "fixed" and "temperature" in w]
+    if len(T0):
+        temps += [float(T0.min()), float(T0.max())]
+    return {"box": (float(walls[1]), float(walls[3])),
+            "T_range": (min(temps), max(temps)) if temps else None, "scene": d}
+
+
 def info(path: str | Path) -> str:
     """A human summary of a run file."""
     with h5py.File(path, "r") as f:

@@ -441,6 +441,11 @@ class _Checker:
         return v
 
 
+def _plain_name(name: str) -> bool:
+    """Names stored in run files (HDF5 groups, space-separated lists): no '/' or spaces."""
+    return bool(name) and all(c.isalnum() or c in "_-" for c in name)
+
+
 def _absent(raw, key) -> bool:
     """True when a key is not given at all (an invalid given value is reported once, as such)."""
     return not (isinstance(raw, dict) and key in raw)
@@ -488,6 +493,8 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
         raw_mats = {}
     for mname, mraw in raw_mats.items():
         mp = f"materials.{mname}"
+        if not _plain_name(mname):
+            ck.err(mp, "material names use letters, digits, '_' or '-'")
         if isinstance(mraw, dict) and mraw.get("preset") in PRESETS:
             mraw = {**PRESETS[mraw["preset"]], **mraw}
         vals = ck.table(mp, mraw, MATERIAL_KEYS)
@@ -595,6 +602,8 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
         sv = ck.table(sp, s, STAGE_KEYS)
         if sv["name"] is None:
             sv["name"] = sv["kind"] or f"stage{n}"
+        if isinstance(sv["name"], str) and not _plain_name(sv["name"]):
+            ck.err(f"{sp}.name", f"got {sv['name']!r}; expected letters, digits, '_' or '-'")
         if sv["name"] in seen:
             ck.err(f"{sp}.name", f"got {sv['name']!r}; stage names must be unique")
         seen.add(sv["name"])

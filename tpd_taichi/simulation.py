@@ -38,6 +38,21 @@ from .scene import WALL_NAMES, Scene, SceneError
 from .timescales import rayleigh_time
 
 
+def mechanical_step(scene: Scene, bed) -> tuple[float, float]:
+    """(dt_mech, Rayleigh time) in s for a scene and its bed; refuses a step above the Rayleigh
+    time of the smallest particle unless time.force (SceneError naming time.dt_mech)."""
+    mat = scene.materials[scene.particles.material]
+    r_min = float(bed.r.min()) if len(bed.r) else 1.0
+    dt_r = rayleigh_time(r_min, mat.density, mat.youngs_modulus, mat.poisson_ratio)
+    t = scene.time
+    dt = t["mech_fraction"] * dt_r if t["dt_mech"] == "auto" else float(t["dt_mech"])
+    if dt > dt_r and not t["force"]:
+        raise SceneError([f"{scene.source}: time.dt_mech: got {dt:.4g} s; expected <= the "
+                          f"Rayleigh-wave time {dt_r:.4g} s (r = {r_min:.4g} m); set "
+                          "time.force = true to run anyway"])
+    return dt, dt_r
+
+
 def _warn_biot(bi: float) -> None:
     if bi > 0.1:
         warnings.warn(f"largest Biot number 2a/(pi r) = {bi:.3g} > 0.1: the lumped-particle "
@@ -124,32 +139,33 @@ class Simulation:
         self.friction = sc.contact["tangential"] == "mindlin" and \
             (pair["mu"].max() > 0 or wall["mu"].max() > 0)
 
-        # mechanical step against the Rayleigh-wave time of the smallest particle
-        r_min = float(bed.r.min()) if n else 1.0
-        dt_r = rayleigh_time(r_min, mat_p.density, mat_p.youngs_modulus, mat_p.poisson_ratio)
-        t = sc.time
-        dt = t["mech_fraction"] * dt_r if t["dt_mech"] == "auto" else float(t["dt_mech"])
-        if dt > dt_r and not t["force"]:
-            raise SceneError([f"{sc.source}: time.dt_mech: got {dt:.4g} s; expected <= the "
-                              f"Rayleigh-wave time {dt_r:.4g} s (r = {r_min:.4g} m); set "
-                              "time.force = true to run anyway"])
+        dt, dt_r = mechanical_step(sc, bed)
         self.dt_mech = dt
         self.checks.update(dt_mech=dt, dt_rayleigh=dt_r, dt_mech_over_rayleigh=dt / dt_r)
         r_mean = float(bed.r.mean()) if n else 1.0
         skin = sc.neighbors["skin"] * r_mean
-        self.engine = Engine(x=bed.x, r=bed.r, T=bed.T, mass=self.mass, inertia=self.inertia,
-                             heat_cap=self.heat_capacity, mat=self.mat, pair=pair, wall=wall,
-                             width=bed.width, height=bed.height, gravity=sc.gravity,
-                             friction=self.friction, conductance=sc.contact["conductance"],
-                             skin=skin, capacity=sc.neighbors["capacity"],
-                             max_overlap=sc.contact["max_overlap"])
+        try:
+            self.engine = self._engine(Engine, bed, pair, wall, skin)
+        except OverflowError as ex:
+            raise SceneError([f"{sc.source}: neighbors.capacity: {ex}"]) from None
         self.n = n
         self._set_bounds(bed.T if n else np.array([sc.particles.initial_temperature]))
         self.weight = float(self.mass.sum() * sc.gravity)
         wt = np.array([sc.walls[w].temperature or 0.0 for w in WALL_NAMES])
         self.engine.wall_T.from_numpy(wt)
         if threads == 1:
-            self.engine.parallel = False
+            self.engine.parallel = self.engine.frozen_parallel = False
+        if self.arch not in ("x64", "arm64"):  # a GPU: one thread per particle, never serial
+            self.engine.parallel = self.engine.frozen_parallel = True
+
+    def _engine(self, Engine, bed, pair, wall, skin):
+        sc = self.scene
+        return Engine(x=bed.x, r=bed.r, T=bed.T, mass=self.mass, inertia=self.inertia,
+                             heat_cap=self.heat_capacity, mat=self.mat, pair=pair, wall=wall,
+                             width=bed.width, height=bed.height, gravity=sc.gravity,
+                             friction=self.friction, conductance=sc.contact["conductance"],
+                             skin=skin, capacity=sc.neighbors["capacity"],
+                      max_overlap=sc.contact["max_overlap"])
 
     def _set_bounds(self, T0) -> None:
         """Bounds of the maximum principle: no temperature may leave [min, max] of the initial
@@ -213,7 +229,12 @@ class Simulation:
         if T is not None:
             self._set_bounds(np.asarray(T, np.float64))
         if x is not None:  # contacts() and frames read the list: make it current now
-            e.nl.build(e.x, e.r)
+            e.reset_history()  # springs of the old geometry do not carry over
+            try:
+                e.nl.build(e.x, e.r)
+            except OverflowError as ex:
+                raise SimulationError(str(ex), self.steps, None, self.time,
+                                      self.stage_name) from None
         self._mode = None
 
     def contacts(self) -> dict:
@@ -235,7 +256,8 @@ class Simulation:
         T[insulated] = np.nan
         return dict(names=WALL_NAMES, position=e.wall_pos.to_numpy(),
                     force=e.wall_force.to_numpy(), temperature=T,
-                    active=e.wall_on.to_numpy().astype(bool), heat_flow=e.wall_q.to_numpy(),
+                    active=e.wall_on.to_numpy().astype(bool),
+                    heat_flow=e.frozen_wall_flow() if self._mode == ("frozen",) else e.wall_q.to_numpy(),
                     heat_energy=e.wall_energy.to_numpy())
 
     def heat_stored(self) -> float:
@@ -248,10 +270,16 @@ class Simulation:
 
     def step(self, n: int = 1, heat: bool = False) -> None:
         """Advance n coupled DEM steps of dt_mech (explicit heat too when heat=True)."""
-        if self._mode != ("coupled", heat):
-            self.engine.prime(self.dt_mech, heat)
-            self._mode = ("coupled", heat)
+        if self._mode != "coupled":
+            self._prime()
         self._advance_coupled(n, heat)
+
+    def _prime(self) -> None:
+        try:
+            self.engine.prime(self.dt_mech, False)
+        except OverflowError as ex:
+            raise SimulationError(str(ex), self.steps, None, self.time, self.stage_name) from None
+        self._mode = "coupled"
 
     def run(self) -> None:
         """Run every stage of the scene in order; write the run file if one was opened."""
@@ -323,8 +351,7 @@ class Simulation:
             e.piston_on[None] = 1
         dt = self.dt_mech
         e.damping[None] = st.damping
-        e.prime(dt, False)
-        self._mode = ("coupled", False)
+        self._prime()
         thr = self._ke_threshold(st)
         max_steps = int(math.ceil(st.max_time / dt))
         if self.max_steps is not None:
@@ -369,6 +396,7 @@ class Simulation:
                       f"not converged after {st.max_time:g} s (KE/particle {ke_mean:.3g} J, "
                       f"threshold {thr:.3g} J, balance {balance:.3g}); raise max_time")
         e.damping[None] = 0.0
+        self._mode = None  # the forces still hold the stage's damping: recompute before stepping
         if st.kind == "load":
             self._contact_checks()
         return dict(converged=done or (self.max_steps is not None and k >= self.max_steps),
@@ -432,7 +460,10 @@ class Simulation:
         e = self.engine
         e.v_top[None] = 0.0
         e.piston_on[None] = 0
-        net = e.freeze()
+        try:
+            net = e.freeze()
+        except OverflowError as ex:
+            raise SimulationError(str(ex), self.steps, None, self.time, self.stage_name) from None
         off = net["offsets"]
         owner = np.repeat(np.arange(self.n), np.diff(off))  # particle of each network entry
         sumH = np.bincount(owner, weights=net["H"], minlength=self.n)
@@ -475,16 +506,16 @@ class Simulation:
             e.piston_on[None] = 1
         dt = self.dt_mech
         plan = self._heat_plan(st, dt)
-        self.engine.prime(plan[1], True)
-        self._mode = ("coupled", True)
+        self._prime()
         return self._run_heat(st, lambda n, d: self._advance_coupled(n, True, d), plan)
 
     # ------------------------------------------------------------------ stepping
     def _advance_coupled(self, n: int, heat: bool, dt: float | None = None) -> None:
         dt = self.dt_mech if dt is None else dt
         e = self.engine
+        s0 = int(e.step_no[None])
         done = e.step(dt, n, heat)
-        self._check_failure()
+        self._check_failure(s0, dt)
         self.steps += done
         self.time += done * dt
 
@@ -493,23 +524,28 @@ class Simulation:
         self.steps += n
         self.time += n * dt
 
-    def _check_failure(self) -> None:
+    def _check_failure(self, s0: int, dt: float) -> None:
+        """Raise SimulationError for a failure flagged during the chunk that began at the
+        engine's coupled step s0; steps and times are reported on the run's own clock."""
         from .engine import FAIL_TEXT
 
         e = self.engine
         try:
             e.nl.check_overflow()
         except OverflowError as ex:
-            raise SimulationError(str(ex), int(e.step_no[None]), None, self.time,
+            k = int(e.step_no[None]) - s0
+            raise SimulationError(str(ex), self.steps + k, None, self.time + k * dt,
                                   self.stage_name) from None
         f = e.read_failure()
         if f is None:
             return
         code, i, step = f
+        k = step - s0  # step within this chunk (from 1)
         x = e.x.to_numpy()[i]
         raise SimulationError(f"{FAIL_TEXT.get(code, 'failure')} (x = {x.tolist()} m); the "
                               f"step dt_mech = {self.dt_mech:.3g} s may be too large or the "
-                              "scene unstable", step, int(i), self.time, self.stage_name)
+                              "scene unstable", self.steps + k, int(i), self.time + k * dt,
+                              self.stage_name)
 
     def _sample(self, check_T: bool = False) -> dict:
         e = self.engine
