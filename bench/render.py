@@ -6,7 +6,8 @@ and 1920x1080, rasterising and encoding timed apart.
 Rasterise: one thermal map (disks, colour bar, labels) as a NumPy array. Encode: appending that
 frame to an MP4 (libx264 through imageio's ffmpeg plugin) and, separately, writing a PNG.
 The bed is synthetic (a hex lattice with a temperature gradient): rendering does not depend on
-the physics.
+the physics. With a display (e.g. under Xvfb) it also measures the real-time viewer on a 20k
+bed during a frozen heat stage.
 """
 
 from __future__ import annotations
@@ -58,5 +59,50 @@ def main(frames: int = 30) -> None:
               f"{1 / t_p:>14.1f}", flush=True)
 
 
+
+
+def viewer_fps(seconds: float = 10.0) -> None:
+    """Viewer frames/s on a 20k bed during a frozen heat stage (needs DISPLAY, e.g. Xvfb)."""
+    import os
+    import sys
+
+    if not os.environ.get("DISPLAY"):
+        print("viewer: skipped (no DISPLAY; run under Xvfb: xvfb-run python bench/render.py)")
+        return
+    sys.path.insert(0, str(Path(__file__).parent))
+    from throughput import bed_scene
+
+    import tpd_taichi as tp
+    from tpd_taichi.viewer import Viewer
+
+    d = bed_scene(20000)
+    d["stages"] = [{"kind": "heat", "mechanics": "frozen", "duration": 1e9, "series_every": 100}]
+    d["time"] = {"dt_heat": 1.0, "force": True}
+    sim = tp.Simulation(tp.Scene.from_dict(d))
+    x = sim.particles()["x"]
+    sim.set_state(x=x * (1 - 2e-5))           # press the lattice: every neighbour touches
+    v = Viewer(sim, width=1200)
+    t_end = [None]
+
+    def tick(s, st):
+        if t_end[0] is None:
+            t_end[0] = time.perf_counter() + seconds
+            v.t0, v.frames = time.perf_counter(), 0
+        v.tick(s, st)
+        if time.perf_counter() > t_end[0]:
+            raise KeyboardInterrupt
+
+    sim.on_tick(tick)
+    try:
+        sim.run_stage("heat")
+    except KeyboardInterrupt:
+        pass
+    fps = v.frames / (time.perf_counter() - v.t0)
+    print(f"viewer: {sim.n} particles, frozen heat, window {v.res[0]}x{v.res[1]}: "
+          f"{fps:.1f} frames/s ({v.frames} frames, 100 heat steps each)")
+    v.gui.close()
+
+
 if __name__ == "__main__":
     main()
+    viewer_fps()

@@ -50,7 +50,16 @@ def cmd_run(a) -> int:
         except OSError as e:
             _err(f"output folder {root} is not writable: {e}")
             return EXIT_INPUT
+    from .render import RenderError
     from .simulation import Simulation, SimulationError
+
+    if a.view:
+        from .viewer import has_display
+
+        if not has_display():
+            _err("--view: no display (DISPLAY is not set); render headless with --frames, or "
+                 "later with `tpd render RUN.h5`")
+            return EXIT_INPUT
 
     log = (lambda *m: None) if a.quiet else (lambda *m: print(*m, file=sys.stderr))
     log(f"tpd {__version__}: scene {scene.name} ({scene_path})")
@@ -60,9 +69,23 @@ def cmd_run(a) -> int:
             warnings.simplefilter("default")
             sim = Simulation(scene, arch=a.arch, threads=a.threads, output=out, force=a.force,
                              max_steps=a.max_steps, progress=not a.quiet)
+            if a.view:
+                from .viewer import Viewer
+
+                viewer = Viewer(sim, exit_at_end=True)
+                sim.on_tick(viewer.tick)
+            if a.frames:
+                frames_dir = (root if out is not None else
+                              Path(scene.output["directory"]) / scene.name) / "frames"
+                _render_while_running(sim, frames_dir, a.force)
             log(f"  {sim.n} particles, dt_mech = {sim.dt_mech:.3g} s "
                 f"({sim.checks['dt_mech_over_rayleigh']:.2f} of the Rayleigh time), arch {sim.arch}")
-            sim.run()
+            try:
+                sim.run()
+            except KeyboardInterrupt:
+                if not a.view:
+                    raise
+                log("viewer closed: run interrupted")
     except SceneError as e:
         _err(str(e))
         return EXIT_INPUT
@@ -71,7 +94,7 @@ def cmd_run(a) -> int:
         if out is not None:
             print(f"partial run file (status 'failed'): {out}", file=sys.stderr)
         return EXIT_SIM
-    except FileExistsError as e:
+    except (FileExistsError, RenderError) as e:
         _err(str(e))
         return EXIT_INPUT
     wall = time.perf_counter() - t0
@@ -87,7 +110,26 @@ def cmd_run(a) -> int:
         print(f"done in {wall:.1f} s wall, {sim.steps} steps, "
               f"{sim.n * sim.steps / wall:.3g} particle-steps/s", file=sys.stderr)
     print(f"output: {out}" if out is not None else "output: none (--no-output)")
+    if a.frames:
+        print(f"frames: {frames_dir}")
     return EXIT_OK
+
+
+def _render_while_running(sim, folder: Path, force: bool) -> None:
+    """Write a thermal map PNG of every frame as the run produces it."""
+    from .render import RenderError, frame_of, thermal_map, write_png
+
+    folder.mkdir(parents=True, exist_ok=True)
+    old = sorted(folder.glob("thermal_*.png"))
+    if old and not force:
+        raise RenderError(f"{folder} already holds {len(old)} thermal_*.png; pass --force")
+    count = [0]
+
+    def cb(s, frame):
+        write_png(thermal_map(frame_of(s)), folder / f"thermal_{count[0]:05d}.png")
+        count[0] += 1
+
+    sim.on_frame(cb)
 
 
 def cmd_validate(a) -> int:
@@ -152,6 +194,26 @@ def cmd_render(a) -> int:
     return EXIT_OK
 
 
+def cmd_view(a) -> int:
+    from .simulation import SimulationError
+    from .viewer import NoDisplay, view
+
+    scene_path = Path(a.scene) if a.scene else _default_scene()
+    try:
+        scene = load_scene(scene_path)
+        res = view(scene, arch=a.arch, threads=a.threads, width=a.width, save_dir=a.save_dir,
+                   exit_at_end=a.exit_at_end, max_steps=a.max_steps)
+    except (SceneError, NoDisplay) as e:
+        _err(str(e))
+        return EXIT_INPUT
+    except SimulationError as e:
+        _err(str(e))
+        return EXIT_SIM
+    print(f"viewer: {res['frames']} frames at {res['fps']:.1f} frames/s, {res['steps']} steps, "
+          f"t = {res['time']:.4g} s, {res['saved']} frame(s) saved")
+    return EXIT_OK
+
+
 def cmd_reference(a) -> int:
     from .scene import reference_markdown
 
@@ -172,6 +234,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-output", action="store_true", help="write no run file")
     r.add_argument("--force", action="store_true", help="overwrite an existing run file")
     r.add_argument("--quiet", action="store_true", help="no progress bars or summary")
+    r.add_argument("--view", action="store_true", help="also show the run live in a window")
+    r.add_argument("--frames", action="store_true",
+                   help="also render a thermal map PNG of every frame into <output>/frames")
     r.set_defaults(func=cmd_run)
     v = sub.add_parser("validate", help="check a scene without running it")
     v.add_argument("scene")
@@ -179,6 +244,16 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("info", help="summarise a run file")
     i.add_argument("run")
     i.set_defaults(func=cmd_info)
+    vw = sub.add_parser("view", help="run a scene live in a window (needs a display)")
+    vw.add_argument("scene", nargs="?", help="scene TOML file (default: the quickstart scene)")
+    vw.add_argument("--arch", default="cpu", choices=("cpu", "cuda", "vulkan", "gpu"))
+    vw.add_argument("--threads", type=int, metavar="N")
+    vw.add_argument("--width", type=int, default=1200, help="window width in px")
+    vw.add_argument("--save-dir", metavar="DIR", help="where s saves frames (default: "
+                    "outputs/<scene name>)")
+    vw.add_argument("--max-steps", type=int, metavar="N", help="cap the steps of each stage")
+    vw.add_argument("--exit-at-end", action="store_true", help="close when the stages are done")
+    vw.set_defaults(func=cmd_view)
     rd = sub.add_parser("render", help="render saved frames: PNGs, a panel, or a movie")
     rd.add_argument("run", help="run file (run.h5)")
     rd.add_argument("--frames", default=":", metavar="START:STOP:STEP",

@@ -96,6 +96,7 @@ class Simulation:
         self.max_steps = max_steps
         self.progress = progress
         self.callbacks: list = []
+        self._tick_hooks: list = []
         self.time = 0.0        # simulated time (s)
         self.heat_time = 0.0   # time spent in heat stages (s): the clock of walls' on_at
         self.steps = 0
@@ -205,6 +206,15 @@ class Simulation:
         self.output = path
 
     # ------------------------------------------------------------------ public API
+    def on_tick(self, callback) -> None:
+        """Call ``callback(sim, stage)`` after every chunk of steps inside a stage (the
+        real-time viewer draws from here). ``series_every`` steps make one chunk."""
+        self._tick_hooks.append(callback)
+
+    def _tick(self, st) -> None:
+        for cb in self._tick_hooks:
+            cb(self, st)
+
     def on_frame(self, callback) -> None:
         """Call ``callback(sim, frame)`` at every output frame (frame: dict of arrays)."""
         self.callbacks.append(callback)
@@ -381,6 +391,7 @@ class Simulation:
                                     refresh=False)
             if bar:
                 bar.update(nstep)
+            self._tick(st)
             if ok:
                 done = True
                 reason = (f"converged: KE/particle {ke_mean:.3g} J < {thr:.3g} J, force balance "
@@ -445,6 +456,7 @@ class Simulation:
                 self._sample(check_T=True)
                 if bar:
                     bar.update(nstep)
+                self._tick(st)
             if k in switch:
                 on[switch[k]] = True
                 e.set_wall_heating(on)
