@@ -214,6 +214,33 @@ def cmd_view(a) -> int:
     return EXIT_OK
 
 
+def cmd_analyze(a) -> int:
+    from .analysis import fit_run, plot_profiles
+    from .render import RenderError
+
+    run = Path(a.run)
+    if not run.is_file():
+        _err(f"{run}: run file not found")
+        return EXIT_INPUT
+    try:
+        fit, data = fit_run(run, frames=a.frames, robin=a.robin, bin_height=a.bin)
+    except (ValueError, KeyError, RenderError) as e:
+        _err(f"{run}: {e}")
+        return EXIT_INPUT
+    out_dir = Path(a.output) if a.output else run.parent
+    target = out_dir / ("profiles_robin.png" if a.robin else "profiles.png")
+    if target.exists() and not a.force:
+        _err(f"{target} exists; pass --force to overwrite it")
+        return EXIT_INPUT
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = plot_profiles(fit, data, target, svg=a.svg)
+    bc = "Robin bottom (alpha, Bi_w fitted)" if a.robin else "fixed bottom temperature"
+    print(f"EMA slab fit, {bc}, H = {fit.H * 1e3:.4g} mm, {len(data['profiles'])} frames:")
+    print(f"  {fit.summary()}")
+    print(f"output: {', '.join(files)}")
+    return EXIT_OK
+
+
 def cmd_reference(a) -> int:
     from .scene import reference_markdown
 
@@ -270,6 +297,18 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--force", action="store_true", help="overwrite existing images")
     rd.add_argument("--quiet", action="store_true")
     rd.set_defaults(func=cmd_render)
+    an = sub.add_parser("analyze", help="width-averaged profiles and the 1-D EMA fit (Fig. 4)")
+    an.add_argument("run", help="run file (run.h5)")
+    an.add_argument("--frames", default=":", metavar="START:STOP:STEP",
+                    help="frames to fit (heated ones are used; default all)")
+    an.add_argument("--robin", action="store_true",
+                    help="fit the wall Biot number too (finite wall conductance)")
+    an.add_argument("--bin", type=float, metavar="M", help="bin height (m; default one diameter)")
+    an.add_argument("-o", "--output", metavar="DIR", help="folder for the plot (default: next "
+                    "to the run file)")
+    an.add_argument("--svg", action="store_true", help="also write an SVG")
+    an.add_argument("--force", action="store_true", help="overwrite an existing plot")
+    an.set_defaults(func=cmd_analyze)
     sr = sub.add_parser("scene-reference", help="print the scene file reference (Markdown)")
     sr.set_defaults(func=cmd_reference)
     return p

@@ -35,7 +35,9 @@ TOP = 3
 # than a whole serial step of a 20k bed's frozen heat pass; measured in bench/throughput.py.
 # Beds below these sizes run many steps per launch in one serial loop, larger ones one parallel
 # launch per step (coupled) or per FROZEN_UNROLL passes (frozen).
-PARALLEL_MIN = 15000          # coupled DEM: 20k beds run 1.7x faster in parallel on 2 cores
+PARALLEL_MIN = 50000          # coupled DEM: parallel wins clearly at 100k (1.5-2.1e7 vs
+                              # 1.05e7); at 20k it ranges 0.8-1.8e7 with thread wake-up jitter
+                              # against a steady 1.1-1.4e7 serial
 FROZEN_PARALLEL_MIN = 200000  # frozen heat: serial passes still win at 100k on 2 cores
 FROZEN_UNROLL = 16            # frozen passes per parallel launch (even)
 

@@ -184,8 +184,8 @@ def thermal_map(frame: dict, size=(1280, 720), cmap: str = "inferno", T_range=No
     """Render one frame as an (H, W, 3) uint8 image.
 
     Args:
-        frame: x, r, T, time (and contacts / wall_contacts for the overlays, walls for the
-            piston position).
+        frame: a frame dict (x, r, T, time; contacts / wall_contacts for the overlays, walls
+            for the piston position) or a live Simulation.
         size: (width, height) px. cmap: matplotlib colormap name.
         T_range: (T_min, T_max) K of the colour bar; default: the frame's ``T_range`` (the
             scene's cold and hot temperatures) or the frame's own range.
@@ -196,6 +196,8 @@ def thermal_map(frame: dict, size=(1280, 720), cmap: str = "inferno", T_range=No
     """
     from PIL import Image, ImageDraw
 
+    if not isinstance(frame, dict):  # a live Simulation
+        frame = frame_of(frame)
     lut = colormap_lut(cmap)
     x, r, T = np.asarray(frame["x"]), np.asarray(frame["r"]), np.asarray(frame["T"])
     W_box, H_box = _box_of(frame, box)

@@ -1,0 +1,281 @@
+"""Width-averaged temperature profiles and the 1-D effective-medium (EMA) slab fit.
+
+The paper compares its beds with a homogeneous slab of one effective diffusivity (Vargas &
+McCarthy, AIChE J. 47(5):1052, 2001, doi:10.1002/aic.690470511, Fig. 4): a slab 0 <= y <= H,
+initially at T0, its bottom stepped to T_h at t = 0, its top insulated. With
+theta = (T - T_h) / (T0 - T_h) and xi = 1 - y/H (Carslaw & Jaeger, *Conduction of Heat in
+Solids*, 1959, sect. 3.3 and 3.10):
+
+* fixed bottom temperature (Dirichlet):
+  theta = sum_n 4 / ((2n+1) pi) sin(lambda_n y/H) exp(-lambda_n^2 alpha t / H^2),
+  lambda_n = (2n+1) pi / 2; for alpha t / H^2 < 0.05 the image (erfc) series is used instead;
+* finite wall conductance (Robin, lambda tan lambda = Bi):
+  theta = sum_n 4 sin(lambda_n) / (2 lambda_n + sin 2 lambda_n) cos(lambda_n xi)
+  exp(-lambda_n^2 alpha t / H^2).
+
+A Dirichlet fit to a bed heated through a finite wall conductance biases alpha low (physics
+notes, section 5): fit (alpha, Bi) together (``robin=True``). k_eff = alpha phi rho c with phi the
+measured solid (area) fraction of the bed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def _segment_below(h, yc, r):
+    """Area (m^2) of the disks (centre yc, radius r) below the line y = h."""
+    d = np.clip((h - yc) / r, -1.0, 1.0)
+    return r * r * (np.pi - np.arccos(d) + d * np.sqrt(1.0 - d * d))
+
+
+def profile(frame: dict, bin_height: float | None = None, width: float | None = None,
+            height: float | None = None) -> dict:
+    """Width-averaged temperature against height.
+
+    Args:
+        frame: x (N,2) m, r (N,) m, T (N,) K (a run-file frame or :func:`~tpd_taichi.render.frame_of`).
+        bin_height: bin size (m); default one mean particle diameter.
+        width: box width (m) for the solid fraction; default the frame's box or extent.
+        height: top of the binned region (m); default the top of the highest particle.
+
+    Returns: dict with ``y`` (bin centres, m), ``T`` (mean of the particle centres in each
+    bin, K; NaN for empty bins), ``count``, ``phi`` (solid area fraction per bin), ``edges``.
+    """
+    x, r, T = np.asarray(frame["x"]), np.asarray(frame["r"]), np.asarray(frame["T"])
+    dy = bin_height or 2.0 * float(r.mean())
+    top = height if height is not None else float((x[:, 1] + r).max())
+    W = width or (frame.get("box") or (float((x[:, 0] + r).max()),))[0]
+    edges = np.arange(0.0, top + dy * 1e-9, dy)
+    if edges[-1] < top - 1e-12:
+        edges = np.append(edges, top)
+    k = np.clip(np.digitize(x[:, 1], edges) - 1, 0, len(edges) - 2)
+    nb = len(edges) - 1
+    cnt = np.bincount(k, minlength=nb)
+    s = np.bincount(k, weights=T, minlength=nb)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        Tm = np.where(cnt > 0, s / np.maximum(cnt, 1), np.nan)
+    area = _segment_below(edges[None, 1:], x[:, 1:2], r[:, None]) - \
+        _segment_below(edges[None, :-1], x[:, 1:2], r[:, None])
+    phi = area.sum(axis=0) / (W * np.diff(edges))
+    return dict(y=0.5 * (edges[1:] + edges[:-1]), T=Tm, count=cnt, phi=phi, edges=edges)
+
+
+def front(frame: dict, T_front: float, columns: int | None = None,
+          width: float | None = None) -> dict:
+    """Lateral profile of the thermal front: in each vertical column, the height of the
+    highest particle at or above T_front (heating from below). Returns x (column centres),
+    height (m, NaN where no particle reached T_front), and the spread (std) of the heights."""
+    x, r, T = np.asarray(frame["x"]), np.asarray(frame["r"]), np.asarray(frame["T"])
+    W = width or (frame.get("box") or (float((x[:, 0] + r).max()),))[0]
+    nc = columns or max(int(W / (2.0 * r.mean())), 1)
+    col = np.clip((x[:, 0] / W * nc).astype(int), 0, nc - 1)
+    h = np.full(nc, np.nan)
+    hot = T >= T_front
+    for c in range(nc):
+        m = hot & (col == c)
+        if m.any():
+            h[c] = x[m, 1].max()
+    xc = (np.arange(nc) + 0.5) * W / nc
+    ok = np.isfinite(h)
+    return dict(x=xc, height=h, spread=float(np.std(h[ok])) if ok.any() else math.nan,
+                mean=float(np.mean(h[ok])) if ok.any() else math.nan)
+
+
+def robin_eigenvalues(bi: float, n: int) -> np.ndarray:
+    """First n roots of lambda tan(lambda) = Bi (one in each (k pi, k pi + pi/2))."""
+    from scipy.optimize import brentq
+
+    out = np.empty(n)
+    for k in range(n):
+        lo, hi = k * math.pi + 1e-12, k * math.pi + math.pi / 2 - 1e-12
+        out[k] = brentq(lambda lam: lam * math.sin(lam) - bi * math.cos(lam), lo, hi)
+    return out
+
+
+def slab_theta(y, t, alpha: float, H: float, bi: float | None = None, terms: int = 200):
+    """theta(y, t) of the slab (see the module docstring); y (m) and t (s) broadcast.
+
+    bi None: fixed bottom temperature; a number: Robin bottom with lambda tan lambda = bi.
+    """
+    y, t = np.broadcast_arrays(np.asarray(y, float), np.asarray(t, float))
+    tau = alpha * np.maximum(t, 0.0) / H ** 2
+    out = np.empty(y.shape)
+    if bi is None:
+        short = tau < 0.05
+        if short.any():  # images of the semi-infinite solution, insulated top at y = H
+            from scipy.special import erfc
+
+            s = 2.0 * np.sqrt(alpha * np.maximum(t[short], 1e-300))
+            th = np.ones(s.shape)
+            for k in range(4):
+                sign = (-1) ** k
+                th -= sign * (erfc((2 * k * H + y[short]) / s) +
+                              erfc((2 * (k + 1) * H - y[short]) / s))
+            out[short] = np.where(t[short] > 0, th, 1.0)
+        lng = ~short
+        if lng.any():
+            n = np.arange(terms)
+            lam = (2 * n + 1) * np.pi / 2
+            c = 4.0 / ((2 * n + 1) * np.pi)
+            out[lng] = (c * np.sin(np.outer(y[lng] / H, lam)) *
+                        np.exp(-np.outer(tau[lng], lam ** 2))).sum(axis=1)
+        return out
+    lam = robin_eigenvalues(bi, terms)
+    c = 4.0 * np.sin(lam) / (2 * lam + np.sin(2 * lam))
+    xi = 1.0 - y / H
+    return (c * np.cos(np.outer(xi.ravel(), lam)) *
+            np.exp(-np.outer(tau.ravel(), lam ** 2))).sum(axis=1).reshape(y.shape)
+
+
+@dataclass
+class EmaFit:
+    """Result of :func:`fit_ema`: alpha (m^2/s) with its standard error, Bi (Robin fits),
+    k_eff = alpha phi rho c (W/(m K)) and the residuals (theta units)."""
+
+    alpha: float
+    alpha_err: float
+    bi: float | None
+    bi_err: float | None
+    k_eff: float | None
+    k_eff_err: float | None
+    residual_rms: float
+    residuals: np.ndarray
+    H: float
+    phi: float | None
+
+    def summary(self) -> str:
+        s = f"alpha = {self.alpha:.5g} +- {self.alpha_err:.2g} m^2/s"
+        if self.bi is not None:
+            s += f", Bi_w = {self.bi:.4g} +- {self.bi_err:.2g}"
+        if self.k_eff is not None:
+            s += f", k_eff = {self.k_eff:.5g} +- {self.k_eff_err:.2g} W/(m K) (phi = {self.phi:.4f})"
+        return s + f", residual rms = {self.residual_rms:.3g} (theta)"
+
+
+def fit_ema(y, t, theta, H: float, robin: bool = False, alpha0: float | None = None,
+            bi0: float = 10.0, rho_c: float | None = None, phi: float | None = None) -> EmaFit:
+    """Least-squares fit of the slab solution to theta(y_k, t_k) (flattened samples).
+
+    Args: y (m), t (s, since the step), theta (-): equal-length arrays (NaNs are dropped).
+    H: slab height (m). robin: fit (alpha, Bi) instead of alpha alone. alpha0: start value
+    (default from the mean penetration). rho_c: solid rho c (J/(m^3 K)) and phi: solid fraction,
+    for k_eff = alpha phi rho c.
+    """
+    from scipy.optimize import least_squares
+
+    y, t, th = (np.asarray(a, float).ravel() for a in (y, t, theta))
+    ok = np.isfinite(th) & (t > 0)
+    y, t, th = y[ok], t[ok], th[ok]
+    if len(th) < 3:
+        raise ValueError("fit_ema needs at least 3 finite samples at t > 0")
+    if alpha0 is None:
+        alpha0 = H ** 2 / (4.0 * float(np.median(t)))
+    la0 = math.log(alpha0)
+
+    def resid(p):
+        a = math.exp(p[0])
+        bi = math.exp(p[1]) if robin else None
+        return slab_theta(y, t, a, H, bi) - th
+
+    p0 = [la0, math.log(bi0)] if robin else [la0]
+    res = least_squares(resid, p0, x_scale="jac", xtol=1e-14, ftol=1e-14, gtol=1e-14)
+    r = res.fun
+    dof = max(len(r) - len(p0), 1)
+    s2 = float(r @ r) / dof
+    try:
+        cov = np.linalg.inv(res.jac.T @ res.jac) * s2
+        err = np.sqrt(np.diag(cov))
+    except np.linalg.LinAlgError:
+        err = np.full(len(p0), np.nan)
+    alpha = math.exp(res.x[0])
+    a_err = alpha * err[0]  # d alpha = alpha d ln alpha
+    bi = math.exp(res.x[1]) if robin else None
+    bi_err = bi * err[1] if robin else None
+    k = k_err = None
+    if rho_c is not None and phi is not None:
+        k = alpha * phi * rho_c
+        k_err = a_err * phi * rho_c
+    return EmaFit(alpha, a_err, bi, bi_err, k, k_err, math.sqrt(float(r @ r) / len(r)), r, H,
+                  phi)
+
+
+def fit_run(path, frames: str = "1:", robin: bool = False, bin_height: float | None = None):
+    """Fit the EMA slab to the heat-stage frames of a run file.
+
+    The step time is the bottom wall's switch-on on the heat clock; theta uses the scene's
+    initial temperature and the bottom wall temperature; H is the bed height (top of the
+    highest particle) and phi its solid fraction. Returns (EmaFit, data) with data holding the
+    per-frame profiles used.
+    """
+    from .io import frame_count, read_frame, run_context
+    from .render import parse_frames
+
+    ctx = run_context(path)
+    sc = ctx["scene"]
+    bottom = sc.get("walls", {}).get("bottom", {})
+    if bottom.get("thermal") != "fixed":
+        raise ValueError(f"{path}: the bottom wall is not a fixed-temperature wall; nothing "
+                         "to fit")
+    T_h = float(bottom["temperature"])
+    on_at = float(bottom.get("on_at", 0.0))
+    T0 = float(sc["particles"].get("initial_temperature", 300.0))
+    mat = sc["materials"][sc["particles"]["material"]]
+    rho_c = float(mat["density"]) * float(mat["heat_capacity"])
+    idx = parse_frames(frames, frame_count(path))
+    ys, ts, ths, profs = [], [], [], []
+    H = phi = None
+    for k in idx:
+        fr = read_frame(path, k)
+        t = float(fr.get("heat_time", 0.0)) - on_at
+        if fr.get("stage") is None or t <= 0:
+            continue
+        pr = profile(fr, bin_height, width=ctx["box"][0])
+        if H is None:
+            H = float(pr["edges"][-1])
+            x, r = fr["x"], fr["r"]
+            phi = float(np.pi * np.sum(r ** 2) / (ctx["box"][0] * H))
+        ok = pr["count"] > 0
+        ys.append(pr["y"][ok])
+        ts.append(np.full(ok.sum(), t))
+        ths.append((pr["T"][ok] - T_h) / (T0 - T_h))
+        profs.append(dict(t=t, **pr))
+    if not profs:
+        raise ValueError(f"{path}: no heated frames in the selection {frames!r}")
+    fit = fit_ema(np.concatenate(ys), np.concatenate(ts), np.concatenate(ths), H, robin=robin,
+                  rho_c=rho_c, phi=phi)
+    return fit, dict(profiles=profs, T0=T0, T_h=T_h, H=H, phi=phi)
+
+
+def plot_profiles(fit: EmaFit, data: dict, path, svg: bool = False):
+    """Figure 4 style: width-averaged T against height at several times, simulation as
+    symbols, the fitted slab solution as lines. Writes PNG (and SVG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=120)
+    T0, Th, H = data["T0"], data["T_h"], data["H"]
+    yy = np.linspace(0, H, 200)
+    colors = plt.cm.viridis(np.linspace(0, 0.9, len(data["profiles"])))
+    for pr, c in zip(data["profiles"], colors):
+        ax.plot(pr["y"] * 1e3, pr["T"], "o", ms=3.5, color=c, label=f"t = {pr['t']:.4g} s")
+        th = slab_theta(yy, np.full_like(yy, pr["t"]), fit.alpha, H, fit.bi)
+        ax.plot(yy * 1e3, Th + th * (T0 - Th), "-", color=c, lw=1)
+    ax.set_xlabel("height above the heated wall y (mm)")
+    ax.set_ylabel("width-averaged temperature (K)")
+    ax.set_title("EMA slab fit: " + fit.summary().replace(", k_eff", "\nk_eff"), fontsize=8)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    out = [str(path)]
+    fig.savefig(path)
+    if svg:
+        svgp = str(path).rsplit(".", 1)[0] + ".svg"
+        fig.savefig(svgp)
+        out.append(svgp)
+    plt.close(fig)
+    return out
