@@ -72,7 +72,6 @@ class Engine:
         self.max_overlap = float(max_overlap)
         self.skin = float(skin)
         nm = pair["E"].shape[0]
-        vec = ti.types.vector(2, ti.f64)
         self.x = ti.Vector.field(2, ti.f64, n)      # position (m)
         self.v = ti.Vector.field(2, ti.f64, n)      # velocity (m/s)
         self.f = ti.Vector.field(2, ti.f64, n)      # force incl. gravity (N)
@@ -142,7 +141,6 @@ class Engine:
                           ("mu", self.wmu), ("c", self.wc), ("kh", self.wkh)):
             fld.from_numpy(np.asarray(wall[name], np.float64))
         self.wall_pos.from_numpy(np.array([0.0, width, 0.0, height]))
-        self._vec = vec
         self.nl.build(self.x, self.r)
 
     # ------------------------------------------------------------------ contact geometry

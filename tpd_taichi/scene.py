@@ -270,10 +270,6 @@ class Stage:
     frames: int
     series_every: int
 
-    @property
-    def heats(self) -> bool:
-        return self.kind == "heat"
-
 
 @dataclass(frozen=True)
 class Scene:

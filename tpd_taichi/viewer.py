@@ -71,6 +71,7 @@ class Viewer:
         self.t0 = time.perf_counter()
         self.exit_at_end = exit_at_end
         self.heating = False
+        self._save = False
         self._pos = None
         self._radius = max(float(np.mean(sim.bed.r)) * self.scale_px, 1.0)
 
@@ -149,7 +150,7 @@ class Viewer:
                  f"{' slow' if self.delay else ''}{'  PAUSED' if self.paused else ''}   "
                  f"{fps:.0f} fps", pos=(0.01, 0.99), font_size=16, color=0x000000)
         target = None
-        if getattr(self, "_save", False):
+        if self._save:
             self.save_dir.mkdir(parents=True, exist_ok=True)
             target = str(self.save_dir / f"view_{self.saved:05d}.png")
             self.saved += 1
