@@ -98,7 +98,8 @@ def rasterize(canvas: np.ndarray, centers_px: np.ndarray, radii_px: np.ndarray,
               colors: np.ndarray) -> None:
     """Fill disks into canvas (H, W) uint32 (RGBA words, see :func:`pack_rgb`) in place.
 
-    Each disk is stamped at its nearest pixel with a mask for its radius rounded to 1/4 px
+    Each disk is stamped at its nearest pixel with a mask for its radius (plus 0.35 px, so that
+    touching disks leave no seams) rounded to 1/4 px
     (one mask per distinct rounded radius, so a bed costs a few flat fancy-indexed writes); a
     pixel is inside when its centre lies within the radius, and every disk keeps at least its
     centre pixel.
@@ -109,7 +110,8 @@ def rasterize(canvas: np.ndarray, centers_px: np.ndarray, radii_px: np.ndarray,
     flat = canvas.reshape(-1)
     cx = np.floor(centers_px[:, 0]).astype(np.int64)
     cy = np.floor(centers_px[:, 1]).astype(np.int64)
-    rq = np.maximum(np.round(np.asarray(radii_px) * 4.0) / 4.0, 0.5)
+    # +0.35 px: touching disks a few pixels wide would otherwise leave background seams
+    rq = np.maximum(np.round((np.asarray(radii_px) + 0.35) * 4.0) / 4.0, 0.5)
     for rad in np.unique(rq):
         sel = np.flatnonzero(rq == rad)
         R = int(math.ceil(rad))
