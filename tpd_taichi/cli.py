@@ -1,6 +1,6 @@
 """Command line: ``tpd run``, ``tpd validate``, ``tpd info``.
 
-Exit codes: 0 done, 2 bad input (scene, arguments, files), 3 simulation failure.
+Exit codes: 0 done, 2 bad input (scene, arguments, files), 3 simulation failure, 130 interrupted.
 """
 
 from __future__ import annotations
@@ -61,6 +61,15 @@ def cmd_run(a) -> int:
                  "later with `tpd render RUN.h5`")
             return EXIT_INPUT
 
+    frames_dir = None
+    if a.frames:  # checked before anything is written
+        frames_dir = (root if out is not None else
+                      Path(scene.output["directory"]) / scene.name) / "frames"
+        old = sorted(frames_dir.glob("thermal_*.png")) if frames_dir.is_dir() else []
+        if old and not a.force:
+            _err(f"{frames_dir} already holds {len(old)} thermal_*.png; pass --force")
+            return EXIT_INPUT
+
     log = (lambda *m: None) if a.quiet else (lambda *m: print(*m, file=sys.stderr))
     log(f"tpd {__version__}: scene {scene.name} ({scene_path})")
     t0 = time.perf_counter()
@@ -74,17 +83,17 @@ def cmd_run(a) -> int:
 
                 viewer = Viewer(sim, exit_at_end=True)
                 sim.on_tick(viewer.tick)
-            if a.frames:
-                frames_dir = (root if out is not None else
-                              Path(scene.output["directory"]) / scene.name) / "frames"
-                _render_while_running(sim, frames_dir, a.force)
+            if frames_dir is not None:
+                _render_while_running(sim, frames_dir)
             log(f"  {sim.n} particles, dt_mech = {sim.dt_mech:.3g} s "
                 f"({sim.checks['dt_mech_over_rayleigh']:.2f} of the Rayleigh time), arch {sim.arch}")
             try:
                 sim.run()
             except KeyboardInterrupt:
                 if not a.view:
-                    raise
+                    _err("interrupted" + (f"; partial run file (status 'interrupted'): {out}"
+                                          if out is not None else ""))
+                    return 130
                 log("viewer closed: run interrupted")
     except SceneError as e:
         _err(str(e))
@@ -110,19 +119,16 @@ def cmd_run(a) -> int:
         print(f"done in {wall:.1f} s wall, {sim.steps} steps, "
               f"{sim.n * sim.steps / wall:.3g} particle-steps/s", file=sys.stderr)
     print(f"output: {out}" if out is not None else "output: none (--no-output)")
-    if a.frames:
+    if frames_dir is not None:
         print(f"frames: {frames_dir}")
     return EXIT_OK
 
 
-def _render_while_running(sim, folder: Path, force: bool) -> None:
+def _render_while_running(sim, folder: Path) -> None:
     """Write a thermal map PNG of every frame as the run produces it."""
-    from .render import RenderError, frame_of, thermal_map, write_png
+    from .render import frame_of, thermal_map, write_png
 
     folder.mkdir(parents=True, exist_ok=True)
-    old = sorted(folder.glob("thermal_*.png"))
-    if old and not force:
-        raise RenderError(f"{folder} already holds {len(old)} thermal_*.png; pass --force")
     count = [0]
 
     def cb(s, frame):
