@@ -247,6 +247,50 @@ def cmd_analyze(a) -> int:
     return EXIT_OK
 
 
+def cmd_sweep(a) -> int:
+    from .sweep import parse_set, plot_slope, run_sweep
+
+    try:
+        scene = load_scene(a.scene)
+        sets = parse_set(a.set) if a.set else dict(scene.sweep.get("set", {}))
+        seeds = a.seeds or int(scene.sweep.get("seeds", 1))
+        if not sets:
+            raise ValueError("nothing to sweep: give --set KEY=V1,V2,... or a [sweep] table")
+        for key, vals in sets.items():  # every case must be a valid scene before any runs
+            for v in vals:
+                scene.replace(**{key: v})
+    except SceneError as e:
+        _err(str(e))
+        return EXIT_INPUT
+    except ValueError as e:
+        _err(str(e))
+        return EXIT_INPUT
+    out_dir = Path(a.output) if a.output else Path(scene.output["directory"]) / f"{scene.name}_sweep"
+
+    def progress(r):
+        if not a.quiet:
+            tag = "FAILED " + r["error"] if "error" in r else f"k_eff = {r['k_eff']:.5g} W/(m K)"
+            print(f"  {r['id']}: {tag}", file=sys.stderr, flush=True)
+
+    res = run_sweep(a.scene, sets, seeds, out_dir, workers=a.workers, scheduler=a.scheduler,
+                    robin=not a.dirichlet, progress=progress)
+    if res["skipped"]:
+        print(f"  {len(res['skipped'])} finished case(s) skipped (results kept)", file=sys.stderr)
+    for r in res["results"]:
+        print(f"{r['id']}: load {r['load_N']:.4g} N, k_eff = {r['k_eff']:.5g} +- "
+              f"{r['k_eff_err']:.2g} W/(m K), alpha = {r['alpha']:.4g} m^2/s")
+    if res["slope"]:
+        sl = res["slope"]
+        print(f"load exponent: {sl['slope']:.4f}, {int(sl['confidence'] * 100)} % interval "
+              f"[{sl['ci'][0]:.4f}, {sl['ci'][1]:.4f}] ({sl['n']} cases; Hertz alone: 1/3)")
+        files = plot_slope(res["results"], sl, out_dir / "k_eff_vs_load.png", svg=a.svg)
+        print(f"output: {', '.join(files)}")
+    print(f"cases in {out_dir}")
+    for r in res["failed"]:
+        _err(f"case {r['id']} failed: {r['error']}")
+    return EXIT_SIM if res["failed"] else EXIT_OK
+
+
 def cmd_reference(a) -> int:
     from .scene import reference_markdown
 
@@ -315,6 +359,21 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--svg", action="store_true", help="also write an SVG")
     an.add_argument("--force", action="store_true", help="overwrite an existing plot")
     an.set_defaults(func=cmd_analyze)
+    sw = sub.add_parser("sweep", help="run a parameter sweep and fit k_eff against load (Fig. 6)")
+    sw.add_argument("scene")
+    sw.add_argument("--set", action="append", metavar="KEY=V1,V2,...",
+                    help="dotted scene key and its values (repeatable); default: the scene's "
+                    "[sweep] table")
+    sw.add_argument("--seeds", type=int, help="seeds per combination (default 1 or [sweep])")
+    sw.add_argument("--workers", type=int, help="local processes (default: one per core)")
+    sw.add_argument("--scheduler", metavar="ADDRESS",
+                    help="run the cases on a dask.distributed scheduler instead")
+    sw.add_argument("--dirichlet", action="store_true",
+                    help="fit with a fixed bottom temperature (default: Robin, alpha and Bi_w)")
+    sw.add_argument("-o", "--output", metavar="DIR")
+    sw.add_argument("--svg", action="store_true")
+    sw.add_argument("--quiet", action="store_true")
+    sw.set_defaults(func=cmd_sweep)
     sr = sub.add_parser("scene-reference", help="print the scene file reference (Markdown)")
     sr.set_defaults(func=cmd_reference)
     return p

@@ -195,6 +195,12 @@ TOP_KEYS = {
                    "m/s^2", ge=0),
 }
 
+SWEEP_KEYS = {
+    "seeds": Key("int", "tpd sweep: seeds per value combination", 1, ge=1),
+    "set": Key("str", "tpd sweep: table of dotted scene keys to value lists, e.g. "
+               "\"walls.top.load_kg\" = [1, 3, 10]", None),
+}
+
 TABLES = {
     "": TOP_KEYS, "particles": PARTICLE_KEYS, "particles.generate": GENERATE_KEYS,
     "box": BOX_KEYS, "contact": CONTACT_KEYS, "neighbors": NEIGHBOR_KEYS, "time": TIME_KEYS,
@@ -290,6 +296,7 @@ class Scene:
     output: dict
     source: str | None = None
     resolved: dict = field(default_factory=dict, repr=False)
+    sweep: dict = field(default_factory=dict)
 
     @staticmethod
     def from_dict(d: dict, source: str | None = None, base_dir: str | None = None) -> "Scene":
@@ -474,7 +481,7 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
         raise SceneError([f"{source}: expected a table at the top level"])
     d = copy.deepcopy(d)
     subtables = ("materials", "particles", "box", "walls", "contact", "neighbors", "time",
-                 "stages", "output")
+                 "stages", "output", "sweep")
     top = ck.table("", d, TOP_KEYS, subtables)
     if top["name"] is None:
         top["name"] = Path(source).stem if source != "<dict>" else "scene"
@@ -584,6 +591,21 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
     tvals = ck.table("time", d.get("time"), TIME_KEYS)
     ovals = ck.table("output", d.get("output"), OUTPUT_KEYS)
 
+    # sweep (used by `tpd sweep`): {"seeds": n, "set": {"dotted.key": [values]}}
+    sweep = d.get("sweep") or {}
+    if not isinstance(sweep, dict):
+        ck.err("sweep", f"expected a table with 'set' and 'seeds', got {sweep!r}")
+        sweep = {}
+    for k in sweep:
+        if k not in ("set", "seeds"):
+            ck.unknown("sweep", k, ("set", "seeds"))
+    if "seeds" in sweep and (isinstance(sweep["seeds"], bool) or
+                             not isinstance(sweep["seeds"], int) or sweep["seeds"] < 1):
+        ck.err("sweep.seeds", f"got {sweep['seeds']!r}; expected an integer >= 1")
+    for k, v in (sweep.get("set") or {}).items():
+        if not isinstance(v, list) or not v:
+            ck.err(f"sweep.set.{k}", f"got {v!r}; expected a non-empty list of values")
+
     # stages
     sraw = d.get("stages")
     stages = []
@@ -624,6 +646,8 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
     resolved["time"] = tvals
     resolved["stages"] = resolved_stages
     resolved["output"] = ovals
+    if sweep:
+        resolved["sweep"] = sweep
     return Scene(name=top["name"], dimension=top["dimension"], seed=top["seed"],
                  gravity=top["gravity"], materials=materials,
                  particles=Particles(material=pm, length=pvals["length"],
@@ -632,7 +656,8 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
                                      initial_temperature=pvals["initial_temperature"],
                                      generate=Generate(**gvals)),
                  box=bvals, walls=walls, contact=cvals, neighbors=nvals, time=tvals,
-                 stages=tuple(stages), output=ovals, source=source, resolved=resolved)
+                 stages=tuple(stages), output=ovals, source=source, resolved=resolved,
+                 sweep=sweep)
 
 
 # --------------------------------------------------------------------------------------------
@@ -653,7 +678,7 @@ def reference_markdown() -> str:
                  WALL_KEYS),
                 ("[contact]", "contact", CONTACT_KEYS), ("[neighbors]", "neighbors", NEIGHBOR_KEYS),
                 ("[time]", "time", TIME_KEYS), ("[[stages]]", "stages[n]", STAGE_KEYS),
-                ("[output]", "output", OUTPUT_KEYS)]
+                ("[output]", "output", OUTPUT_KEYS), ("[sweep]", "sweep", SWEEP_KEYS)]
     for title, _, keys in sections:
         lines += [f"## {title}", "", "| key | unit | default | meaning |", "|---|---|---|---|"]
         for k, spec in keys.items():
