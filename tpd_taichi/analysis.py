@@ -253,11 +253,7 @@ def fit_run(path, frames: str = "1:", robin: bool = False, bin_height: float | N
 def plot_profiles(fit: EmaFit, data: dict, path, svg: bool = False):
     """Figure 4 style: width-averaged T against height at several times, simulation as
     symbols, the fitted slab solution as lines. Writes PNG (and SVG)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=120)
     T0, Th, H = data["T0"], data["T_h"], data["H"]
     yy = np.linspace(0, H, 200)
@@ -270,12 +266,26 @@ def plot_profiles(fit: EmaFit, data: dict, path, svg: bool = False):
     ax.set_ylabel("width-averaged temperature (K)")
     ax.set_title("EMA slab fit: " + fit.summary().replace(", k_eff", "\nk_eff"), fontsize=8)
     ax.legend(fontsize=7)
+    return save_figure(fig, path, svg)
+
+
+def pyplot():
+    """matplotlib.pyplot on the headless Agg backend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig, path, svg: bool = False) -> list[str]:
+    """Write a figure as PNG (and SVG next to it on request), close it, return the paths."""
     fig.tight_layout()
     out = [str(path)]
     fig.savefig(path)
     if svg:
-        svgp = str(path).rsplit(".", 1)[0] + ".svg"
-        fig.savefig(svgp)
-        out.append(svgp)
-    plt.close(fig)
+        out.append(str(path).rsplit(".", 1)[0] + ".svg")
+        fig.savefig(out[-1])
+    pyplot().close(fig)
     return out

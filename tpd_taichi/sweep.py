@@ -169,11 +169,9 @@ def load_slope(load, k, confidence: float = 0.95) -> dict:
 def plot_slope(results: list[dict], slope: dict, path, svg: bool = False) -> list[str]:
     """Figure 6 style: k_eff against load on log-log axes, the fitted slope with its interval
     and the Hertz 1/3 line through the data's centre."""
-    import matplotlib
+    from .analysis import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     F = np.array([r["load_N"] for r in results])
     k = np.array([r["k_eff"] for r in results])
     ke = np.array([r.get("k_eff_err") or 0.0 for r in results])
@@ -189,12 +187,4 @@ def plot_slope(results: list[dict], slope: dict, path, svg: bool = False) -> lis
     ax.set_xlabel("load on the piston (N)")
     ax.set_ylabel("k_eff (W/(m K))")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    out = [str(path)]
-    if svg:
-        p2 = str(path).rsplit(".", 1)[0] + ".svg"
-        fig.savefig(p2)
-        out.append(p2)
-    plt.close(fig)
-    return out
+    return save_figure(fig, path, svg)
