@@ -126,13 +126,14 @@ def cmd_run(a) -> int:
 
 def _render_while_running(sim, folder: Path) -> None:
     """Write a thermal map PNG of every frame as the run produces it."""
-    from .render import frame_of, thermal_map, write_png
+    from .render import thermal_map, write_png
 
     folder.mkdir(parents=True, exist_ok=True)
     count = [0]
 
-    def cb(s, frame):
-        write_png(thermal_map(frame_of(s)), folder / f"thermal_{count[0]:05d}.png")
+    def cb(s, frame):  # the frame already holds x, T, contacts: add what a picture needs
+        pic = dict(frame, r=s.bed.r, box=(s.bed.width, s.bed.height), T_range=s.T_bounds)
+        write_png(thermal_map(pic), folder / f"thermal_{count[0]:05d}.png")
         count[0] += 1
 
     sim.on_frame(cb)

@@ -465,6 +465,8 @@ def render_run(path, frames: str = ":", what: str = "thermal", movie=None, fps: 
         raise RenderError(f"{path}: cannot read the run file: {e}") from None
     except ValueError as e:
         raise RenderError(str(e)) from None
+    if what == "panel" and movie is not None:
+        raise RenderError("--what panel makes one image; drop --movie")
     out_dir = Path(out_dir) if out_dir else path.parent / "frames"
     kw = dict(size=size, cmap=cmap, T_range=ctx["T_range"], box=ctx["box"],
               chains=what == "chains", flux=what == "flux", flux_cell=flux_cell)
@@ -487,41 +489,34 @@ def render_run(path, frames: str = ":", what: str = "thermal", movie=None, fps: 
         bar = tqdm(total=len(idx), desc="render", unit="frame")
     if what == "panel":
         t0 = time.perf_counter()
-        fr = [read_frame(path, k) for k in idx]
-        kw.pop("chains"), kw.pop("flux")
-        img = panel(fr, size=size, cmap=cmap, T_range=ctx["T_range"], box=ctx["box"])
-        t_r += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        if movie is not None:
-            raise RenderError("--what panel makes one image; drop --movie")
+        img = panel([read_frame(path, k) for k in idx], size=size, cmap=cmap,
+                    T_range=ctx["T_range"], box=ctx["box"])
+        t1 = time.perf_counter()
         written.append(write_png(img, targets[0]))
-        t_e += time.perf_counter() - t0
-    elif movie is not None:
-        Path(movie).parent.mkdir(parents=True, exist_ok=True)
-        writer, mpath, note = movie_writer(movie, fps)
+        t_r, t_e = t1 - t0, time.perf_counter() - t1
+    else:
+        writer = None
+        if movie is not None:
+            Path(movie).parent.mkdir(parents=True, exist_ok=True)
+            writer, mpath, note = movie_writer(movie, fps)
         try:
-            for k in idx:
+            for n, k in enumerate(idx):
                 t0 = time.perf_counter()
                 img = thermal_map(read_frame(path, k), **kw)
                 t1 = time.perf_counter()
-                writer.append_data(img)
+                if writer is not None:
+                    writer.append_data(img)
+                else:
+                    written.append(write_png(img, targets[n]))
                 t_e += time.perf_counter() - t1
                 t_r += t1 - t0
                 if bar:
                     bar.update(1)
         finally:
-            writer.close()
-        written.append(mpath)
-    else:
-        for k, target in zip(idx, targets):
-            t0 = time.perf_counter()
-            img = thermal_map(read_frame(path, k), **kw)
-            t1 = time.perf_counter()
-            written.append(write_png(img, target))
-            t_e += time.perf_counter() - t1
-            t_r += t1 - t0
-            if bar:
-                bar.update(1)
+            if writer is not None:
+                writer.close()
+        if writer is not None:
+            written.append(mpath)
     if bar:
         bar.close()
     return dict(files=written, note=note, seconds_raster=t_r, seconds_encode=t_e, frames=idx)
