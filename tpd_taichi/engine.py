@@ -12,8 +12,8 @@ Order of operations of one coupled step (velocity Verlet, dt = dt_mech):
 4. ``kick``: v += dt/2 F/m, omega += dt/2 tau/I, explicit T += dt Q / C (heating stages only);
    the piston servo updates its speed from the force error.
 
-A frozen heat stage compiles the touching pairs once into a CSR network (j, H) and then runs
-``frozen_step`` only: T_new = T + dt/C (sum_j H (T_j - T) + wall terms), no search, no forces.
+A frozen heat stage compiles the touching pairs once into a CSR network (j, H) and then only
+integrates the temperatures on it (no search, no forces): see :mod:`tpd_taichi.thermal`.
 
 Walls: left x = 0, right x = width, bottom y = 0, top y = y_top (a fixed wall or the piston);
 normals point into the bed. A wall contact uses the same laws with R* = r_i and m* = m_i.
@@ -28,18 +28,18 @@ from . import conduction
 from .contact import (contact_radius_scaled, damping_restitution, hertz_from_radius,
                       tangential_mindlin)
 from .neighbors import NeighborList
+from .thermal import FrozenNetwork
 
 WALL_NORMALS = ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))  # left, right, bottom, top
 TOP = 3
 # A parallel Taichi launch costs about 100 us on the 2-core CI machine (thread wake-up), more
 # than a whole serial step of a 20k bed's frozen heat pass; measured in bench/throughput.py.
 # Beds below these sizes run many steps per launch in one serial loop, larger ones one parallel
-# launch per step (coupled) or per FROZEN_UNROLL passes (frozen).
+# launch per step (coupled) or per thermal.FROZEN_UNROLL passes (frozen).
 PARALLEL_MIN = 50000          # coupled DEM: parallel wins clearly at 100k (1.5-2.1e7 vs
                               # 1.05e7); at 20k it ranges 0.8-1.8e7 with thread wake-up jitter
                               # against a steady 1.1-1.4e7 serial
 FROZEN_PARALLEL_MIN = 200000  # frozen heat: serial passes still win at 100k on 2 cores
-FROZEN_UNROLL = 16            # frozen passes per parallel launch (even)
 
 # failure codes written by kernels: code * (n + 1) + particle
 FAIL_NAN, FAIL_OVERLAP, FAIL_LEFT_BOX = 1, 2, 3
@@ -78,7 +78,6 @@ class Engine:
         self.omega = ti.field(ti.f64, n)            # angular velocity about z (rad/s)
         self.tau = ti.field(ti.f64, n)              # torque (N m)
         self.T = ti.field(ti.f64, n)                # temperature (K)
-        self.T2 = ti.field(ti.f64, n)               # frozen-step ping-pong buffer (K)
         self.Q = ti.field(ti.f64, n)                # net heat flow into the particle (W)
         self.r = ti.field(ti.f64, n)                # radius (m)
         self.m = ti.field(ti.f64, n)                # mass (kg)
@@ -114,14 +113,13 @@ class Engine:
         self.fail_step = ti.field(ti.i64, ())
         self.step_no = ti.field(ti.i64, ())         # coupled steps done (the failure clock)
         self.damping = ti.field(ti.f64, ())         # background viscous damping rate (1/s)
-        self.wall_Hsum = ti.field(ti.f64, n)        # frozen: sum of active wall H (W/K)
         self.parallel = n >= PARALLEL_MIN
         self.frozen_parallel = n >= FROZEN_PARALLEL_MIN
         self.always_rebuild = False  # benchmark: rebuild the cell list every step (no skin reuse)
         cell = 2.0 * float(np.max(r)) + self.skin if n else 1.0
         self.nl = NeighborList(max(n, 1), capacity, width, height, cell, self.skin, self.friction)
-        # frozen network (CSR), allocated by freeze()
-        self._frozen = None
+        # frozen network (CSR) and its integrators, built by freeze()
+        self.network = None
         self._contact_buf = None
 
         if n == 0:
@@ -451,87 +449,26 @@ class Engine:
         wH = ti.field(ti.f64, (n, 4))
         self._fill_network(f_off, fj, fH, wH)
         wall_H = wH.to_numpy()
-        self._frozen = (f_off, fj, fH, wH)
+        self.network = FrozenNetwork(self, f_off, fj, fH, wH, self.frozen_parallel)
         self.set_wall_heating(self.wall_on.to_numpy())
         return dict(offsets=off, j=fj.to_numpy()[:off[-1]], H=fH.to_numpy()[:off[-1]],
                     wall_H=wall_H)
 
-    @ti.func
-    def _frozen_pass(self, src: ti.template(), dst: ti.template(), dt, off: ti.template(),
-                     fj: ti.template(), fH: ti.template(), wH: ti.template()):
-        for i in range(self.n):
-            Ti = src[i]
-            q = 0.0
-            for c in range(off[i], off[i + 1]):
-                q += fH[c] * (src[fj[c]] - Ti)
-            if self.wall_Hsum[i] > 0.0:  # few particles touch an active wall
-                for w in ti.static(range(4)):
-                    if self.wall_on[w] and wH[i, w] > 0.0:
-                        qw = wH[i, w] * (self.wall_T[w] - Ti)
-                        q += qw
-                        ti.atomic_add(self.wall_energy[w], dt * qw)
-            dst[i] = Ti + dt * q * self.inv_C[i]
-
-    @ti.kernel
-    def _frozen_serial(self, dt: ti.f64, nsteps: ti.i32, off: ti.template(), fj: ti.template(),
-                       fH: ti.template(), wH: ti.template()):
-        ti.loop_config(serialize=True)
-        for s in range(nsteps // 2):
-            self._frozen_pass(self.T, self.T2, dt, off, fj, fH, wH)
-            self._frozen_pass(self.T2, self.T, dt, off, fj, fH, wH)
-
-    @ti.kernel
-    def _frozen_parallel(self, dt: ti.f64, off: ti.template(), fj: ti.template(),
-                         fH: ti.template(), wH: ti.template()):
-        for _ in ti.static(range(FROZEN_UNROLL // 2)):  # one launch, many parallel passes
-            self._frozen_pass(self.T, self.T2, dt, off, fj, fH, wH)
-            self._frozen_pass(self.T2, self.T, dt, off, fj, fH, wH)
-
-    @ti.kernel
-    def _frozen_one(self, dt: ti.f64, off: ti.template(), fj: ti.template(),
-                    fH: ti.template(), wH: ti.template()):
-        self._frozen_pass(self.T, self.T2, dt, off, fj, fH, wH)
-
     def set_wall_heating(self, active) -> None:
         """Switch walls' heat flow on (active: 4 bools); updates the frozen wall sums."""
         self.wall_on.from_numpy(np.asarray(active, np.int32))
-        if self._frozen is not None:
-            wH = self._frozen[3].to_numpy()
-            self.wall_Hsum.from_numpy((wH * np.asarray(active, bool)[None, :]).sum(axis=1))
+        if self.network is not None:
+            self.network.set_wall_heating(active)
 
     def frozen_steps(self, dt: float, nsteps: int) -> None:
-        """nsteps explicit Euler steps of the frozen network (T ends in self.T)."""
-        off, fj, fH, wH = self._frozen
-        k = 0
-        if not self.frozen_parallel:
-            self._frozen_serial(dt, nsteps, off, fj, fH, wH)
-            k = nsteps - nsteps % 2
-        else:
-            while nsteps - k >= FROZEN_UNROLL:
-                self._frozen_parallel(dt, off, fj, fH, wH)
-                k += FROZEN_UNROLL
-            while nsteps - k >= 2:
-                self._frozen_parallel_pair(dt, off, fj, fH, wH)
-                k += 2
-        if k < nsteps:
-            self._frozen_one(dt, off, fj, fH, wH)
-            self.T.copy_from(self.T2)
-
-    @ti.kernel
-    def _frozen_parallel_pair(self, dt: ti.f64, off: ti.template(), fj: ti.template(),
-                              fH: ti.template(), wH: ti.template()):
-        self._frozen_pass(self.T, self.T2, dt, off, fj, fH, wH)
-        self._frozen_pass(self.T2, self.T, dt, off, fj, fH, wH)
+        """nsteps explicit Euler steps of the frozen network (see tpd_taichi.thermal)."""
+        self.network.euler(dt, nsteps)
 
     def frozen_wall_flow(self) -> np.ndarray:
         """Instantaneous heat flow (W) from each wall into the bed for the current T."""
-        if self._frozen is None:
+        if self.network is None:
             return self.wall_q.to_numpy()
-        wH = self._frozen[3].to_numpy()
-        T = self.T.to_numpy()
-        on = self.wall_on.to_numpy().astype(bool)
-        q = (wH * (self.wall_T.to_numpy()[None, :] - T[:, None])).sum(axis=0)
-        return np.where(on, q, 0.0)
+        return self.network.wall_flow()
 
     # ------------------------------------------------------------------ diagnostics
     @ti.kernel

@@ -174,6 +174,21 @@ STAGE_KEYS = {
     "mechanics": Key("str", "heat: frozen = the contact network is fixed and only T is "
                      "integrated; coupled = full DEM every step", "frozen",
                      choices=("frozen", "coupled")),
+    "integrator": Key("str", "heat, frozen: time integrator of the contact network: euler = "
+                      "explicit (the paper's; constant step <= its stability limit), rkl2 = "
+                      "stabilised explicit super-time-stepping (second order, stages adapt to the "
+                      "step), implicit_euler / crank_nicolson = implicit, solved by conjugate "
+                      "gradients (any step); see docs/speed-accuracy.md", "euler",
+                      choices=("euler", "rkl2", "implicit_euler", "crank_nicolson")),
+    "dt_growth": _f("heat, rkl2 / implicit: each step is dt_growth times the previous one, "
+                    "starting from time.dt_heat, up to dt_max (diffusion from a step slows "
+                    "down, so steps can grow); 1 = constant steps", 1.2, "-", ge=1, le=10),
+    "dt_max": _f("heat, rkl2 / implicit: largest step (default: no cap but the frame and stage "
+                 "times)", None, "s", gt=0),
+    "cg_tolerance": _f("heat, implicit: conjugate-gradient stop, relative preconditioned "
+                       "residual", 1e-8, "-", gt=0, le=0.01),
+    "cg_max_iterations": Key("int", "heat, implicit: iteration cap per step (reaching it is a "
+                             "SimulationError)", 5000, ge=1),
     "frames": Key("int", "frames written over the stage (evenly spaced; the stage end is "
                   "always written); 0 = only the end", 1, ge=0),
     "series_every": Key("int", "steps between time-series samples", 100, ge=1),
@@ -273,6 +288,11 @@ class Stage:
     damping: float
     duration: float | None
     mechanics: str
+    integrator: str
+    dt_growth: float
+    dt_max: float | None
+    cg_tolerance: float
+    cg_max_iterations: int
     frames: int
     series_every: int
 
@@ -627,6 +647,11 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
         seen.add(sv["name"])
         if sv["kind"] == "heat" and _absent(s, "duration"):
             ck.err(f"{sp}.duration", "missing; expected a number in s > 0 for kind = 'heat'")
+        if sv["integrator"] not in (None, "euler") and (sv["kind"] != "heat"
+                                                       or sv["mechanics"] != "frozen"):
+            ck.err(f"{sp}.integrator", f"got {sv['integrator']!r}; only a heat stage with "
+                   "mechanics = 'frozen' has a choice of integrator (coupled heat is explicit at "
+                   "dt_mech)")
         if sv["kind"] == "load" and walls.get("top") and walls["top"].mechanics != "piston":
             ck.err(f"{sp}.kind", "a load stage needs walls.top.mechanics = 'piston'")
         resolved_stages.append(sv)

@@ -476,6 +476,7 @@ class Simulation:
             net = e.freeze()
         except OverflowError as ex:
             raise SimulationError(str(ex), self.steps, None, self.time, self.stage_name) from None
+        self.frozen_network = net
         off = net["offsets"]
         owner = np.repeat(np.arange(self.n), np.diff(off))  # particle of each network entry
         sumH = np.bincount(owner, weights=net["H"], minlength=self.n)
@@ -489,24 +490,116 @@ class Simulation:
             dt = t["heat_fraction"] * limit if math.isfinite(limit) else st.duration
         else:
             dt = float(t["dt_heat"])
-            if dt > limit and not t["force"]:
+            if dt > limit and not t["force"] and st.integrator == "euler":
                 raise SceneError([f"{self.scene.source}: time.dt_heat: got {dt:.4g} s; expected "
                                   f"<= the explicit stability limit min_i C_i / sum_j H_ij = "
                                   f"{limit:.4g} s; set time.force = true to run anyway"])
         dt = min(dt, st.duration)
-        plan = self._heat_plan(st, dt)
-        dt = plan[1]
+        explicit = st.integrator == "euler"
+        if explicit:
+            plan = self._heat_plan(st, dt)
+            dt = plan[1]
         Hmax = net["H"].max() if len(net["H"]) else 0.0
-        self.checks.update(dt_heat=dt, dt_heat_limit=limit, dt_heat_over_limit=dt / limit,
+        self.checks.update(heat_integrator=st.integrator, dt_heat=dt, dt_heat_limit=limit,
+                           dt_heat_over_limit=dt / limit,
                            eq7_ratio_max=float(Hmax * dt / C.min()) if self.n else 0.0,
                            frozen_contacts=len(net["H"]) // 2)
+        try:
+            from .thermal import slowest_mode_time
+
+            self.checks["slowest_mode_time"] = slowest_mode_time(net, C, fixed)
+        except Exception:  # noqa: BLE001 - a diagnostic only (ARPACK may not converge)
+            self.checks["slowest_mode_time"] = float("nan")
         k_s = self.scene.materials[self.scene.particles.material].conductivity
         if len(net["H"]) and k_s > 0:
             bi = float(np.max(net["H"] / (k_s * math.pi * self.bed.r[owner])))
             self.checks["biot_max"] = bi
             _warn_biot(bi)
         self._mode = ("frozen",)
-        return self._run_heat(st, self._advance_frozen, plan)
+        if explicit:
+            return self._run_heat(st, self._advance_frozen, plan)
+        return self._run_heat_adaptive(st, dt, limit)
+
+    def _run_heat_adaptive(self, st, dt0: float, limit: float) -> dict:
+        """A frozen heat stage with rkl2 or an implicit integrator: steps grow geometrically
+        from dt0 by st.dt_growth up to st.dt_max and are cut to land on every frame time,
+        wall switch-on time and the stage end."""
+        from .thermal import THETA, rkl2_stages
+
+        e, net = self.engine, self.engine.network
+        dur = st.duration
+        marks = {dur}
+        frames = {k * dur / st.frames for k in range(1, st.frames)} if st.frames else set()
+        marks |= frames
+        switch: dict[float, list[int]] = {}
+        for w, wn in enumerate(WALL_NAMES):
+            wall = self.scene.walls[wn]
+            if wall.thermal == "fixed":
+                ts = max(wall.on_at - self.heat_time, 0.0)
+                if ts < dur:
+                    switch.setdefault(ts, []).append(w)
+        marks |= set(switch)
+        on = e.wall_on.to_numpy().astype(bool)
+        if 0.0 in switch:
+            on[switch.pop(0.0)] = True
+            e.set_wall_heating(on)
+        dt_max = st.dt_max if st.dt_max is not None else math.inf
+        theta = THETA.get(st.integrator)
+        stats = dict(steps=0, cg_iterations=0, cg_iterations_max=0, rkl2_stages_max=0,
+                     dt_largest=0.0)
+        bar = self._bar(st, dur, unit="s")
+        t, dt, cap = 0.0, min(dt0, dt_max), self.max_steps
+        since = 0
+        for mark in sorted(marks):
+            while t < mark * (1.0 - 1e-12) and (cap is None or stats["steps"] < cap):
+                h = min(dt, mark - t)
+                if mark - t - h < 1e-3 * h:  # no sliver step before a mark
+                    h = mark - t
+                if theta is None:
+                    s = rkl2_stages(h, limit) if math.isfinite(limit) else 2
+                    net.rkl2(h, s)
+                    stats["rkl2_stages_max"] = max(stats["rkl2_stages_max"], s)
+                else:
+                    its, ok = net.theta_step(h, theta, st.cg_tolerance, st.cg_max_iterations)
+                    stats["cg_iterations"] += its
+                    stats["cg_iterations_max"] = max(stats["cg_iterations_max"], its)
+                    if not ok:
+                        raise SimulationError(
+                            f"conjugate gradients did not reach cg_tolerance = "
+                            f"{st.cg_tolerance:g} in cg_max_iterations = "
+                            f"{st.cg_max_iterations} (step {h:.4g} s); raise "
+                            "cg_max_iterations or lower dt_max", self.steps + 1, None,
+                            self.time + h, self.stage_name)
+                stats["steps"] += 1
+                stats["dt_largest"] = max(stats["dt_largest"], h)
+                t = mark if h == mark - t else t + h
+                self.steps += 1
+                self.time += h
+                self.heat_time += h
+                dt = min(dt * st.dt_growth, dt_max)
+                since += 1
+                if bar:
+                    bar.update(h)
+                    bar.set_postfix_str(f"step {stats['steps']} dt={h:.3g} s", refresh=False)
+                if since >= st.series_every:
+                    since = 0
+                    self._sample(check_T=True)
+                    self._tick(st)
+            if since:
+                since = 0
+                self._sample(check_T=True)
+                self._tick(st)
+            if mark in switch:
+                on[switch[mark]] = True
+                e.set_wall_heating(on)
+            if mark in frames:
+                self._frame()
+        if bar:
+            bar.close()
+        self.checks.update({f"heat_{k}": v for k, v in stats.items()})
+        capped = cap is not None and stats["steps"] >= cap
+        return dict(converged=True, dt=dt0, integrator=st.integrator, **stats,
+                    reason="stopped at --max-steps" if capped else "duration reached")
 
     def _run_coupled_heat(self, st) -> dict:
         e = self.engine
@@ -600,10 +693,10 @@ class Simulation:
         for cb in self.callbacks:
             cb(self, {**attrs, **data, "contacts": contacts, "wall_contacts": wcontacts})
 
-    def _bar(self, st, total):
+    def _bar(self, st, total, unit: str = "step"):
         if not self.progress:
             return None
         from tqdm import tqdm
 
-        return tqdm(total=total, desc=f"{st.name:<8s}", unit="step", file=sys.stderr,
+        return tqdm(total=total, desc=f"{st.name:<8s}", unit=unit, file=sys.stderr,
                     dynamic_ncols=True, mininterval=0.5)

@@ -1,0 +1,148 @@
+"""Frozen-network heat integrators against the exact eigen-decomposition solution.
+
+The bed is a compressed hex lattice with 1 % radius scatter, so its contact conductances
+differ from pair to pair by a factor of about 3 (overlaps 0.004 r to 0.044 r), every
+neighbour pair touches and every bottom particle touches the hot wall. The oracle, :func:`tpd_taichi.thermal.reference_solution`, solves C dT/dt = b - A T
+exactly by A V = C V Lambda with SciPy; it shares no code with the Taichi integrators.
+Errors are in units of the wall step (50 K).
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from conftest import R0, particle_scene, simulation
+from tpd_taichi.scene import SceneError
+from tpd_taichi.simulation import SimulationError
+from tpd_taichi.thermal import reference_solution, rkl2_stages
+
+NX, NY = 8, 6
+T0, TW = 300.0, 350.0
+DUR = 500.0    # s, about the slowest mode's decay time of this bed (430 s)
+
+
+def _lattice(scale):
+    rng = np.random.default_rng(7)
+    r = R0 * (1 + 0.01 * rng.uniform(-1, 1, NX * NY))
+    s = 2 * R0 * scale
+    x = np.array([[2 * R0 + (q % NX) * s + (q // NX % 2) * s / 2,
+                   R0 * scale + (q // NX) * s * math.sqrt(3) / 2] for q in range(NX * NY)])
+    return x, r
+
+
+def _sim(tmp_path, stage, parallel=False, **over):
+    x_free, r = _lattice(1.05)
+    d = particle_scene(tmp_path, x_free, r, np.full(len(r), T0), width=0.03, height=0.03,
+                       walls={"bottom": {"thermal": "fixed", "temperature": TW}},
+                       stages=[{"kind": "heat", "mechanics": "frozen", "duration": DUR,
+                                "frames": 8, **stage}], **over)
+    sim = simulation(d)
+    x, _ = _lattice(0.988)  # compressed: every neighbour pair and bottom particle overlaps
+    sim.set_state(x=x)
+    if parallel:
+        sim.engine.frozen_parallel = True
+    frames = []
+    sim.on_frame(lambda s, f: frames.append((s.heat_time, f["T"].copy())))
+    sim.run_stage("heat")
+    return sim, frames
+
+
+def _error(sim, frames):
+    net = sim.frozen_network
+    ts = [t for t, _ in frames]
+    ref = reference_solution(net, sim.heat_capacity, np.full(sim.n, T0), [0, 0, 1, 0],
+                             [0, 0, TW, 0], ts)
+    return max(float(np.abs(T - R).max()) for (_, T), R in zip(frames, ref)) / (TW - T0)
+
+
+def _balance(sim):
+    T = sim.engine.T.to_numpy()
+    E = float(sim.engine.wall_energy.to_numpy().sum())
+    return abs(float(np.sum(sim.heat_capacity * (T - T0))) - E) / E
+
+
+# measured on this bed (see docs/speed-accuracy.md for the full table); the bounds are about
+# twice the measured errors, and all are far below what a wrong scheme gives (a missing
+# factor or a wrong coefficient gives errors of order 1e-1)
+CASES = {"euler": 2e-3, "rkl2": 2e-3, "implicit_euler": 4e-2, "crank_nicolson": 1.2e-3}
+
+
+@pytest.mark.parametrize("integrator", list(CASES))
+def test_integrator_against_eigen_reference(tmp_path, integrator):
+    sim, frames = _sim(tmp_path, {"integrator": integrator})
+    assert len(frames) == 8
+    net = sim.frozen_network
+    assert len(net["H"]) > 2 * NX * NY and np.ptp(net["H"]) > 0.1 * net["H"].mean()
+    err = _error(sim, frames)
+    assert err < CASES[integrator], err
+    assert _balance(sim) < 1e-8
+    if integrator != "euler":  # steps grew: far fewer than the explicit step count
+        assert sim.stage_log["heat"]["steps"] < 100
+
+
+@pytest.mark.parametrize("integrator,order", [("euler", 1), ("implicit_euler", 1),
+                                              ("crank_nicolson", 2), ("rkl2", 2)])
+def test_convergence_order(tmp_path, integrator, order):
+    """Constant steps h and h/2: the error ratio is 2^order."""
+    errs = []  # RKL2: both steps below the explicit limit (5.8 s), so both use s = 2 stages
+    for h in {"euler": (2.0, 1.0), "rkl2": (4.0, 2.0)}.get(integrator, (10.0, 5.0)):
+        sim, frames = _sim(tmp_path, {"integrator": integrator, "dt_growth": 1.0},
+                           **{"time.dt_heat": h})
+        errs.append(_error(sim, frames))
+    p = math.log2(errs[0] / errs[1])
+    assert abs(p - order) < 0.3, (errs, p)
+
+
+@pytest.mark.parametrize("integrator", ["rkl2", "crank_nicolson"])
+def test_parallel_path_equals_serial(tmp_path, integrator):
+    a, fa = _sim(tmp_path, {"integrator": integrator})
+    b, fb = _sim(tmp_path, {"integrator": integrator}, parallel=True)
+    assert b.engine.network.parallel and not a.engine.network.parallel
+    for (_, Ta), (_, Tb) in zip(fa, fb):
+        assert np.allclose(Ta, Tb, rtol=0, atol=1e-9)
+
+
+def test_huge_steps_stay_bounded(tmp_path):
+    """Steps 8700 times the explicit limit. Implicit Euler keeps the maximum principle and
+    reaches the steady state in two steps (L-stable); RKL2 takes enough stages to stay
+    bounded but, not being L-stable, damps the slow modes poorly at such steps."""
+    for integ in ("implicit_euler", "rkl2"):
+        sim, frames = _sim(tmp_path, {"integrator": integ, "dt_growth": 1.0,
+                                      "duration": 1e5, "frames": 2},
+                           **{"time.dt_heat": 5e4})
+        T = sim.engine.T.to_numpy()
+        assert sim.checks["dt_heat_over_limit"] > 5000
+        assert np.all(T >= T0 - 1e-9) and np.all(T <= TW + 1e-9)
+        if integ == "implicit_euler":  # 1e5 s = 230 slowest-mode times
+            assert np.abs(T - TW).max() < 1e-3 * (TW - T0)
+    lim = sim.checks["dt_heat_limit"]
+    assert sim.checks["heat_rkl2_stages_max"] == rkl2_stages(5e4, lim)
+    # the stage count is what keeps it stable: with too few stages noise blows up
+    net, rng = sim.engine.network, np.random.default_rng(1)
+    for stages, stable in ((rkl2_stages(10 * lim, lim), True), (3, False)):
+        sim.engine.T.from_numpy(TW + rng.normal(0.0, 1.0, sim.n))
+        for _ in range(30):
+            net.rkl2(10 * lim, stages)
+        dev = np.abs(sim.engine.T.to_numpy() - TW).max()
+        assert (dev < 3.0) if stable else (dev > 1e6), (stages, dev)
+
+
+def test_cg_iteration_cap_is_an_error(tmp_path):
+    with pytest.raises(SimulationError, match="cg_max_iterations = 2"):
+        _sim(tmp_path, {"integrator": "crank_nicolson", "cg_max_iterations": 2})
+
+
+def test_rkl2_stage_count():
+    for ratio in (0.5, 1.0, 1.01, 7.3, 100.0, 1e4):
+        s = rkl2_stages(ratio, 1.0)
+        assert (s * s + s - 2) / 4 >= ratio * (1 - 1e-12)
+        assert s == 2 or ((s - 1) ** 2 + (s - 1) - 2) / 4 < ratio
+
+
+def test_integrator_only_for_frozen_heat(tmp_path):
+    x, r = _lattice(1.05)
+    d = particle_scene(tmp_path, x, r, stages=[
+        {"kind": "heat", "mechanics": "coupled", "duration": 1e-6, "integrator": "rkl2"}])
+    with pytest.raises(SceneError, match=r"stages\[0\]\.integrator"):
+        simulation(d)

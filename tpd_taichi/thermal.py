@@ -1,0 +1,455 @@
+"""Heat on a frozen contact network: explicit Euler, RKL2 super-time-stepping, and implicit
+backward Euler / Crank-Nicolson solved by matrix-free preconditioned conjugate gradients.
+
+A static bed's contacts are compiled once (compressed rows: per particle i its neighbours j
+and conductances H_ij, plus its conductance H_iw to each wall). The temperatures then obey the
+linear system (SI: T in K, C in J/K, H in W/K, t in s)
+
+    C_i dT_i/dt = Q_i(T) = sum_j H_ij (T_j - T_i) + sum_w on_w H_iw (T_w - T_i),
+
+i.e. C dT/dt = b - A T with A the network Laplacian plus the active wall conductances on its
+diagonal: symmetric, positive semi-definite (definite as soon as one wall passes heat).
+
+Integrators (``[[stages]] integrator``), all conserving sum C_i T_i against the wall heat:
+
+* ``euler``: T += dt Q / C (the scheme of Vargas & McCarthy, AIChE J. 47(5):1052, 2001,
+  doi:10.1002/aic.690470511). Stable and monotone for dt <= min_i C_i / sum_j H_ij (Gershgorin);
+  first order.
+* ``rkl2``: the second-order Runge-Kutta-Legendre super-time-stepping scheme of Meyer, Balsara
+  & Aslam (J. Comput. Phys. 257:594, 2014, doi:10.1016/j.jcp.2013.08.021). s explicit stages
+  per step are stable for dt <= dt_E (s^2 + s - 2) / 4, dt_E the Euler limit: the cost grows as
+  sqrt(dt) instead of dt. Assumes a symmetric negative semi-definite operator (true here).
+  Not strictly monotone: small overshoots are possible near sharp fronts.
+* ``implicit_euler``: (C/dt + A) dT = Q(T): unconditionally stable, L-stable and monotone
+  (C/dt + A is an M-matrix), first order.
+* ``crank_nicolson``: (C/dt + A/2) dT = Q(T): unconditionally stable, second order, but not
+  L-stable: modes much faster than the step ring (factor -> -1) instead of decaying, so start
+  with small steps (the stage's step growth does that).
+
+The implicit systems are solved matrix-free by conjugate gradients with a Jacobi (diagonal)
+preconditioner (Hestenes & Stiefel 1952; Saad, *Iterative Methods for Sparse Linear Systems*,
+2003, ch. 9) to ``||r||_{D^-1} <= tol ||Q(T)||_{D^-1}``. The stored wall heat uses the same
+time weighting, so the heat balance holds to the solver tolerance.
+
+:func:`reference_solution` is an exact NumPy/SciPy solution by generalised eigen-decomposition
+(A v = lambda C v) for small networks: the oracle of the tests and of ``bench/tradeoff.py``.
+"""
+
+
+import math
+
+import numpy as np
+import taichi as ti
+
+INTEGRATORS = ("euler", "rkl2", "implicit_euler", "crank_nicolson")
+THETA = {"implicit_euler": 1.0, "crank_nicolson": 0.5}
+FROZEN_UNROLL = 16  # explicit passes per parallel launch (even)
+
+
+def rkl2_stages(dt: float, dt_euler: float) -> int:
+    """Fewest RKL2 stages s (>= 2) stable for the step dt (s): (s^2 + s - 2)/4 >= dt/dt_euler."""
+    ratio = dt / dt_euler
+    s = max(int(math.ceil(0.5 * (math.sqrt(9.0 + 16.0 * ratio) - 1.0))), 2)
+    while (s * s + s - 2) / 4.0 < ratio * (1.0 - 1e-12):
+        s += 1
+    return s
+
+
+@ti.func
+def _rkl2_b(j):
+    """Meyer et al. (2014) Eq. 16: b_j = (j^2 + j - 2) / (2 j (j + 1)), b_0 = b_1 = 1/3."""
+    b = 1.0 / 3.0
+    if j >= 2:
+        b = (j * j + j - 2.0) / (2.0 * j * (j + 1.0))
+    return b
+
+
+@ti.data_oriented
+class FrozenNetwork:
+    """The compiled network of one engine and its integrators (fields allocated here).
+
+    Args:
+        engine: the :class:`~tpd_taichi.engine.Engine` (its T, inv_C and wall fields are used).
+        off, fj, fH: CSR rows (N+1), neighbour index, conductance H_ij (W/K) fields.
+        wH: (N, 4) wall conductance field (W/K).
+        parallel: one parallel launch per pass (large beds, GPUs) instead of serial loops.
+    """
+
+    def __init__(self, engine, off, fj, fH, wH, parallel: bool):
+        n = engine.n
+        self.e = engine
+        self.n = n
+        self.off, self.fj, self.fH, self.wH = off, fj, fH, wH
+        self.parallel = parallel
+        self.T2 = ti.field(ti.f64, n)          # explicit ping-pong buffer (K)
+        self.Hsum = ti.field(ti.f64, n)        # sum_j H_ij (W/K)
+        self.wall_Hsum = ti.field(ti.f64, n)   # sum of the active walls' H_iw (W/K)
+        self.qw = ti.field(ti.f64, 4)          # scratch: wall heat flows (W)
+        # RKL2: ring of three stage vectors, Euler slope of Y_0, wall energies of the stages
+        self._rk = None
+        # CG: increment x, residual r, preconditioned z, direction p, A p, diagonal D
+        self._cg = None
+        self.sc = ti.field(ti.f64, 8)          # CG scalars: rz, pAp, rz0, rz_new
+        self._row_sums()
+
+    @ti.kernel
+    def _row_sums(self):
+        for i in range(self.n):
+            s = 0.0
+            for c in range(self.off[i], self.off[i + 1]):
+                s += self.fH[c]
+            self.Hsum[i] = s
+
+    def set_wall_heating(self, active) -> None:
+        wH = self.wH.to_numpy()
+        self.wall_Hsum.from_numpy((wH * np.asarray(active, bool)[None, :]).sum(axis=1))
+
+    # -------------------------------------------------------------- shared pieces
+    @ti.func
+    def _clear_qw(self):
+        for w in ti.static(range(4)):
+            self.qw[w] = 0.0
+
+    @ti.func
+    def _q(self, src: ti.template(), i):
+        """Heat flow into particle i (W) for temperatures src; adds the wall flows to qw."""
+        Ti = src[i]
+        q = 0.0
+        for c in range(self.off[i], self.off[i + 1]):
+            q += self.fH[c] * (src[self.fj[c]] - Ti)
+        if self.wall_Hsum[i] > 0.0:  # few particles touch an active wall
+            for w in ti.static(range(4)):
+                if self.e.wall_on[w] and self.wH[i, w] > 0.0:
+                    qq = self.wH[i, w] * (self.e.wall_T[w] - Ti)
+                    q += qq
+                    ti.atomic_add(self.qw[w], qq)
+        return q
+
+    # -------------------------------------------------------------- explicit Euler
+    @ti.func
+    def _euler_pass(self, src: ti.template(), dst: ti.template(), dt):
+        self._clear_qw()
+        for i in range(self.n):
+            dst[i] = src[i] + dt * self._q(src, i) * self.e.inv_C[i]
+        for w in ti.static(range(4)):
+            self.e.wall_energy[w] += dt * self.qw[w]
+
+    @ti.kernel
+    def _euler_serial(self, dt: ti.f64, npairs: ti.i32):
+        k = 0
+        while k < npairs:
+            self._euler_pass(self.e.T, self.T2, dt)
+            self._euler_pass(self.T2, self.e.T, dt)
+            k += 1
+
+    @ti.kernel
+    def _euler_parallel(self, dt: ti.f64):
+        for _ in ti.static(range(FROZEN_UNROLL // 2)):  # one launch, many parallel passes
+            self._euler_pass(self.e.T, self.T2, dt)
+            self._euler_pass(self.T2, self.e.T, dt)
+
+    @ti.kernel
+    def _euler_pair(self, dt: ti.f64):
+        self._euler_pass(self.e.T, self.T2, dt)
+        self._euler_pass(self.T2, self.e.T, dt)
+
+    @ti.kernel
+    def _euler_one(self, dt: ti.f64):
+        self._euler_pass(self.e.T, self.T2, dt)
+        for i in range(self.n):
+            self.e.T[i] = self.T2[i]
+
+    def euler(self, dt: float, nsteps: int) -> None:
+        """nsteps explicit Euler steps of dt (s)."""
+        k = 0
+        if not self.parallel:
+            self._euler_serial(dt, nsteps // 2)
+            k = nsteps - nsteps % 2
+        else:
+            while nsteps - k >= FROZEN_UNROLL:
+                self._euler_parallel(dt)
+                k += FROZEN_UNROLL
+            while nsteps - k >= 2:
+                self._euler_pair(dt)
+                k += 2
+        if k < nsteps:
+            self._euler_one(dt)
+
+    # -------------------------------------------------------------- RKL2
+    @ti.func
+    def _rkl2_first(self, dt, s):
+        """Y_0 = T (also copied to ring slot 0), F_0 = Q(Y_0)/C, Y_1 = Y_0 + mu~_1 dt F_0."""
+        R0, R1, R2, F0, E = ti.static(self._rk)
+        w1 = 4.0 / (s * s + s - 2.0)
+        mt1 = _rkl2_b(1) * w1
+        self._clear_qw()
+        for i in range(self.n):
+            f = self._q(self.e.T, i) * self.e.inv_C[i]
+            F0[i] = f
+            R0[i] = self.e.T[i]
+            R1[i] = self.e.T[i] + mt1 * dt * f
+        for w in ti.static(range(4)):
+            E[4, w] = self.qw[w]          # wall flow at Y_0 (W)
+            E[0, w] = 0.0                 # wall energy gained by Y_0 (J)
+            E[1, w] = mt1 * dt * self.qw[w]
+
+    @ti.func
+    def _rkl2_stage(self, dst: ti.template(), y1: ti.template(), y2: ti.template(), dt, s, j):
+        """Meyer et al. (2014) Eq. 17: Y_j = mu Y_{j-1} + nu Y_{j-2} + (1-mu-nu) Y_0
+        + mu~ dt L(Y_{j-1}) + gamma~ dt L(Y_0); dst, y1, y2 are the ring slots of j, j-1, j-2."""
+        F0, E = ti.static(self._rk[3], self._rk[4])
+        w1 = 4.0 / (s * s + s - 2.0)
+        bj, bj1, bj2 = _rkl2_b(j), _rkl2_b(j - 1), _rkl2_b(j - 2)
+        mu = (2.0 * j - 1.0) / j * bj / bj1
+        nu = -(j - 1.0) / j * bj / bj2
+        mt = mu * w1
+        gt = -(1.0 - bj1) * mt
+        self._clear_qw()
+        for i in range(self.n):
+            q = self._q(y1, i)
+            dst[i] = mu * y1[i] + nu * y2[i] + (1.0 - mu - nu) * self.e.T[i] + \
+                mt * dt * q * self.e.inv_C[i] + gt * dt * F0[i]
+        a, b1, b2 = j % 3, (j - 1) % 3, (j - 2) % 3
+        for w in ti.static(range(4)):  # the same recurrence for the wall heat (J)
+            E[a, w] = mu * E[b1, w] + nu * E[b2, w] + mt * dt * self.qw[w] + gt * dt * E[4, w]
+
+    @ti.func
+    def _rkl2_last(self, src: ti.template(), s):
+        E = ti.static(self._rk[4])
+        for i in range(self.n):
+            self.e.T[i] = src[i]
+        for w in ti.static(range(4)):
+            self.e.wall_energy[w] += E[s % 3, w]
+
+    @ti.kernel
+    def _rkl2_serial(self, dt: ti.f64, s: ti.i32):
+        R0, R1, R2 = ti.static(self._rk[0], self._rk[1], self._rk[2])
+        self._rkl2_first(dt, s)
+        j = 2
+        while j <= s:  # ring slot of stage j is j % 3
+            self._rkl2_stage(R2, R1, R0, dt, s, j)
+            if j + 1 <= s:
+                self._rkl2_stage(R0, R2, R1, dt, s, j + 1)
+            if j + 2 <= s:
+                self._rkl2_stage(R1, R0, R2, dt, s, j + 2)
+            j += 3
+        if s % 3 == 0:
+            self._rkl2_last(R0, s)
+        elif s % 3 == 1:
+            self._rkl2_last(R1, s)
+        else:
+            self._rkl2_last(R2, s)
+
+    @ti.kernel
+    def _rkl2_first_k(self, dt: ti.f64, s: ti.i32):
+        self._rkl2_first(dt, s)
+
+    @ti.kernel
+    def _rkl2_stage_k(self, dst: ti.template(), y1: ti.template(), y2: ti.template(),
+                      dt: ti.f64, s: ti.i32, j: ti.i32):
+        self._rkl2_stage(dst, y1, y2, dt, s, j)
+
+    @ti.kernel
+    def _rkl2_last_k(self, src: ti.template(), s: ti.i32):
+        self._rkl2_last(src, s)
+
+    def rkl2(self, dt: float, s: int) -> None:
+        """One RKL2 step of dt (s) with s >= 2 stages (stable when s >= rkl2_stages(dt, limit))."""
+        if self._rk is None:
+            self._rk = tuple(ti.field(ti.f64, self.n) for _ in range(4)) + \
+                (ti.field(ti.f64, (5, 4)),)
+        if not self.parallel:
+            self._rkl2_serial(dt, s)
+            return
+        ring = self._rk[:3]
+        self._rkl2_first_k(dt, s)
+        for j in range(2, s + 1):
+            self._rkl2_stage_k(ring[j % 3], ring[(j - 1) % 3], ring[(j - 2) % 3], dt, s, j)
+        self._rkl2_last_k(ring[s % 3], s)
+
+    # -------------------------------------------------------------- implicit (theta) + PCG
+    @ti.func
+    def _apply(self, src: ti.template(), dst: ti.template(), i, cdt, theta):
+        """dst_i = (C_i/dt + theta A) src at row i (W/K * K = W)."""
+        s = src[i]
+        acc = (cdt[i] + theta * (self.Hsum[i] + self.wall_Hsum[i])) * s
+        for c in range(self.off[i], self.off[i + 1]):
+            acc -= theta * self.fH[c] * src[self.fj[c]]
+        dst[i] = acc
+
+    @ti.func
+    def _cg_setup(self, dt, theta):
+        """x = 0, r = Q(T), z = r/D, p = z; sc[0] = r.z, sc[2] = r.z (initial)."""
+        x, r, z, p, Ap, D = ti.static(self._cg)
+        rz = 0.0
+        for i in range(self.n):
+            ci = 1.0 / (self.e.inv_C[i] * dt)
+            Ap[i] = ci  # C_i / dt, kept for _apply
+            D[i] = ci + theta * (self.Hsum[i] + self.wall_Hsum[i])
+            q = self._q(self.e.T, i)
+            r[i] = q
+            x[i] = 0.0
+            zi = q / D[i]
+            z[i] = zi
+            p[i] = zi
+            rz += q * zi
+        self.sc[0] = rz
+        self.sc[2] = rz
+
+    @ti.func
+    def _cg_iteration(self, theta):
+        """One PCG iteration; sc[0] becomes the new r.z."""
+        x, r, z, p, Ap, D = ti.static(self._cg)
+        pap = 0.0
+        for i in range(self.n):
+            self._apply(p, z, i, Ap, theta)  # z holds A p for this pass
+            pap += p[i] * z[i]
+        alpha = self.sc[0] / pap if pap > 0.0 else 0.0
+        rz = 0.0
+        for i in range(self.n):
+            x[i] += alpha * p[i]
+            ri = r[i] - alpha * z[i]
+            r[i] = ri
+            zi = ri / D[i]
+            z[i] = zi
+            rz += ri * zi
+        beta = rz / self.sc[0] if self.sc[0] > 0.0 else 0.0
+        for i in range(self.n):
+            p[i] = z[i] + beta * p[i]
+        self.sc[0] = rz
+
+    @ti.func
+    def _cg_finish(self, dt, theta):
+        """Wall heat with the scheme's time weighting, then T += x."""
+        x = ti.static(self._cg[0])
+        self._clear_qw()
+        for i in range(self.n):
+            if self.wall_Hsum[i] > 0.0:
+                Tw = self.e.T[i] + theta * x[i]
+                for w in ti.static(range(4)):
+                    if self.e.wall_on[w] and self.wH[i, w] > 0.0:
+                        ti.atomic_add(self.qw[w], self.wH[i, w] * (self.e.wall_T[w] - Tw))
+            self.e.T[i] += x[i]
+        for w in ti.static(range(4)):
+            self.e.wall_energy[w] += dt * self.qw[w]
+
+    @ti.kernel
+    def _theta_serial(self, dt: ti.f64, theta: ti.f64, tol2: ti.f64, maxit: ti.i32) -> ti.i32:
+        self._cg_setup(dt, theta)
+        k = 0
+        while k < maxit and self.sc[0] > tol2 * self.sc[2]:
+            self._cg_iteration(theta)
+            k += 1
+        self._cg_finish(dt, theta)
+        return k
+
+    @ti.kernel
+    def _cg_setup_k(self, dt: ti.f64, theta: ti.f64) -> ti.f64:
+        self._cg_setup(dt, theta)
+        return self.sc[0]
+
+    @ti.kernel
+    def _cg_iteration_k(self, theta: ti.f64) -> ti.f64:
+        self._cg_iteration(theta)
+        return self.sc[0]
+
+    @ti.kernel
+    def _cg_finish_k(self, dt: ti.f64, theta: ti.f64):
+        self._cg_finish(dt, theta)
+
+    def theta_step(self, dt: float, theta: float, tol: float, maxit: int) -> tuple[int, bool]:
+        """One implicit step of dt (s): theta = 1 backward Euler, 1/2 Crank-Nicolson.
+
+        Returns (CG iterations, converged). The step is applied even when CG hit maxit.
+        """
+        if self._cg is None:
+            self._cg = tuple(ti.field(ti.f64, self.n) for _ in range(6))
+        tol2 = tol * tol
+        if not self.parallel:
+            k = int(self._theta_serial(dt, theta, tol2, maxit))
+            return k, self.sc[0] <= tol2 * self.sc[2]
+        rz = rz0 = self._cg_setup_k(dt, theta)
+        k = 0
+        while k < maxit and rz > tol2 * rz0:
+            rz = self._cg_iteration_k(theta)
+            k += 1
+        self._cg_finish_k(dt, theta)
+        return k, rz <= tol2 * rz0
+
+    # -------------------------------------------------------------- output helpers
+    def wall_flow(self) -> np.ndarray:
+        """Instantaneous heat flow (W) from each wall into the bed for the current T."""
+        wH = self.wH.to_numpy()
+        T = self.e.T.to_numpy()
+        on = self.e.wall_on.to_numpy().astype(bool)
+        q = (wH * (self.e.wall_T.to_numpy()[None, :] - T[:, None])).sum(axis=0)
+        return np.where(on, q, 0.0)
+
+
+# ------------------------------------------------------------------------------ reference
+def network_matrices(net: dict, heat_capacity, wall_active, wall_T):
+    """Dense (A, C, b) of C dT/dt = b - A T for a frozen network dict (offsets, j, H, wall_H),
+    heat capacities C (J/K), the walls' active flags and temperatures (K). Small beds only."""
+    off, j, H, wH = net["offsets"], net["j"], net["H"], net["wall_H"]
+    n = len(off) - 1
+    rows = np.repeat(np.arange(n), np.diff(off))
+    A = np.zeros((n, n))
+    np.add.at(A, (rows, j), -H)
+    act = np.asarray(wall_active, bool)
+    A[np.diag_indices(n)] += np.bincount(rows, weights=H, minlength=n) + wH[:, act].sum(axis=1)
+    b = (wH[:, act] * np.asarray(wall_T, float)[act][None, :]).sum(axis=1)
+    return A, np.diag(np.asarray(heat_capacity, float)), b
+
+
+def reference_solution(net: dict, heat_capacity, T0, wall_active, wall_T, times):
+    """Exact temperatures (K) at each time (s) of C dT/dt = b - A T, T(0) = T0, for constant
+    wall temperatures, by the generalised eigen-decomposition A V = C V Lambda (V^T C V = I):
+    modal amplitudes y_k(t) = y_ss,k + (y_k(0) - y_ss,k) exp(-lambda_k t), y = V^T C T.
+
+    Returns an array (len(times), N). O(N^3): for tests and small benches (N up to a few 1000).
+    """
+    from scipy.linalg import eigh
+
+    A, C, b = network_matrices(net, heat_capacity, wall_active, wall_T)
+    lam, V = eigh(A, C)
+    y0 = V.T @ (C @ np.asarray(T0, float))
+    g = V.T @ b
+    out = []
+    for t in np.atleast_1d(times):
+        y = np.empty_like(y0)
+        pos = lam > 1e-12 * max(lam.max(), 1e-300)
+        yss = g[pos] / lam[pos]
+        y[pos] = yss + (y0[pos] - yss) * np.exp(-lam[pos] * t)
+        y[~pos] = y0[~pos] + g[~pos] * t  # zero modes (insulated bed): linear drift
+        out.append(V @ y)
+    return np.array(out)
+
+
+def slowest_mode_time(net: dict, heat_capacity, wall_active) -> float:
+    """1/lambda_min (s) of A v = lambda C v over the particles connected to an active wall:
+    the decay time of the slowest thermal mode (inf when no active wall touches the bed).
+    Particles without a path to a wall (rattlers) never change temperature and are left out.
+    Sparse shift-invert Lanczos, so it works for 20k beds."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+    from scipy.sparse.linalg import eigsh
+
+    off, j, H, wH = net["offsets"], net["j"], net["H"], net["wall_H"]
+    n = len(off) - 1
+    act = np.asarray(wall_active, bool)
+    wsum = wH[:, act].sum(axis=1)
+    if n == 0 or wsum.sum() <= 0:
+        return math.inf
+    rows = np.repeat(np.arange(n), np.diff(off))
+    L = sp.csr_matrix((H, (rows, j)), shape=(n, n))
+    _, comp = connected_components(L, directed=False)
+    keep = np.isin(comp, np.unique(comp[wsum > 0]))
+    diag = np.asarray(L.sum(axis=1)).ravel() + wsum
+    A = (sp.diags(diag) - L)[keep][:, keep]
+    ci = 1.0 / np.sqrt(np.asarray(heat_capacity, float)[keep])
+    M = sp.diags(ci) @ A @ sp.diags(ci)  # symmetric C^-1/2 A C^-1/2, definite on `keep`
+    if M.shape[0] < 200:
+        lam = float(np.linalg.eigvalsh(M.toarray()).min())
+    else:
+        lam = float(eigsh(M.tocsc(), k=1, sigma=0.0, which="LM", return_eigenvectors=False)[0])
+    return 1.0 / lam if lam > 0 else math.inf
