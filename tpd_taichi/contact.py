@@ -18,6 +18,17 @@ Models and assumptions:
   coefficient does not depend on impact speed; ``damping_coefficient(e)`` solves the
   dimensionless contact ODE so that a single bounce has exactly the requested e. The total
   normal force is clipped at zero (no adhesion), which the calibration includes.
+* ``normal_line``: parallel cylinders of length L in true line contact (Johnson 1985, sec. 5.6;
+  the force-approach relation is logarithmic, not a power law). With the force per length
+  F' = F/L and s = F'/(pi E*), the strip half-width is b = sqrt(4 R* s) and the approach is
+  delta = s (2 ln(4R/b) - 1) for two identical cylinders, Johnson's diametral-compression
+  result per contact. For a pair (R_i, R_j) we use delta = s (ln(4R_i/b) + ln(4R_j/b) - 1)
+  = s (ln(K/s) - 1) with K = 4 (R_i + R_j), and for a wall the particle's term twice, K = 4 R_i.
+  Assumes b << R, small strains, frictionless strip; published line-contact laws differ by tens
+  of percent (Pereira, Ramalho & Ambrosio, Nonlinear Dyn. 63:681, 2011,
+  doi:10.1007/s11071-010-9830-3). The kernels invert delta(s) by Newton's method. Its dashpot
+  is the linear-spring one, -2 zeta sqrt(m* k_n) v_n with zeta(e) of a linear oscillator (the
+  law is nearly linear: restitution within a few percent of e).
 * ``tangential_mindlin``: Mindlin (1949) no-slip stiffness k_t = 8 G* sqrt(R* delta) on an
   incremental tangential displacement (history per contact), a dashpot with the same
   coefficient c, and a Coulomb cap |F_t| <= mu F_n (slip resets the spring to the cap).
@@ -71,6 +82,32 @@ def damping_restitution(c, m_eff, e_eff, a_geo, v_n):
 
 
 @ti.func
+def normal_line(delta, k_geo, e_eff, length):
+    """Line contact of parallel cylinders: elastic force F (N) and stiffness dF/d delta (N/m)
+    for approach delta (m), K = 4 (R_i + R_j) (pair) or 4 R_i (wall) (m), E* (Pa), length L (m).
+
+    Solves delta = s (ln(K/s) - 1) for s = F / (pi E* L) by Newton's method (valid for s << K,
+    i.e. b << R); F = pi E* L s, k_n = pi E* L / (ln(K/s) - 2).
+    """
+    # start from the fixed point of s = delta / (ln(K/s) - 1), then Newton on the log form
+    s = delta / ti.max(ti.log(k_geo / ti.max(delta, 1e-300)) - 1.0, 1.0)
+    for _ in ti.static(range(2)):
+        s = delta / ti.max(ti.log(k_geo / s) - 1.0, 1.0)
+    for _ in ti.static(range(4)):
+        g = ti.max(ti.log(k_geo / s) - 2.0, 1e-3)
+        s -= (s * (ti.log(k_geo / s) - 1.0) - delta) / g
+        s = ti.max(s, 1e-300)
+    g = ti.max(ti.log(k_geo / s) - 2.0, 1e-3)
+    return ti.math.pi * e_eff * length * s, ti.math.pi * e_eff * length / g
+
+
+@ti.func
+def dashpot_linear(c, m_eff, k_n, v_n):
+    """Linear dashpot force (N): -c sqrt(m* k_n) v_n with c = 2 zeta (see linear_damping)."""
+    return -c * ti.sqrt(m_eff * k_n) * v_n
+
+
+@ti.func
 def tangential_mindlin(xi, v_t, dt, c, m_eff, g_eff, a_geo, mu, fn):
     """Mindlin spring + dashpot with a Coulomb cap.
 
@@ -104,6 +141,29 @@ def effective_shear_modulus(g1: float, nu1: float, g2: float, nu2: float) -> flo
 def effective_radius(r1: float, r2: float | None) -> float:
     """R* (m): 1/R* = 1/r1 + 1/r2; a flat wall (r2 None) gives R* = r1."""
     return r1 if r2 is None else r1 * r2 / (r1 + r2)
+
+
+def linear_damping(e: float) -> float:
+    """c = 2 zeta of a linear spring-dashpot with restitution e: zeta = -ln e / sqrt(pi^2 +
+    ln^2 e) (e.g. Schwager & Poeschel, Granular Matter 9:465, 2007)."""
+    if not 0.0 < e <= 1.0:
+        raise ValueError(f"restitution must be in (0, 1], got {e}")
+    le = math.log(e)
+    return 2.0 * -le / math.sqrt(math.pi ** 2 + le * le)
+
+
+def line_force(delta: float, k_geo: float, e_eff: float, length: float) -> float:
+    """NumPy twin of :func:`normal_line` (N), by bisection on the monotone delta(s)."""
+    if delta <= 0:
+        return 0.0
+    lo, hi = 0.0, k_geo / math.e ** 2  # delta(s) increases on (0, K/e^2)
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if mid * (math.log(k_geo / mid) - 1.0) < delta:
+            lo = mid
+        else:
+            hi = mid
+    return math.pi * e_eff * length * 0.5 * (lo + hi)
 
 
 def hertz_force(delta: float, r_eff: float, e_eff: float) -> float:

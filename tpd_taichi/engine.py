@@ -24,9 +24,9 @@ Fields are f64 (SI units) throughout; temperatures and heat sums are always f64.
 import numpy as np
 import taichi as ti
 
-from . import conduction
-from .contact import (contact_radius_scaled, damping_restitution, hertz_from_radius,
-                      tangential_mindlin)
+from .conduction import conductance_line, conductance_power, conductance_radius
+from .contact import (contact_radius_hertz, contact_radius_scaled, damping_restitution,
+                      dashpot_linear, hertz_from_radius, normal_line, tangential_mindlin)
 from .neighbors import NeighborList
 from .thermal import FrozenNetwork
 
@@ -55,28 +55,35 @@ class Engine:
     Args:
         n: particle count. x, r, T: initial positions (N,2) m, radii (N,) m, temperatures (N,) K.
         mass, inertia, heat_cap: (N,) kg, kg m^2, J/K. mat: (N,) material index.
-        pair: dict of (M, M) tables E (Pa, E* of the force law), As ((E*/E*_real)^(1/3), the
-            contact-radius scale), G (Pa, G*), mu, c (damping), kh (W/(m K)).
+        pair: dict of (M, M) tables E (Pa, E* of the force law), Er (Pa, the real E*), As
+            ((E*/E*_real)^(1/3), the contact-radius scale), G (Pa, G*), mu, c (damping
+            coefficient of the normal law), kh (W/(m K)).
         wall: dict of (4, M) tables with the same keys for wall-particle pairs.
         width, height: box (m). gravity (m/s^2). friction: tangential law on.
-        conductance: registry keyword. skin (m), capacity: neighbour list. max_overlap (-).
+        normal: "hertz" or "line". conductance: "radius", "line" or "power" (power_C in
+            W/K/N^N, power_N). length: cylinder length L (m).
+        skin (m), capacity: neighbour list. max_overlap (-).
+        real: Taichi type of positions, velocities, forces and torques (ti.f64 or ti.f32);
+            temperatures and heat sums are always f64.
     """
 
     def __init__(self, *, x, r, T, mass, inertia, heat_cap, mat, pair, wall, width, height,
-                 gravity, friction, conductance, skin, capacity, max_overlap):
+                 gravity, friction, conductance, skin, capacity, max_overlap, normal="hertz",
+                 length=1.0, power_C=0.0, power_N=1.0, real=ti.f64):
         n = len(r)
         self.n = n
         self.friction = bool(friction)
-        self.cond = conduction.REGISTRY[conductance]
+        self.normal, self.cond = normal, conductance
+        self.length, self.power_C, self.power_N = float(length), float(power_C), float(power_N)
         self.width, self.height, self.gravity = float(width), float(height), float(gravity)
         self.max_overlap = float(max_overlap)
         self.skin = float(skin)
         nm = pair["E"].shape[0]
-        self.x = ti.Vector.field(2, ti.f64, n)      # position (m)
-        self.v = ti.Vector.field(2, ti.f64, n)      # velocity (m/s)
-        self.f = ti.Vector.field(2, ti.f64, n)      # force incl. gravity (N)
-        self.omega = ti.field(ti.f64, n)            # angular velocity about z (rad/s)
-        self.tau = ti.field(ti.f64, n)              # torque (N m)
+        self.x = ti.Vector.field(2, real, n)        # position (m)
+        self.v = ti.Vector.field(2, real, n)        # velocity (m/s)
+        self.f = ti.Vector.field(2, real, n)        # force incl. gravity (N)
+        self.omega = ti.field(real, n)              # angular velocity about z (rad/s)
+        self.tau = ti.field(real, n)                # torque (N m)
         self.T = ti.field(ti.f64, n)                # temperature (K)
         self.Q = ti.field(ti.f64, n)                # net heat flow into the particle (W)
         self.r = ti.field(ti.f64, n)                # radius (m)
@@ -86,12 +93,14 @@ class Engine:
         self.inv_C = ti.field(ti.f64, n)            # 1 / heat capacity (K/J)
         self.mat = ti.field(ti.i32, n)
         self.pE = ti.field(ti.f64, (nm, nm))
+        self.pEr = ti.field(ti.f64, (nm, nm))      # real E* (Pa)
         self.pAs = ti.field(ti.f64, (nm, nm))      # (E*_model / E*_real)^(1/3)
         self.pG = ti.field(ti.f64, (nm, nm))
         self.pmu = ti.field(ti.f64, (nm, nm))
         self.pc = ti.field(ti.f64, (nm, nm))
         self.pkh = ti.field(ti.f64, (nm, nm))
         self.wE = ti.field(ti.f64, (4, nm))
+        self.wEr = ti.field(ti.f64, (4, nm))
         self.wAs = ti.field(ti.f64, (4, nm))
         self.wG = ti.field(ti.f64, (4, nm))
         self.wmu = ti.field(ti.f64, (4, nm))
@@ -121,6 +130,7 @@ class Engine:
         # frozen network (CSR) and its integrators, built by freeze()
         self.network = None
         self._contact_buf = None
+        self._wall_buf = None
 
         if n == 0:
             return
@@ -132,10 +142,10 @@ class Engine:
         self.inv_I.from_numpy(1.0 / np.asarray(inertia, np.float64))
         self.inv_C.from_numpy(1.0 / np.asarray(heat_cap, np.float64))
         self.mat.from_numpy(np.asarray(mat, np.int32))
-        for name, fld in (("E", self.pE), ("As", self.pAs), ("G", self.pG),
+        for name, fld in (("E", self.pE), ("Er", self.pEr), ("As", self.pAs), ("G", self.pG),
                           ("mu", self.pmu), ("c", self.pc), ("kh", self.pkh)):
             fld.from_numpy(np.asarray(pair[name], np.float64))
-        for name, fld in (("E", self.wE), ("As", self.wAs), ("G", self.wG),
+        for name, fld in (("E", self.wE), ("Er", self.wEr), ("As", self.wAs), ("G", self.wG),
                           ("mu", self.wmu), ("c", self.wc), ("kh", self.wkh)):
             fld.from_numpy(np.asarray(wall[name], np.float64))
         self.wall_pos.from_numpy(np.array([0.0, width, 0.0, height]))
@@ -155,6 +165,84 @@ class Engine:
         else:
             g = self.wall_pos[3] - p[1]
         return g
+
+    # ------------------------------------------------------------------ contact laws
+    @ti.func
+    def elastic(self, delta, a_geo, e_eff, k_geo):
+        """(elastic normal force in N, stiffness dF/d delta in N/m) of the scene's normal law;
+        a_geo = sqrt(R* delta) (m), k_geo = 4 (R_i + R_j) or 4 R_i for a wall (m)."""
+        fe, kn = 0.0, 0.0
+        if ti.static(self.normal == "line"):
+            fe, kn = normal_line(delta, k_geo, e_eff, self.length)
+        else:
+            fe = hertz_from_radius(a_geo, delta, e_eff)
+            kn = 2.0 * e_eff * a_geo
+        return fe, kn
+
+    @ti.func
+    def dashpot(self, c, m_eff, e_eff, a_geo, kn, v_n):
+        """Normal dashpot force (N) calibrated to the restitution for the scene's normal law."""
+        f = 0.0
+        if ti.static(self.normal == "line"):
+            f = dashpot_linear(c, m_eff, kn, v_n)
+        else:
+            f = damping_restitution(c, m_eff, e_eff, a_geo, v_n)
+        return f
+
+    @ti.func
+    def size(self, a_geo, scale, fe, r_eff, e_real):
+        """Contact radius a (point laws) or strip half-width b (line law) in m, with the real
+        modulus."""
+        out = 0.0
+        if ti.static(self.normal == "line" or self.cond == "line"):
+            if ti.static(self.cond == "line"):
+                out = ti.sqrt(4.0 * fe * r_eff / (ti.math.pi * e_real * self.length))
+            else:
+                out = contact_radius_hertz(fe, r_eff, e_real)
+        else:
+            out = contact_radius_scaled(a_geo, scale)
+        return out
+
+    @ti.func
+    def conductance(self, size, kh, fe, r_i, r_j, r_eff, e_real):
+        """H (W/K) of the scene's conductance law (tpd_taichi.conduction)."""
+        h = 0.0
+        if ti.static(self.cond == "radius"):
+            h = conductance_radius(size, kh)
+        elif ti.static(self.cond == "line"):
+            h = conductance_line(kh, self.length, fe, r_i, r_j, r_eff, e_real)
+        else:
+            h = conductance_power(fe, self.power_C, self.power_N)
+        return h
+
+    @ti.func
+    def pair_law(self, ri, rj, ma, mb, delta):
+        """(R* m, a_geo = sqrt(R* delta) m, elastic force N, stiffness N/m) of a pair."""
+        reff = ri * rj / (ri + rj)
+        a_geo = ti.sqrt(reff * delta)
+        fe, kn = self.elastic(delta, a_geo, self.pE[ma, mb], 4.0 * (ri + rj))
+        return reff, a_geo, fe, kn
+
+    @ti.func
+    def pair_heat(self, ri, rj, ma, mb, reff, a_geo, fe):
+        """(contact size m, H W/K) of a pair with elastic force fe (N)."""
+        er = self.pEr[ma, mb]
+        sz = self.size(a_geo, self.pAs[ma, mb], fe, reff, er)
+        return sz, self.conductance(sz, self.pkh[ma, mb], fe, ri, rj, reff, er)
+
+    @ti.func
+    def wall_law(self, w: ti.template(), ri, ma, delta):
+        """(a_geo m, elastic force N, stiffness N/m) of particle-wall contact (R* = r_i)."""
+        a_geo = ti.sqrt(ri * delta)
+        fe, kn = self.elastic(delta, a_geo, self.wE[w, ma], 4.0 * ri)
+        return a_geo, fe, kn
+
+    @ti.func
+    def wall_heat(self, w: ti.template(), ri, ma, a_geo, fe):
+        """(contact size m, H W/K) of a particle-wall contact: the pair law with R_j = R_i."""
+        er = self.wEr[w, ma]
+        sz = self.size(a_geo, self.wAs[w, ma], fe, ri, er)
+        return sz, self.conductance(sz, self.wkh[w, ma], fe, ri, ri, ri, er)
 
     @ti.func
     def flag(self, code, i):
@@ -244,14 +332,11 @@ class Engine:
                     nrm = d / dist
                     delta = rsum - dist
                     mb = self.mat[j]
-                    reff = ri * rj / rsum
                     meff = mi * self.m[j] / (mi + self.m[j])
-                    e_eff = self.pE[ma, mb]
-                    a_geo = ti.sqrt(reff * delta)
-                    fe = hertz_from_radius(a_geo, delta, e_eff)
+                    reff, a_geo, fe, kn = self.pair_law(ri, rj, ma, mb, delta)
                     vrel = vi - self.v[j]
-                    fn = ti.max(fe + damping_restitution(self.pc[ma, mb], meff, e_eff, a_geo,
-                                                         vrel.dot(nrm)), 0.0)
+                    fn = ti.max(fe + self.dashpot(self.pc[ma, mb], meff, self.pE[ma, mb], a_geo,
+                                                  kn, vrel.dot(nrm)), 0.0)
                     F += fn * nrm
                     if ti.static(self.friction):
                         t = ti.Vector([-nrm[1], nrm[0]])
@@ -263,8 +348,8 @@ class Engine:
                         F += ft * t
                         tq -= ri * ft
                     if ti.static(heat):
-                        a = contact_radius_scaled(a_geo, self.pAs[ma, mb])
-                        q += self.cond(a, self.pkh[ma, mb], fe) * (self.T[j] - Ti)
+                        _, h = self.pair_heat(ri, rj, ma, mb, reff, a_geo, fe)
+                        q += h * (self.T[j] - Ti)
                     if delta > self.max_overlap * ti.min(ri, rj):
                         self.flag(FAIL_OVERLAP, i)
                 elif ti.static(self.friction):
@@ -276,12 +361,10 @@ class Engine:
                     vw = ti.Vector([0.0, 0.0])
                     if ti.static(w == TOP):
                         vw = ti.Vector([0.0, self.v_top[None]])
-                    e_eff = self.wE[w, ma]
-                    a_geo = ti.sqrt(ri * delta)
-                    fe = hertz_from_radius(a_geo, delta, e_eff)
+                    a_geo, fe, kn = self.wall_law(w, ri, ma, delta)
                     vrel = vi - vw
-                    fn = ti.max(fe + damping_restitution(self.wc[w, ma], mi, e_eff, a_geo,
-                                                         vrel.dot(nrm)), 0.0)
+                    fn = ti.max(fe + self.dashpot(self.wc[w, ma], mi, self.wE[w, ma], a_geo, kn,
+                                                  vrel.dot(nrm)), 0.0)
                     Fw = fn * nrm
                     if ti.static(self.friction):
                         t = ti.Vector([-nrm[1], nrm[0]])
@@ -295,8 +378,8 @@ class Engine:
                     self.wall_force[w] += Fw
                     if ti.static(heat):
                         if self.wall_on[w]:
-                            a = contact_radius_scaled(a_geo, self.wAs[w, ma])
-                            qw = self.cond(a, self.wkh[w, ma], fe) * (self.wall_T[w] - Ti)
+                            _, h = self.wall_heat(w, ri, ma, a_geo, fe)
+                            qw = h * (self.wall_T[w] - Ti)
                             q += qw
                             self.wall_q[w] += qw
                     if delta > self.max_overlap * ri:
@@ -411,21 +494,17 @@ class Engine:
                 if d.dot(d) < rsum * rsum:
                     delta = rsum - ti.sqrt(d.dot(d))
                     mb = self.mat[j]
-                    reff = ri * rj / rsum
-                    a_geo = ti.sqrt(reff * delta)
-                    fe = hertz_from_radius(a_geo, delta, self.pE[ma, mb])
-                    a = contact_radius_scaled(a_geo, self.pAs[ma, mb])
+                    reff, a_geo, fe, _ = self.pair_law(ri, rj, ma, mb, delta)
+                    _, h = self.pair_heat(ri, rj, ma, mb, reff, a_geo, fe)
                     fj[c] = j
-                    fH[c] = self.cond(a, self.pkh[ma, mb], fe)
+                    fH[c] = h
                     c += 1
             for w in ti.static(range(4)):
                 delta = ri - self.wall_gap(w, self.x[i])
                 h = 0.0
                 if delta > 0.0:
-                    a_geo = ti.sqrt(ri * delta)
-                    fe = hertz_from_radius(a_geo, delta, self.wE[w, ma])
-                    a = contact_radius_scaled(a_geo, self.wAs[w, ma])
-                    h = self.cond(a, self.wkh[w, ma], fe)
+                    a_geo, fe, _ = self.wall_law(w, ri, ma, delta)
+                    _, h = self.wall_heat(w, ri, ma, a_geo, fe)
                 wH[i, w] = h
 
     def freeze(self) -> dict:
@@ -496,22 +575,18 @@ class Engine:
                         nrm = d / dist
                         delta = rsum - dist
                         mb = self.mat[j]
-                        reff = ri * rj / rsum
                         meff = self.m[i] * self.m[j] / (self.m[i] + self.m[j])
-                        a_geo = ti.sqrt(reff * delta)
-                        fe = hertz_from_radius(a_geo, delta, self.pE[ma, mb])
+                        reff, a_geo, fe, kn = self.pair_law(ri, rj, ma, mb, delta)
                         vrel = self.v[i] - self.v[j]
-                        fn = ti.max(fe + damping_restitution(self.pc[ma, mb], meff,
-                                                             self.pE[ma, mb], a_geo,
-                                                             vrel.dot(nrm)), 0.0)
+                        fn = ti.max(fe + self.dashpot(self.pc[ma, mb], meff, self.pE[ma, mb],
+                                                      a_geo, kn, vrel.dot(nrm)), 0.0)
                         ft = 0.0
                         if ti.static(self.friction):
                             k_t = 8.0 * self.pG[ma, mb] * a_geo
                             ft = -k_t * self.nl.xi[i, k]
                             cap = self.pmu[ma, mb] * fn
                             ft = ti.min(ti.max(ft, -cap), cap)
-                        a = contact_radius_scaled(a_geo, self.pAs[ma, mb])
-                        H = self.cond(a, self.pkh[ma, mb], fe)
+                        a, H = self.pair_heat(ri, rj, ma, mb, reff, a_geo, fe)
                         s = ti.atomic_add(cnt[None], 1)
                         ci[s], cj[s], cfn[s], cft[s], ca[s], cH[s] = i, j, fn, ft, a, H
                         cq[s] = H * (self.T[j] - self.T[i])  # heat from j into i (W)
@@ -534,23 +609,41 @@ class Engine:
         order = np.lexsort((out["j"], out["i"]))
         return {k: v[order] for k, v in out.items()}
 
+    @ti.kernel
+    def _wall_contacts(self, cnt: ti.template(), ci: ti.template(), cw: ti.template(),
+                       cfn: ti.template(), ca: ti.template(), cH: ti.template()):
+        for i in range(self.n):
+            ri, ma = self.r[i], self.mat[i]
+            for w in ti.static(range(4)):
+                delta = ri - self.wall_gap(w, self.x[i])
+                if delta > 0.0:
+                    a_geo, fe, _ = self.wall_law(w, ri, ma, delta)
+                    a, H = self.wall_heat(w, ri, ma, a_geo, fe)
+                    s = ti.atomic_add(cnt[None], 1)
+                    ci[s], cw[s], cfn[s], ca[s], cH[s] = i, w, fe, a, H
+
     def wall_contacts(self, wall_temperature: np.ndarray, wall_active: np.ndarray) -> dict:
-        """Particle-wall contacts: i, wall (0 left, 1 right, 2 bottom, 3 top), fn (N), a (m),
-        H (W/K), q (W, from the wall into the particle; 0 where the wall is insulated)."""
-        x, r, T, mat = self.x.to_numpy(), self.r.to_numpy(), self.T.to_numpy(), self.mat.to_numpy()
-        pos = self.wall_pos.to_numpy()
-        gaps = np.stack([x[:, 0] - pos[0], pos[1] - x[:, 0], x[:, 1] - pos[2], pos[3] - x[:, 1]],
-                        axis=1)
-        delta = r[:, None] - gaps
-        i, w = np.nonzero(delta > 0)
-        d = delta[i, w]
-        E = self.wE.to_numpy()[w, mat[i]]
-        kh = self.wkh.to_numpy()[w, mat[i]]
-        fe = 4.0 / 3.0 * E * np.sqrt(r[i]) * d ** 1.5
-        a = np.sqrt(r[i] * d) * self.wAs.to_numpy()[w, mat[i]]
-        H = conduction_numpy(self.cond, a, kh, fe)
-        q = np.where(wall_active[w], H * (wall_temperature[w] - T[i]), 0.0)
-        return dict(i=i.astype(np.int64), wall=w.astype(np.int64), fn=fe, a=a, H=H, q=q)
+        """Particle-wall contacts, sorted by (i, wall): i, wall (0 left, 1 right, 2 bottom,
+        3 top), fn (N, elastic), a (m, contact radius or line half-width), H (W/K), q (W, from
+        the wall into the particle; 0 where the wall is insulated)."""
+        if self._wall_buf is None:
+            cap = max(4 * self.n, 1)
+            self._wall_buf = (ti.field(ti.i32, ()), [ti.field(ti.i32, cap), ti.field(ti.i32, cap)]
+                              + [ti.field(ti.f64, cap) for _ in range(3)])
+        cnt, arrs = self._wall_buf
+        cnt[None] = 0
+        if self.n:
+            self._wall_contacts(cnt, *arrs)
+        m = cnt[None]
+        out = {k: a.to_numpy()[:m] for k, a in zip(("i", "wall", "fn", "a", "H"), arrs)}
+        order = np.lexsort((out["wall"], out["i"]))
+        out = {k: v[order] for k, v in out.items()}
+        out["i"], out["wall"] = out["i"].astype(np.int64), out["wall"].astype(np.int64)
+        T = self.T.to_numpy()[out["i"]]
+        w = out["wall"]
+        out["q"] = np.where(np.asarray(wall_active, bool)[w],
+                            out["H"] * (np.asarray(wall_temperature, float)[w] - T), 0.0)
+        return out
 
     def read_failure(self):
         """(code, particle, step) of the recorded failure, or None. step counts coupled steps
@@ -559,10 +652,3 @@ class Engine:
         if v == 0:
             return None
         return v // (self.n + 1), v % (self.n + 1), int(self.fail_step[None]) + 1
-
-
-def conduction_numpy(func, a, kh, fn):
-    """Host evaluation of a registry conductance (NumPy twin used for output only)."""
-    if func is conduction.conductance_radius:
-        return 2.0 * kh * a
-    raise NotImplementedError(func)

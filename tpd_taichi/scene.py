@@ -127,16 +127,32 @@ WALL_KEYS = {
 }
 
 CONTACT_KEYS = {
-    "normal": Key("str", "normal law: Hertz (sphere law F = 4/3 E* sqrt(R*) delta^1.5 applied "
-                  "to the disks)", "hertz", choices=("hertz",)),
+    "normal": Key("str", "normal law: hertz = the sphere law F = 4/3 E* sqrt(R*) delta^1.5 "
+                  "applied to the disks (as most 2-D DEM codes do); line = true line contact of "
+                  "parallel cylinders of length L (logarithmic force-approach, Johnson 1985)",
+                  "hertz", choices=("hertz", "line")),
     "tangential": Key("str", "tangential law: Mindlin no-slip spring with a Coulomb cap, or "
                       "frictionless", "mindlin", choices=("mindlin", "none")),
     "damping": Key("str", "normal (and tangential) dashpot tuned to the restitution "
                    "coefficient", "restitution", choices=("restitution",)),
-    "conductance": Key("str", "contact conductance law (registry in tpd_taichi.conduction)",
-                       "radius", choices=("radius",)),
+    "conductance": Key("str", "contact conductance law (tpd_taichi.conduction): radius = 2 k a "
+                       "(the paper's smooth elastic point contact), line = pi k L / (2 ln(4R/b)) "
+                       "for cylinders in line contact, power = power_C F^power_N", "radius",
+                       choices=("radius", "line", "power")),
+    "power_C": _f("power conductance: H = power_C F^power_N", None, "W/K/N^power_N", gt=0),
+    "power_N": _f("power conductance: load exponent", None, "-", gt=0, le=3),
+    "softening": _f("Young's modulus used by the contact forces as a fraction of the real one "
+                    "(larger mechanical steps, dt ~ softening^-1/2, larger overlaps); the "
+                    "conductance is still computed from the real modulus", 1.0, "-", gt=0, le=1),
     "max_overlap": _f("overlap / radius that counts as a blow-up (SimulationError)", 0.05, "-",
                       gt=0, le=1),
+}
+
+PRECISION_KEYS = {
+    "mechanics": Key("str", "floating-point type of positions, velocities, forces and torques "
+                     "(temperatures and heat sums are always f64); f32 rounds positions to "
+                     "about 6e-8 of the box size, which is comparable to steel contact overlaps "
+                     "(see docs/speed-accuracy.md)", "f64", choices=("f64", "f32")),
 }
 
 NEIGHBOR_KEYS = {
@@ -219,7 +235,7 @@ SWEEP_KEYS = {
 TABLES = {
     "": TOP_KEYS, "particles": PARTICLE_KEYS, "particles.generate": GENERATE_KEYS,
     "box": BOX_KEYS, "contact": CONTACT_KEYS, "neighbors": NEIGHBOR_KEYS, "time": TIME_KEYS,
-    "output": OUTPUT_KEYS,
+    "precision": PRECISION_KEYS, "output": OUTPUT_KEYS,
 }
 
 
@@ -312,6 +328,7 @@ class Scene:
     contact: dict
     neighbors: dict
     time: dict
+    precision: dict
     stages: tuple
     output: dict
     source: str | None = None
@@ -501,7 +518,7 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
         raise SceneError([f"{source}: expected a table at the top level"])
     d = copy.deepcopy(d)
     subtables = ("materials", "particles", "box", "walls", "contact", "neighbors", "time",
-                 "stages", "output", "sweep")
+                 "precision", "stages", "output", "sweep")
     top = ck.table("", d, TOP_KEYS, subtables)
     if top["name"] is None:
         top["name"] = Path(source).stem if source != "<dict>" else "scene"
@@ -607,6 +624,15 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
                          material=wv["material"])
 
     cvals = ck.table("contact", d.get("contact"), CONTACT_KEYS)
+    if cvals["conductance"] == "power":
+        for k in ("power_C", "power_N"):
+            if _absent(d.get("contact"), k):
+                ck.err(f"contact.{k}", "missing; expected a number > 0 for conductance = 'power'")
+    else:
+        for k in ("power_C", "power_N"):
+            if not _absent(d.get("contact"), k):
+                ck.err(f"contact.{k}", "only used with conductance = 'power'")
+    prvals = ck.table("precision", d.get("precision"), PRECISION_KEYS)
     nvals = ck.table("neighbors", d.get("neighbors"), NEIGHBOR_KEYS)
     tvals = ck.table("time", d.get("time"), TIME_KEYS)
     ovals = ck.table("output", d.get("output"), OUTPUT_KEYS)
@@ -669,6 +695,7 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
     resolved["contact"] = cvals
     resolved["neighbors"] = nvals
     resolved["time"] = tvals
+    resolved["precision"] = prvals
     resolved["stages"] = resolved_stages
     resolved["output"] = ovals
     if sweep:
@@ -681,6 +708,7 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
                                      initial_temperature=pvals["initial_temperature"],
                                      generate=Generate(**gvals)),
                  box=bvals, walls=walls, contact=cvals, neighbors=nvals, time=tvals,
+                 precision=prvals,
                  stages=tuple(stages), output=ovals, source=source, resolved=resolved,
                  sweep=sweep)
 
@@ -702,7 +730,8 @@ def reference_markdown() -> str:
                 ("[walls.left], [walls.right], [walls.bottom], [walls.top]", "walls.NAME",
                  WALL_KEYS),
                 ("[contact]", "contact", CONTACT_KEYS), ("[neighbors]", "neighbors", NEIGHBOR_KEYS),
-                ("[time]", "time", TIME_KEYS), ("[[stages]]", "stages[n]", STAGE_KEYS),
+                ("[time]", "time", TIME_KEYS), ("[precision]", "precision", PRECISION_KEYS),
+                ("[[stages]]", "stages[n]", STAGE_KEYS),
                 ("[output]", "output", OUTPUT_KEYS), ("[sweep]", "sweep", SWEEP_KEYS)]
     for title, _, keys in sections:
         lines += [f"## {title}", "", "| key | unit | default | meaning |", "|---|---|---|---|"]

@@ -32,7 +32,8 @@ import numpy as np
 
 from . import __version__, runtime
 from .builder import build_bed
-from .contact import damping_coefficient, effective_modulus, effective_shear_modulus
+from .contact import (damping_coefficient, effective_modulus, effective_shear_modulus,
+                      linear_damping)
 from .conduction import pair_conductivity
 from .scene import WALL_NAMES, Scene, SceneError
 from .timescales import rayleigh_time
@@ -43,7 +44,8 @@ def mechanical_step(scene: Scene, bed) -> tuple[float, float]:
     time of the smallest particle unless time.force (SceneError naming time.dt_mech)."""
     mat = scene.materials[scene.particles.material]
     r_min = float(bed.r.min()) if len(bed.r) else 1.0
-    dt_r = rayleigh_time(r_min, mat.density, mat.youngs_modulus, mat.poisson_ratio)
+    e_model = mat.youngs_modulus * scene.contact["softening"]  # the forces' modulus
+    dt_r = rayleigh_time(r_min, mat.density, e_model, mat.poisson_ratio)
     t = scene.time
     dt = t["mech_fraction"] * dt_r if t["dt_mech"] == "auto" else float(t["dt_mech"])
     if dt > dt_r and not t["force"]:
@@ -57,7 +59,7 @@ def _warn_biot(bi: float) -> None:
     if bi > 0.1:
         warnings.warn(f"largest Biot number 2a/(pi r) = {bi:.3g} > 0.1: the lumped-particle "
                       "assumption (Vargas & McCarthy Eq. 6) is doubtful", RuntimeWarning,
-                      stacklevel=4)
+                      stacklevel=5)
 
 
 class SimulationError(RuntimeError):
@@ -128,11 +130,11 @@ class Simulation:
         self.heat_capacity = self.mass * mat_p.heat_capacity            # J/K
         self.mat = np.full(n, pm, np.int32)
         M = len(mats)
-        pair = {k: np.zeros((M, M)) for k in ("E", "As", "G", "mu", "c", "kh")}
+        pair = {k: np.zeros((M, M)) for k in ("E", "Er", "As", "G", "mu", "c", "kh")}
         for a, ma in enumerate(mats):
             for b, mb in enumerate(mats):
                 self._fill(pair, (a, b), ma, mb)
-        wall = {k: np.zeros((4, M)) for k in ("E", "As", "G", "mu", "c", "kh")}
+        wall = {k: np.zeros((4, M)) for k in ("E", "Er", "As", "G", "mu", "c", "kh")}
         for w, wn in enumerate(WALL_NAMES):
             mw = sc.materials[sc.walls[wn].material]
             for a, ma in enumerate(mats):
@@ -160,13 +162,18 @@ class Simulation:
             self.engine.parallel = self.engine.frozen_parallel = True
 
     def _engine(self, Engine, bed, pair, wall, skin):
-        sc = self.scene
+        import taichi as ti
+
+        sc, c = self.scene, self.scene.contact
         return Engine(x=bed.x, r=bed.r, T=bed.T, mass=self.mass, inertia=self.inertia,
-                             heat_cap=self.heat_capacity, mat=self.mat, pair=pair, wall=wall,
-                             width=bed.width, height=bed.height, gravity=sc.gravity,
-                             friction=self.friction, conductance=sc.contact["conductance"],
-                             skin=skin, capacity=sc.neighbors["capacity"],
-                      max_overlap=sc.contact["max_overlap"])
+                      heat_cap=self.heat_capacity, mat=self.mat, pair=pair, wall=wall,
+                      width=bed.width, height=bed.height, gravity=sc.gravity,
+                      friction=self.friction, normal=c["normal"],
+                      conductance=c["conductance"], length=sc.particles.length,
+                      power_C=c["power_C"] or 0.0, power_N=c["power_N"] or 1.0,
+                      skin=skin, capacity=sc.neighbors["capacity"],
+                      max_overlap=c["max_overlap"],
+                      real=ti.f32 if sc.precision["mechanics"] == "f32" else ti.f64)
 
     def _set_bounds(self, T0) -> None:
         """Bounds of the maximum principle: no temperature may leave [min, max] of the initial
@@ -175,16 +182,19 @@ class Simulation:
         fixed = [sc.walls[w].temperature for w in WALL_NAMES if sc.walls[w].thermal == "fixed"]
         self.T_bounds = (min([float(T0.min()), *fixed]), max([float(T0.max()), *fixed]))
 
-    @staticmethod
-    def _fill(tab, idx, ma, mb) -> None:
+    def _fill(self, tab, idx, ma, mb) -> None:
+        soft = self.scene.contact["softening"]
         e = effective_modulus(ma.youngs_modulus, ma.poisson_ratio, mb.youngs_modulus,
                               mb.poisson_ratio)
-        tab["E"][idx] = e
-        tab["As"][idx] = 1.0  # (E*_model / E*_real)^(1/3): no modulus softening yet
-        tab["G"][idx] = effective_shear_modulus(ma.shear_modulus, ma.poisson_ratio,
-                                                mb.shear_modulus, mb.poisson_ratio)
+        tab["E"][idx] = e * soft        # the forces' modulus
+        tab["Er"][idx] = e              # the real one: contact radii and conductances
+        tab["As"][idx] = soft ** (1.0 / 3.0)  # (E*_model / E*_real)^(1/3)
+        tab["G"][idx] = soft * effective_shear_modulus(ma.shear_modulus, ma.poisson_ratio,
+                                                       mb.shear_modulus, mb.poisson_ratio)
         tab["mu"][idx] = math.sqrt(ma.friction * mb.friction)
-        tab["c"][idx] = damping_coefficient(math.sqrt(ma.restitution * mb.restitution))
+        e_rest = math.sqrt(ma.restitution * mb.restitution)
+        tab["c"][idx] = linear_damping(e_rest) if self.scene.contact["normal"] == "line" \
+            else damping_coefficient(e_rest)
         tab["kh"][idx] = pair_conductivity(ma.conductivity, mb.conductivity)
 
     def _open_output(self, path: Path, force: bool) -> None:
@@ -413,6 +423,11 @@ class Simulation:
         return dict(converged=done or (self.max_steps is not None and k >= self.max_steps),
                     reason=reason, dt=dt, ke_threshold=thr)
 
+    def _warn_biot(self, bi: float) -> None:
+        # the line law already contains each cylinder's internal resistance (conduction.py)
+        if self.scene.contact["conductance"] != "line":
+            _warn_biot(bi)
+
     def _contact_checks(self) -> None:
         """Largest Biot number 2a/(pi r) (Eq. 6) of the loaded bed; warn above 0.1."""
         c = self.engine.contacts()
@@ -422,7 +437,7 @@ class Simulation:
         bi = float(np.max(2.0 * c["a"] / (math.pi * np.minimum(r[c["i"]], r[c["j"]]))))
         self.checks["biot_max"] = bi
         self.checks["contact_force_mean"] = float(np.mean(c["fn"]))
-        _warn_biot(bi)
+        self._warn_biot(bi)
 
     def _heat_plan(self, st, dt):
         """(nsteps, dt, frame steps, {step: walls switching on}) for a heat stage of step dt."""
@@ -514,7 +529,7 @@ class Simulation:
         if len(net["H"]) and k_s > 0:
             bi = float(np.max(net["H"] / (k_s * math.pi * self.bed.r[owner])))
             self.checks["biot_max"] = bi
-            _warn_biot(bi)
+            self._warn_biot(bi)
         self._mode = ("frozen",)
         if explicit:
             return self._run_heat(st, self._advance_frozen, plan)
