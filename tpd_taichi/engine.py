@@ -73,7 +73,7 @@ class Engine:
         n = len(r)
         self.n = n
         self.friction = bool(friction)
-        self.normal, self.cond = normal, conductance
+        self.normal, self.cond, self.real = normal, conductance, real
         self.length, self.power_C, self.power_N = float(length), float(power_C), float(power_N)
         self.width, self.height, self.gravity = float(width), float(height), float(gravity)
         self.max_overlap = float(max_overlap)
@@ -245,6 +245,11 @@ class Engine:
         return sz, self.conductance(sz, self.wkh[w, ma], fe, ri, ri, ri, er)
 
     @ti.func
+    def xf(self, i):
+        """Position of particle i as f64 (m), whatever the storage type."""
+        return ti.cast(self.x[i], ti.f64)
+
+    @ti.func
     def flag(self, code, i):
         if ti.atomic_add(self.fail_count[None], 1) == 0:  # only the first failure is recorded
             self.fail_step[None] = self.step_no[None]
@@ -254,10 +259,13 @@ class Engine:
     @ti.func
     def _start(self, i, dt):
         """First half kick and drift of particle i; flags NaN, leaving the box, rebuild."""
-        self.v[i] += 0.5 * dt * self.f[i] * self.inv_m[i]
-        self.omega[i] += 0.5 * dt * self.tau[i] * self.inv_I[i]
-        self.x[i] += dt * self.v[i]
-        p = self.x[i]
+        # arithmetic in f64; storage in self.real (f32 rounds here)
+        v = ti.cast(self.v[i], ti.f64) + 0.5 * dt * ti.cast(self.f[i], ti.f64) * self.inv_m[i]
+        self.omega[i] = ti.cast(ti.cast(self.omega[i], ti.f64) + 0.5 * dt *
+                                ti.cast(self.tau[i], ti.f64) * self.inv_I[i], self.real)
+        p = ti.cast(self.x[i], ti.f64) + dt * v
+        self.v[i] = ti.cast(v, self.real)
+        self.x[i] = ti.cast(p, self.real)
         if not (ti.abs(p[0]) < 1e30 and ti.abs(p[1]) < 1e30):  # also false for NaN
             self.flag(FAIL_NAN, i)
         elif p[0] < self.wall_pos[0] or p[0] > self.wall_pos[1] or p[1] < self.wall_pos[2] \
@@ -270,8 +278,10 @@ class Engine:
     @ti.func
     def _finish(self, i, dt, heat: ti.template()):
         """Second half kick of particle i and its explicit temperature update."""
-        self.v[i] += 0.5 * dt * self.f[i] * self.inv_m[i]
-        self.omega[i] += 0.5 * dt * self.tau[i] * self.inv_I[i]
+        self.v[i] = ti.cast(ti.cast(self.v[i], ti.f64) + 0.5 * dt *
+                            ti.cast(self.f[i], ti.f64) * self.inv_m[i], self.real)
+        self.omega[i] = ti.cast(ti.cast(self.omega[i], ti.f64) + 0.5 * dt *
+                                ti.cast(self.tau[i], ti.f64) * self.inv_I[i], self.real)
         if ti.static(heat):
             self.T[i] += dt * self.Q[i] * self.inv_C[i]
 
@@ -315,15 +325,15 @@ class Engine:
             self.wall_force[w] = ti.Vector([0.0, 0.0])
             self.wall_q[w] = 0.0
         for i in range(self.n):
-            xi_, vi, wi, ri, mi, Ti = self.x[i], self.v[i], self.omega[i], self.r[i], \
-                self.m[i], self.T[i]
+            xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
+            ri, mi, Ti = self.r[i], self.m[i], self.T[i]
             ma = self.mat[i]
             F = ti.Vector([0.0, -self.gravity * mi]) - self.damping[None] * mi * vi
             tq = 0.0
             q = 0.0
             for k in range(self.nl.count[i]):
                 j = self.nl.nbr[i, k]
-                d = xi_ - self.x[j]
+                d = xi_ - self.xf(j)
                 rj = self.r[j]
                 rsum = ri + rj
                 dist2 = d.dot(d)
@@ -334,13 +344,13 @@ class Engine:
                     mb = self.mat[j]
                     meff = mi * self.m[j] / (mi + self.m[j])
                     reff, a_geo, fe, kn = self.pair_law(ri, rj, ma, mb, delta)
-                    vrel = vi - self.v[j]
+                    vrel = vi - ti.cast(self.v[j], ti.f64)
                     fn = ti.max(fe + self.dashpot(self.pc[ma, mb], meff, self.pE[ma, mb], a_geo,
                                                   kn, vrel.dot(nrm)), 0.0)
                     F += fn * nrm
                     if ti.static(self.friction):
                         t = ti.Vector([-nrm[1], nrm[0]])
-                        vt = vrel.dot(t) - (ri * wi + rj * self.omega[j])
+                        vt = vrel.dot(t) - (ri * wi + rj * ti.cast(self.omega[j], ti.f64))
                         ft, xnew = tangential_mindlin(self.nl.xi[i, k], vt, dt, self.pc[ma, mb],
                                                       meff, self.pG[ma, mb], a_geo,
                                                       self.pmu[ma, mb], fn)
@@ -386,8 +396,8 @@ class Engine:
                         self.flag(FAIL_OVERLAP, i)
                 elif ti.static(self.friction):
                     self.xi_w[i, w] = 0.0
-            self.f[i] = F
-            self.tau[i] = tq
+            self.f[i] = ti.cast(F, self.real)
+            self.tau[i] = ti.cast(tq, self.real)
             if ti.static(heat):
                 self.Q[i] = q
 
@@ -474,7 +484,7 @@ class Engine:
             c = 0
             for k in range(self.nl.count[i]):
                 j = self.nl.nbr[i, k]
-                d = self.x[i] - self.x[j]
+                d = self.xf(i) - self.xf(j)
                 rsum = self.r[i] + self.r[j]
                 if d.dot(d) < rsum * rsum:
                     c += 1
@@ -488,7 +498,7 @@ class Engine:
             ri, ma = self.r[i], self.mat[i]
             for k in range(self.nl.count[i]):
                 j = self.nl.nbr[i, k]
-                d = self.x[i] - self.x[j]
+                d = self.xf(i) - self.xf(j)
                 rj = self.r[j]
                 rsum = ri + rj
                 if d.dot(d) < rsum * rsum:
@@ -500,7 +510,7 @@ class Engine:
                     fH[c] = h
                     c += 1
             for w in ti.static(range(4)):
-                delta = ri - self.wall_gap(w, self.x[i])
+                delta = ri - self.wall_gap(w, self.xf(i))
                 h = 0.0
                 if delta > 0.0:
                     a_geo, fe, _ = self.wall_law(w, ri, ma, delta)
@@ -563,11 +573,11 @@ class Engine:
                   cj: ti.template(), cfn: ti.template(), cft: ti.template(), ca: ti.template(),
                   cH: ti.template(), cq: ti.template()):
         for i in range(self.n):
-            xi_, ri, ma = self.x[i], self.r[i], self.mat[i]
+            xi_, ri, ma = self.xf(i), self.r[i], self.mat[i]
             for k in range(self.nl.count[i]):
                 j = self.nl.nbr[i, k]
                 if j > i:
-                    d = xi_ - self.x[j]
+                    d = xi_ - self.xf(j)
                     rj = self.r[j]
                     rsum = ri + rj
                     if d.dot(d) < rsum * rsum:
@@ -577,7 +587,7 @@ class Engine:
                         mb = self.mat[j]
                         meff = self.m[i] * self.m[j] / (self.m[i] + self.m[j])
                         reff, a_geo, fe, kn = self.pair_law(ri, rj, ma, mb, delta)
-                        vrel = self.v[i] - self.v[j]
+                        vrel = ti.cast(self.v[i], ti.f64) - ti.cast(self.v[j], ti.f64)
                         fn = ti.max(fe + self.dashpot(self.pc[ma, mb], meff, self.pE[ma, mb],
                                                       a_geo, kn, vrel.dot(nrm)), 0.0)
                         ft = 0.0
@@ -615,7 +625,7 @@ class Engine:
         for i in range(self.n):
             ri, ma = self.r[i], self.mat[i]
             for w in ti.static(range(4)):
-                delta = ri - self.wall_gap(w, self.x[i])
+                delta = ri - self.wall_gap(w, self.xf(i))
                 if delta > 0.0:
                     a_geo, fe, _ = self.wall_law(w, ri, ma, delta)
                     a, H = self.wall_heat(w, ri, ma, a_geo, fe)
