@@ -38,13 +38,17 @@ def build_bed(scene: Scene) -> Bed:
     g = p.generate
     rng = np.random.default_rng(scene.seed)
     src = scene.source or "<dict>"
+    keep = False
+    where = f"{src}: particles"
     if g.kind == "hex":
         bed = _hex(scene, rng)
     elif g.kind == "random":
         bed = _random_fill(scene, rng)
     else:
-        bed = _from_file(scene)
-    check_packing(bed, src)
+        bed, is_run = _from_file(scene)
+        keep = g.overlaps == "keep" or (g.overlaps == "auto" and is_run)
+        where = f"{src}: particles.generate.file ({g.file})"
+    check_packing(bed, where, keep_up_to=scene.contact["max_overlap"] if keep else None)
     return bed
 
 
@@ -133,8 +137,9 @@ def _from_file(scene: Scene) -> Bed:
     path = g.file
     key = f"{scene.source}: particles.generate.file ({path})"
     try:
+        is_run = False
         if path.endswith((".h5", ".hdf5")):
-            x, r, T = _read_h5(path)
+            x, r, T, is_run = _read_h5(path)
         else:
             x, r, T = _read_csv(path)
     except (OSError, ValueError, KeyError) as e:
@@ -153,7 +158,7 @@ def _from_file(scene: Scene) -> Bed:
         i = int(np.flatnonzero(bad)[0])
         raise SceneError([f"{key}: row {i}: non-finite or non-positive value (x={x[i].tolist()}, "
                           f"r={r[i]}, T={T[i]}); expected finite x, y and r > 0, T > 0 K"])
-    return Bed(x, r, T, float(box["width"]), float(box["height"]))
+    return Bed(x, r, T, float(box["width"]), float(box["height"])), is_run
 
 
 def _read_csv(path):
@@ -192,13 +197,13 @@ def _read_h5(path):
             if not names:
                 raise ValueError("run file has no frames")
             fr = f["frames"][names[-1]]
-            return np.asarray(fr["x"]), np.asarray(f["particles/r"]), np.asarray(fr["T"])
+            return np.asarray(fr["x"]), np.asarray(f["particles/r"]), np.asarray(fr["T"]), True
         if "x" in f and f["x"].ndim == 2:
             x = np.asarray(f["x"])
         else:
             x = np.stack([np.asarray(f["x"]), np.asarray(f["y"])], axis=1)
         T = np.asarray(f["T"]) if "T" in f else None
-        return x, np.asarray(f["r"]), T
+        return x, np.asarray(f["r"]), T, False
 
 
 def find_pairs(x: np.ndarray, r: np.ndarray, margin: float = 0.0):
@@ -234,25 +239,45 @@ def find_pairs(x: np.ndarray, r: np.ndarray, margin: float = 0.0):
     return lo[s], hi[s]
 
 
-def check_packing(bed: Bed, source: str, tol: float = 1e-9) -> None:
-    """Refuse overlapping particles or particles outside the box (SceneError naming them)."""
+def check_packing(bed: Bed, source: str, tol: float = 1e-9,
+                  keep_up_to: float | None = None) -> None:
+    """Refuse overlapping particles or particles outside the box (SceneError naming them);
+    source prefixes each message (file and key).
+
+    With keep_up_to (a fraction of the radius, e.g. contact.max_overlap), the bed is a
+    compressed state (a restart): overlaps with particles and walls are kept unless they exceed
+    that fraction of the smaller radius.
+    """
     x, r = bed.x, bed.r
     problems = []
-    out = (x[:, 0] - r < -tol * r) | (x[:, 0] + r > bed.width + tol * r) | \
-          (x[:, 1] - r < -tol * r) | (x[:, 1] + r > bed.height + tol * r)
+    lim = (keep_up_to if keep_up_to is not None else 0.0) * r + tol * r
+    gaps = np.stack([x[:, 0] - r, bed.width - x[:, 0] - r, x[:, 1] - r,
+                     bed.height - x[:, 1] - r], axis=1)          # left, right, bottom, top
+    into = -gaps - lim[:, None]                                  # > 0: too far into a wall
+    out = (into > 0).any(axis=1)
+    how = "beyond the allowed overlap" if keep_up_to is not None else "outside the box"
     for i in np.flatnonzero(out)[:5]:
-        problems.append(f"{source}: particles: particle {i} at ({x[i, 0]:.6g}, {x[i, 1]:.6g}) m "
-                        f"with r = {r[i]:.6g} m is outside the box 0..{bed.width:.6g} x "
-                        f"0..{bed.height:.6g} m")
+        w = int(np.argmax(into[i]))
+        problems.append(f"{source}: particle {i} at ({x[i, 0]:.9g}, {x[i, 1]:.9g}) m with "
+                        f"r = {r[i]:.6g} m reaches {-gaps[i, w]:.3g} m into the "
+                        f"{('left', 'right', 'bottom', 'top')[w]} wall ({how}; box 0..{bed.width:.6g}"
+                        f" x 0..{bed.height:.6g} m)")
     if out.sum() > 5:
-        problems.append(f"{source}: particles: {int(out.sum()) - 5} more particles outside the box")
+        problems.append(f"{source}: {int(out.sum()) - 5} more particles {how}")
     i, j = find_pairs(x, r, margin=-tol * float(r.min()) if len(r) else 0.0)
+    if keep_up_to is not None and len(i):
+        d = np.hypot(*(x[i] - x[j]).T)
+        bad = r[i] + r[j] - d > keep_up_to * np.minimum(r[i], r[j])
+        i, j = i[bad], j[bad]
+    expect = (f"expected at most {keep_up_to:g} of the smaller radius (contact.max_overlap)"
+              if keep_up_to is not None else "expected no overlap (a compressed state such as a "
+              "restart needs particles.generate.overlaps = 'keep')")
     for a, b in list(zip(i, j))[:5]:
         d = float(np.hypot(*(x[a] - x[b])))
-        problems.append(f"{source}: particles: particles {a} and {b} overlap by "
+        problems.append(f"{source}: particles {a} and {b} overlap by "
                         f"{r[a] + r[b] - d:.3g} m in the initial packing (distance {d:.6g} m, "
-                        f"radii {r[a]:.6g} and {r[b]:.6g} m); expected no overlap")
+                        f"radii {r[a]:.6g} and {r[b]:.6g} m); {expect}")
     if len(i) > 5:
-        problems.append(f"{source}: particles: {len(i) - 5} more overlapping pairs")
+        problems.append(f"{source}: {len(i) - 5} more overlapping pairs")
     if problems:
         raise SceneError(problems)

@@ -103,6 +103,11 @@ GENERATE_KEYS = {
                       "m", gt=0),
     "file": Key("path", "file: CSV (header x,y,r[,T]) or HDF5 (datasets x,y,r[,T] or a run "
                 "file's last frame), relative to the scene file", None),
+    "overlaps": Key("str", "file: initial overlaps between particles and with walls: refuse = "
+                    "an error naming them; keep = the file is a compressed state (a restart, "
+                    "e.g. a loaded bed) and overlaps up to contact.max_overlap of the radius "
+                    "are kept; auto = keep for a tpd run file, refuse otherwise", "auto",
+                    choices=("auto", "refuse", "keep")),
 }
 
 BOX_KEYS = {
@@ -270,6 +275,7 @@ class Generate:
     count: int | None
     fill_height: float | None
     file: str | None
+    overlaps: str
 
 
 @dataclass(frozen=True)

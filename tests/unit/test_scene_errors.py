@@ -215,8 +215,8 @@ def test_overlapping_packing_names_the_pair(tmp_path):
     with pytest.raises(SceneError) as ei:
         build_bed(load_scene(path))
     (msg,) = ei.value.problems
-    assert msg.startswith(f"{path}: particles:")
-    assert "particles 1 and 2 overlap" in msg
+    assert msg.startswith(f"{path}: particles.generate.file (") and "p.csv" in msg
+    assert "particles 1 and 2 overlap" in msg and "overlaps = 'keep'" in msg
     assert "0.0001" in msg or "1e-04" in msg or "0.0001" in msg.replace("1e-4", "0.0001")
 
 
@@ -227,7 +227,28 @@ def test_particle_outside_box(tmp_path):
     d["box"] = {"width": 0.02, "height": 0.02}
     with pytest.raises(SceneError) as ei:
         build_bed(load_scene(_write(tmp_path, d)))
-    assert "particle 0" in ei.value.problems[0] and "outside the box" in ei.value.problems[0]
+    msg = ei.value.problems[0]
+    assert "particle 0" in msg and "outside the box" in msg
+    assert "0.0005 m into the left wall" in msg
+
+
+def test_compressed_state_is_kept_up_to_max_overlap(tmp_path):
+    """overlaps = 'keep' (a restart) accepts overlaps up to contact.max_overlap of the radius,
+    with particles and with walls, and names the pairs beyond it."""
+    r = 1e-3
+    x = [[0.005, 0.005], [0.00699, 0.005], [0.0105, 0.00099]]  # 0-1 by 1 % r, 2 into the floor
+    write_particles(tmp_path / "p.csv", x, [r, r, r])
+    d = make_scene()
+    d["particles"]["generate"] = {"kind": "file", "file": "p.csv", "overlaps": "keep"}
+    d["box"] = {"width": 0.02, "height": 0.02}
+    bed = build_bed(load_scene(_write(tmp_path, d)))
+    assert len(bed.r) == 3
+    d["contact"] = {"max_overlap": 0.005}
+    with pytest.raises(SceneError) as ei:
+        build_bed(load_scene(_write(tmp_path, d)))
+    msgs = "\n".join(ei.value.problems)
+    assert "particles 0 and 1 overlap" in msgs and "contact.max_overlap" in msgs
+    assert "particle 2" in msgs and "bottom wall" in msgs
 
 
 def test_box_too_small_for_hex(tmp_path):
