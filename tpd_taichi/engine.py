@@ -655,6 +655,11 @@ class Engine:
                             out["H"] * (np.asarray(wall_temperature, float)[w] - T), 0.0)
         return out
 
+    def clear_failure(self) -> None:
+        """Forget a recorded failure (the state was replaced or forces are recomputed)."""
+        self.fail[None] = 0
+        self.fail_count[None] = 0
+
     def read_failure(self):
         """(code, particle, step) of the recorded failure, or None. step counts coupled steps
         from 1 (the step during which it happened)."""

@@ -255,6 +255,7 @@ class Simulation:
             except OverflowError as ex:
                 raise SimulationError(str(ex), self.steps, None, self.time,
                                       self.stage_name) from None
+        e.clear_failure()  # a new state: an earlier failure no longer applies
         self._mode = None
 
     def contacts(self) -> dict:
@@ -295,6 +296,7 @@ class Simulation:
         self._advance_coupled(n, heat)
 
     def _prime(self) -> None:
+        self.engine.clear_failure()
         try:
             self.engine.prime(self.dt_mech, False)
         except OverflowError as ex:
@@ -389,7 +391,8 @@ class Simulation:
             wf = row["wall_force"]
             balance = abs(wf[:, 1].sum() - self.weight) / max(self.weight + (top.load or 0.0)
                                                              * (st.kind == "load"), 1e-300)
-            ok = ke_mean < thr and (self.weight == 0 or balance < st.tolerance)
+            carried = self.weight + (top.load or 0.0) * (st.kind == "load")
+            ok = ke_mean < thr and (carried == 0 or balance < st.tolerance)
             if st.kind == "load":
                 err = abs(row["piston_force"] - top.load) / top.load
                 ok = ok and err < st.tolerance
@@ -431,10 +434,13 @@ class Simulation:
     def _contact_checks(self) -> None:
         """Largest Biot number 2a/(pi r) (Eq. 6) of the loaded bed; warn above 0.1."""
         c = self.engine.contacts()
-        if len(c["a"]) == 0:
+        w = self.wall_contacts()
+        if len(c["a"]) == 0 and len(w["a"]) == 0:
             return
         r = self.bed.r
-        bi = float(np.max(2.0 * c["a"] / (math.pi * np.minimum(r[c["i"]], r[c["j"]]))))
+        bi = max(float(np.max(2.0 * c["a"] / (math.pi * np.minimum(r[c["i"]], r[c["j"]])),
+                              initial=0.0)),
+                 float(np.max(2.0 * w["a"] / (math.pi * r[w["i"]]), initial=0.0)))
         self.checks["biot_max"] = bi
         self.checks["contact_force_mean"] = float(np.mean(c["fn"]))
         self._warn_biot(bi)
@@ -442,6 +448,8 @@ class Simulation:
     def _heat_plan(self, st, dt):
         """(nsteps, dt, frame steps, {step: walls switching on}) for a heat stage of step dt."""
         nsteps = max(int(math.ceil(st.duration / dt * (1 - 1e-12))), 1)
+        if st.frames > 1:  # a multiple of the frame count: frames fall on k * duration / frames
+            nsteps = -(-nsteps // st.frames) * st.frames
         dt = st.duration / nsteps
         if self.max_steps is not None:
             nsteps = min(nsteps, self.max_steps)
@@ -494,8 +502,10 @@ class Simulation:
         self.frozen_network = net
         off = net["offsets"]
         owner = np.repeat(np.arange(self.n), np.diff(off))  # particle of each network entry
+        self._check_frozen_overlaps(owner, net["j"])
         sumH = np.bincount(owner, weights=net["H"], minlength=self.n)
         fixed = np.array([self.scene.walls[w].thermal == "fixed" for w in WALL_NAMES])
+        wH_fixed = net["wall_H"][:, fixed]
         sumH = sumH + net["wall_H"][:, fixed].sum(axis=1)
         C = self.heat_capacity
         has = sumH > 0
@@ -514,7 +524,8 @@ class Simulation:
         if explicit:
             plan = self._heat_plan(st, dt)
             dt = plan[1]
-        Hmax = net["H"].max() if len(net["H"]) else 0.0
+        Hmax = max(net["H"].max() if len(net["H"]) else 0.0,
+                   wH_fixed.max() if wH_fixed.size else 0.0)  # walls count too (Eq. 7)
         self.checks.update(heat_integrator=st.integrator, dt_heat=dt, dt_heat_limit=limit,
                            dt_heat_over_limit=dt / limit,
                            eq7_ratio_max=float(Hmax * dt / C.min()) if self.n else 0.0,
@@ -526,14 +537,40 @@ class Simulation:
         except Exception:  # noqa: BLE001 - a diagnostic only (ARPACK may not converge)
             self.checks["slowest_mode_time"] = float("nan")
         k_s = self.scene.materials[self.scene.particles.material].conductivity
-        if len(net["H"]) and k_s > 0:
-            bi = float(np.max(net["H"] / (k_s * math.pi * self.bed.r[owner])))
+        if (len(net["H"]) or wH_fixed.size) and k_s > 0:
+            r = self.bed.r
+            bi = max(float(np.max(net["H"] / (k_s * math.pi * r[owner]), initial=0.0)),
+                     float(np.max(wH_fixed / (k_s * math.pi * r[:, None]), initial=0.0)))
             self.checks["biot_max"] = bi
             self._warn_biot(bi)
         self._mode = ("frozen",)
         if explicit:
             return self._run_heat(st, self._advance_frozen, plan)
         return self._run_heat_adaptive(st, dt, limit)
+
+    def _check_frozen_overlaps(self, owner, j) -> None:
+        """A frozen network inherits its overlaps: refuse one beyond contact.max_overlap (the
+        coupled stages flag it every step) with a SimulationError naming the particle."""
+        x, r = self.engine.x.to_numpy(), self.bed.r
+        lim = self.scene.contact["max_overlap"]
+        d = r[owner] + r[j] - np.hypot(*(x[owner] - x[j]).T)
+        bad = np.flatnonzero(d > lim * np.minimum(r[owner], r[j]))
+        pos = self.engine.wall_pos.to_numpy()
+        wd = r[:, None] - np.stack([x[:, 0] - pos[0], pos[1] - x[:, 0], x[:, 1] - pos[2],
+                                    pos[3] - x[:, 1]], axis=1)
+        wbad = np.argwhere(wd > lim * r[:, None])
+        if len(bad) == 0 and len(wbad) == 0:
+            return
+        if len(bad):
+            k = bad[0]
+            i, what = int(owner[k]), f"particles {owner[k]} and {j[k]} overlap by {d[k]:.3g} m"
+        else:
+            i, w = map(int, wbad[0])
+            what = f"particle {i} reaches {wd[i, w]:.3g} m into the {WALL_NAMES[w]} wall"
+        raise SimulationError(f"{what}, beyond contact.max_overlap = {lim:g} of the radius "
+                              f"({len(bad)} pairs, {len(wbad)} wall contacts): the frozen "
+                              "network would conduct through a blown-up contact", self.steps,
+                              i, self.time, self.stage_name)
 
     def _run_heat_adaptive(self, st, dt0: float, limit: float) -> dict:
         """A frozen heat stage with rkl2 or an implicit integrator: steps grow geometrically
