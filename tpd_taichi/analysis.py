@@ -203,14 +203,39 @@ def fit_ema(y, t, theta, H: float, robin: bool = False, alpha0: float | None = N
                   phi)
 
 
-def fit_run(path, frames: str = "1:", robin: bool = False, bin_height: float | None = None):
-    """Fit the EMA slab to the heat-stage frames of a run file.
+def fit_frames(frames, width: float, T0: float, T_h: float, rho_c: float, t0: float = 0.0,
+               robin: bool = False, bin_height: float | None = None):
+    """Fit the EMA slab to frames (dicts with x (N,2) m, r (N,) m, T (N,) K and heat_time s).
 
-    The step time is the bottom wall's switch-on on the heat clock; theta uses the scene's
-    initial temperature and the bottom wall temperature; H is the bed height (top of the
-    highest particle) and phi its solid fraction. Returns (EmaFit, data) with data holding the
-    per-frame profiles used.
+    t0 is the bottom wall's switch-on on the heat clock (frames at or before it are skipped);
+    theta uses the initial temperature T0 and the wall temperature T_h (K); H is the bed height
+    (top of the highest particle) and phi its solid fraction; rho_c in J/(m^3 K). Returns
+    (EmaFit, data) with data holding the per-frame profiles used.
     """
+    ys, ts, ths, profs = [], [], [], []
+    H = phi = None
+    for fr in frames:
+        t = float(fr.get("heat_time", 0.0)) - t0
+        if t <= 0:
+            continue
+        pr = profile(fr, bin_height, width=width)
+        if H is None:
+            H = float(pr["edges"][-1])
+            phi = float(np.pi * np.sum(fr["r"] ** 2) / (width * H))
+        ok = pr["count"] > 0
+        ys.append(pr["y"][ok])
+        ts.append(np.full(ok.sum(), t))
+        ths.append((pr["T"][ok] - T_h) / (T0 - T_h))
+        profs.append(dict(t=t, **pr))
+    if not profs:
+        raise ValueError("no heated frames to fit")
+    fit = fit_ema(np.concatenate(ys), np.concatenate(ts), np.concatenate(ths), H, robin=robin,
+                  rho_c=rho_c, phi=phi)
+    return fit, dict(profiles=profs, T0=T0, T_h=T_h, H=H, phi=phi)
+
+
+def fit_run(path, frames: str = "1:", robin: bool = False, bin_height: float | None = None):
+    """Fit the EMA slab to the heat-stage frames of a run file (see :func:`fit_frames`)."""
     from .io import frame_count, read_frame, run_context
     from .render import parse_frames
 
@@ -220,34 +245,40 @@ def fit_run(path, frames: str = "1:", robin: bool = False, bin_height: float | N
     if bottom.get("thermal") != "fixed":
         raise ValueError(f"{path}: the bottom wall is not a fixed-temperature wall; nothing "
                          "to fit")
-    T_h = float(bottom["temperature"])
-    on_at = float(bottom.get("on_at", 0.0))
-    T0 = float(sc["particles"].get("initial_temperature", 300.0))
     mat = sc["materials"][sc["particles"]["material"]]
-    rho_c = float(mat["density"]) * float(mat["heat_capacity"])
-    idx = parse_frames(frames, frame_count(path))
-    ys, ts, ths, profs = [], [], [], []
-    H = phi = None
-    for k in idx:
-        fr = read_frame(path, k)
-        t = float(fr.get("heat_time", 0.0)) - on_at
-        if fr.get("stage") is None or t <= 0:
-            continue
-        pr = profile(fr, bin_height, width=ctx["box"][0])
-        if H is None:
-            H = float(pr["edges"][-1])
-            x, r = fr["x"], fr["r"]
-            phi = float(np.pi * np.sum(r ** 2) / (ctx["box"][0] * H))
-        ok = pr["count"] > 0
-        ys.append(pr["y"][ok])
-        ts.append(np.full(ok.sum(), t))
-        ths.append((pr["T"][ok] - T_h) / (T0 - T_h))
-        profs.append(dict(t=t, **pr))
-    if not profs:
-        raise ValueError(f"{path}: no heated frames in the selection {frames!r}")
-    fit = fit_ema(np.concatenate(ys), np.concatenate(ts), np.concatenate(ths), H, robin=robin,
-                  rho_c=rho_c, phi=phi)
-    return fit, dict(profiles=profs, T0=T0, T_h=T_h, H=H, phi=phi)
+    sel = [read_frame(path, k) for k in parse_frames(frames, frame_count(path))]
+    try:
+        return fit_frames([f for f in sel if f.get("stage") is not None], ctx["box"][0],
+                          float(sc["particles"].get("initial_temperature", 300.0)),
+                          float(bottom["temperature"]),
+                          float(mat["density"]) * float(mat["heat_capacity"]),
+                          t0=float(bottom.get("on_at", 0.0)), robin=robin,
+                          bin_height=bin_height)
+    except ValueError:
+        raise ValueError(f"{path}: no heated frames in the selection {frames!r}") from None
+
+
+def record_frames(sim) -> list:
+    """Collect the frames of a live Simulation as it runs (for :func:`fit_simulation`)."""
+    out: list = []
+    sim.on_frame(lambda s, fr: out.append({"x": fr["x"].copy(), "T": fr["T"].copy(),
+                                           "r": s.bed.r, "heat_time": fr["heat_time"]}))
+    return out
+
+
+def fit_simulation(sim, frames: list, robin: bool = False, bin_height: float | None = None):
+    """Fit the EMA slab to frames recorded from a live Simulation::
+
+        rec = record_frames(sim); sim.run(); fit, data = fit_simulation(sim, rec)
+    """
+    sc = sim.scene
+    bottom = sc.walls["bottom"]
+    if bottom.thermal != "fixed":
+        raise ValueError("the bottom wall is not a fixed-temperature wall; nothing to fit")
+    mat = sc.materials[sc.particles.material]
+    return fit_frames(frames, sim.bed.width, sc.particles.initial_temperature,
+                      bottom.temperature, mat.density * mat.heat_capacity, t0=bottom.on_at,
+                      robin=robin, bin_height=bin_height)
 
 
 def plot_profiles(fit: EmaFit, data: dict, path, svg: bool = False):
