@@ -113,9 +113,13 @@ def cmd_run(a) -> int:
             print(f"  {name:<8s} {s['steps']:>9d} steps  {s['t_end'] - s['t_start']:.4g} s "
                   f"simulated  {s['wall_time']:.2f} s wall  {rate:.3g} particle-steps/s  "
                   f"{s['reason']}", file=sys.stderr)
-        for k in ("biot_max", "dt_heat", "dt_heat_over_limit", "eq7_ratio_max"):
-            if k in sim.checks:
+        for k in ("biot_max", "dt_heat", "dt_heat_over_limit", "eq7_ratio_max",
+                  "slowest_mode_time", "heat_cg_iterations", "heat_rkl2_stages_max",
+                  "heat_dt_largest"):
+            if sim.checks.get(k):
                 print(f"  check {k} = {sim.checks[k]:.4g}", file=sys.stderr)
+        if "heat_integrator" in sim.checks:
+            print(f"  check heat_integrator = {sim.checks['heat_integrator']}", file=sys.stderr)
         print(f"done in {wall:.1f} s wall, {sim.steps} steps, "
               f"{sim.n * sim.steps / wall:.3g} particle-steps/s", file=sys.stderr)
     print(f"output: {out}" if out is not None else "output: none (--no-output)")

@@ -113,6 +113,9 @@ class Engine:
         self.piston_target = ti.field(ti.f64, ())   # target force on the bed (N)
         self.piston_vmax = ti.field(ti.f64, ())     # servo speed cap (m/s)
         self.wall_force = ti.Vector.field(2, ti.f64, 4)  # force of each wall on the bed (N)
+        self.piston_fe = ti.field(ti.f64, ())       # elastic part of the top wall's force (N)
+        self.piston_dsum = ti.field(ti.f64, ())     # sum of the top wall's overlaps (m)
+        self.piston_cnt = ti.field(ti.i32, ())      # particles touching the top wall
         self.wall_T = ti.field(ti.f64, 4)           # wall temperature (K)
         self.wall_on = ti.field(ti.i32, 4)          # 1: the wall passes heat
         self.wall_q = ti.field(ti.f64, 4)           # heat flow from each wall into the bed (W)
@@ -292,9 +295,18 @@ class Engine:
             for w in ti.static(range(4)):
                 self.wall_energy[w] += dt * self.wall_q[w]
         if self.piston_on[None]:
+            # The servo reads the elastic force only: the dashpot part is proportional to the
+            # piston's own speed, and feeding it back (loop gain vmax D / target, D the summed
+            # dashpot coefficients) made the piston chatter between +-vmax at light loads.
+            # The travel per step is also capped at a quarter of the mean top overlap, so the
+            # loop gain per step (K travel / target, K = 1.5 F / delta for Hertz) stays near
+            # 0.4 whatever the load (explicit stability needs < 2).
             target = self.piston_target[None]
-            err = (target + self.wall_force[TOP][1]) / target  # bed pushes up: -wall_force.y
-            self.v_top[None] = -self.piston_vmax[None] * ti.min(ti.max(err, -1.0), 1.0)
+            err = (target - self.piston_fe[None]) / target
+            vmax = self.piston_vmax[None]
+            if self.piston_cnt[None] > 0 and dt > 0.0:
+                vmax = ti.min(vmax, 0.25 * self.piston_dsum[None] / self.piston_cnt[None] / dt)
+            self.v_top[None] = -vmax * ti.min(ti.max(err, -1.0), 1.0)
 
     @ti.func
     def drift(self, dt):
@@ -324,6 +336,9 @@ class Engine:
         for w in ti.static(range(4)):
             self.wall_force[w] = ti.Vector([0.0, 0.0])
             self.wall_q[w] = 0.0
+        self.piston_fe[None] = 0.0
+        self.piston_dsum[None] = 0.0
+        self.piston_cnt[None] = 0
         for i in range(self.n):
             xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
             ri, mi, Ti = self.r[i], self.m[i], self.T[i]
@@ -386,6 +401,10 @@ class Engine:
                         tq -= ri * ft
                     F += Fw
                     self.wall_force[w] += Fw
+                    if ti.static(w == TOP):
+                        self.piston_fe[None] += fe
+                        self.piston_dsum[None] += delta
+                        self.piston_cnt[None] += 1
                     if ti.static(heat):
                         if self.wall_on[w]:
                             _, h = self.wall_heat(w, ri, ma, a_geo, fe)

@@ -293,12 +293,6 @@ def test_light_piston_load_matches_hertz(light_piston):
     assert w["a"] == pytest.approx(hertz_radius(F_LIGHT, R0, e_pair()), rel=1e-3)
 
 
-@pytest.mark.xfail(strict=True, reason="engine.py _finish_walls: v_top = -max_speed * clip(err, "
-                   "-1, 1) moves the piston max_speed * dt_mech = 18 nm per step whatever the "
-                   "contact stiffness; at 1 mN the Hertz overlap is 3.2 nm, so the servo is "
-                   "bang-bang (err about -360 / +1), pumps the particle and never converges (floor "
-                   "187 x the target); the warning then advises 'raise max_time', which cannot "
-                   "help (the README's light-load issue)")
 def test_light_piston_load_converges_with_the_default_speed(tmp_path):
     sim = _pressed_particle(tmp_path, 0.05, [{"kind": "load", "max_time": 0.002,
                                               "damping": 200.0, "ke_threshold": 1e-20}])
