@@ -107,6 +107,7 @@ class Simulation:
         self.stage_log: dict = {}
         self._writer = None
         self._mode = None
+        self._overshoot = 0.0  # largest excursion beyond the temperature bounds (fraction)
         self._build(threads)
         if output is not None:
             self._open_output(Path(output), force)
@@ -600,6 +601,7 @@ class Simulation:
         stats = dict(steps=0, cg_iterations=0, cg_iterations_max=0, rkl2_stages_max=0,
                      dt_largest=0.0)
         bar = self._bar(st, dur, unit="s")
+        self._overshoot = 0.0
         t, dt, cap = 0.0, min(dt0, dt_max), self.max_steps
         since = 0
         for mark in sorted(marks):
@@ -649,6 +651,11 @@ class Simulation:
         if bar:
             bar.close()
         self.checks.update({f"heat_{k}": v for k, v in stats.items()})
+        self.checks["heat_overshoot_max"] = self._overshoot
+        if self._overshoot > 1e-3:
+            warnings.warn(f"stage {st.name!r}: {st.integrator} overshot the temperature bounds "
+                          f"by {self._overshoot:.2g} of the span (not monotone at these steps); "
+                          "lower dt_growth or use implicit_euler", RuntimeWarning, stacklevel=3)
         capped = cap is not None and stats["steps"] >= cap
         return dict(converged=True, dt=dt0, integrator=st.integrator, **stats,
                     reason="stopped at --max-steps" if capped else "duration reached")
@@ -715,19 +722,37 @@ class Simulation:
                    wall_q=e.frozen_wall_flow() if self._mode == ("frozen",) else e.wall_q.to_numpy(),
                    wall_energy=e.wall_energy.to_numpy())
         if check_T and self.n:
-            lo, hi = self.T_bounds
-            span = max(hi - lo, 1.0)
-            bad = (T < lo - 1e-6 * span) | (T > hi + 1e-6 * span) | ~np.isfinite(T)
-            if bad.any():
-                i = int(np.flatnonzero(bad)[0])
-                raise SimulationError(
-                    f"temperature {T[i]:.6g} K outside the bounds {lo:.6g}..{hi:.6g} K set by the "
-                    "initial and wall temperatures (maximum principle): the heat step is unstable "
-                    f"(dt_heat / limit = {self.checks.get('dt_heat_over_limit', float('nan')):.3g})",
-                    self.steps, i, self.time, self.stage_name)
+            self._check_bounds(T)
         if self._writer is not None:
             self._writer.sample(row)
         return row
+
+    def _check_bounds(self, T) -> None:
+        """Maximum principle: conduction creates no new extremes. Euler (below its limit) and
+        implicit Euler are monotone, so any excursion beyond round-off is an instability.
+        RKL2 and Crank-Nicolson are stable but not monotone: small overshoots near a sharp
+        front are an accuracy matter, recorded in checks["heat_overshoot_max"] (fraction of
+        the temperature span, warned about at the stage end above 1e-3); only an excursion
+        beyond 5 % of the span is treated as an instability."""
+        lo, hi = self.T_bounds
+        span = max(hi - lo, 1.0)
+        integ = self.checks.get("heat_integrator", "euler") if self._mode == ("frozen",) \
+            else "euler"
+        over = max(float(np.max(T - hi, initial=0.0)), float(np.max(lo - T, initial=0.0))) / span
+        if integ in ("rkl2", "crank_nicolson"):
+            self._overshoot = max(self._overshoot, over)
+            allowed = 0.05
+        else:
+            allowed = 1e-6
+        bad = (T < lo - allowed * span) | (T > hi + allowed * span) | ~np.isfinite(T)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise SimulationError(
+                f"temperature {T[i]:.6g} K outside the bounds {lo:.6g}..{hi:.6g} K set by the "
+                "initial and wall temperatures (maximum principle): the heat step is unstable "
+                f"(integrator {integ}, dt_heat / limit = "
+                f"{self.checks.get('dt_heat_over_limit', float('nan')):.3g})",
+                self.steps, i, self.time, self.stage_name)
 
     def _frame(self) -> None:
         sc = self.scene
