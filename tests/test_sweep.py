@@ -1,8 +1,10 @@
-"""Load sweeps: cases, a local process pool and a Dask LocalCluster agree, failures are
-reported without losing other results, reruns skip finished cases, the slope fit is right."""
+"""Load sweeps: cases, the local runner and a Dask LocalCluster agree, failures (including a
+worker process killed by a signal) are reported without losing other results, reruns skip
+finished cases, pack-once beds load from their file, the slope fit is right."""
 
 import json
 import math
+import signal
 
 import numpy as np
 import pytest
@@ -73,3 +75,70 @@ def test_cli_sweep_rejects_a_bad_value_before_running(scene_file, tmp_path, caps
                  "-o", str(tmp_path)]) == 2
     assert "walls.top.load_N" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_killed_worker_is_reported_and_the_others_survive(scene_file, tmp_path, monkeypatch):
+    # two cases on two workers: the first kills itself (SIGKILL, as the out-of-memory killer
+    # would) while the second runs
+    ids = [c["id"] for c in sweep.cases(SETS, 1)]
+    out = tmp_path / "killed"
+    monkeypatch.setenv(sweep.KILL_ENV, ids[0])
+    res = sweep.run_sweep(scene_file, SETS, 1, out, workers=2)
+    assert [f["id"] for f in res["failed"]] == [ids[0]]
+    assert res["failed"][0]["exitcode"] == -signal.SIGKILL
+    err = (out / ids[0] / "error.txt").read_text()
+    assert "killed by SIGKILL (9)" in err and "worker process" in err
+    assert sorted(r["id"] for r in res["results"]) == ids[1:]
+    for cid in ids[1:]:
+        r = json.loads((out / cid / "result.json").read_text())
+        assert math.isfinite(r["k_eff"]) and r["k_eff"] > 0
+        assert set(r["stages"]) == {"pack", "load", "heat"} and r["wall_time"] > 0
+    assert main(["sweep", str(scene_file), "--set", "walls.top.load_N=5.0,50.0",
+                 "-o", str(out), "--quiet"]) == 3        # the CLI: still failed, exit code 3
+    monkeypatch.delenv(sweep.KILL_ENV)
+    again = sweep.run_sweep(scene_file, SETS, 1, out, workers=2)   # resumes: the dead case only
+    assert again["skipped"] == ids[1:] and not again["failed"]
+    assert len(again["results"]) == 2 and not (out / ids[0] / "error.txt").exists()
+    assert again["slope"] is not None
+
+
+def test_pack_once_writes_a_bed_and_a_scene_that_loads_from_it(tmp_path):
+    import h5py
+    import tomli_w
+
+    import tpd_taichi as tp
+    from tpd_taichi.builder import build_bed
+
+    d = make_scene({"particles.generate.nx": 8, "particles.generate.ny": 4,
+                    "walls.top": {"mechanics": "piston", "load_N": 5.0, "max_speed": 0.02},
+                    "stages": [{"kind": "pack", "max_time": 0.05, "damping": 300.0},
+                               {"kind": "load", "max_time": 0.05, "damping": 300.0},
+                               {"kind": "heat", "mechanics": "frozen", "duration": 3000.0,
+                                "frames": 4}],
+                    "sweep": {"set": {"walls.top.load_N": [5.0, 50.0]}}})
+    src = tmp_path / "s.toml"
+    src.write_text(tomli_w.dumps(d))
+    res = sweep.pack_once(src, tmp_path / "pack")
+    assert not res["reused"] and res["info"]["converged"]
+    with h5py.File(res["packed"], "r") as f:
+        x, r = f["x"][()], f["r"][()]
+    sc = tp.load_scene(res["scene"])
+    assert [s.kind for s in sc.stages] == ["load", "heat"] and sc.sweep["set"]
+    assert sc.particles.generate.overlaps == "keep"
+    bed = build_bed(sc)                        # a restart: the compressed contacts are kept
+    assert np.array_equal(bed.x, x) and np.array_equal(bed.r, r)
+    assert 0 < res["info"]["max_overlap_wall"] < 1e-2 and 0 < res["info"]["max_overlap_pair"] < 1e-2
+    again = sweep.pack_once(src, tmp_path / "pack")       # reused, not packed again
+    assert again["reused"] and again["info"]["fingerprint"] == res["info"]["fingerprint"]
+    out = sweep.run_sweep(res["scene"], {"walls.top.load_N": [5.0]}, 1, tmp_path / "sw",
+                          workers=1)                      # load + heat only, from the packing
+    assert not out["failed"] and set(out["results"][0]["stages"]) == {"load", "heat"}
+    assert out["results"][0]["k_eff"] > 0
+    from tpd_taichi.cli import main as tpd
+
+    assert tpd(["pack", str(src), "-o", str(tmp_path / "pack"), "--quiet"]) == 0  # the CLI
+    d["particles"]["generate"]["nx"] = 9                  # packs differently: refused
+    src.write_text(tomli_w.dumps(d))
+    with pytest.raises(ValueError, match="different scene"):
+        sweep.pack_once(src, tmp_path / "pack")
+    assert tpd(["pack", str(src), "-o", str(tmp_path / "pack"), "--quiet"]) == 2

@@ -296,6 +296,15 @@ def cmd_sweep(a) -> int:
     return EXIT_SIM if res["failed"] else EXIT_OK
 
 
+def cmd_pack(a) -> int:
+    from .sweep import main as sweep_main
+
+    argv = ["pack", a.scene] + (["-o", a.output] if a.output else []) + \
+        (["--threads", str(a.threads)] if a.threads else []) + \
+        (["--force"] if a.force else []) + (["--quiet"] if a.quiet else [])
+    return sweep_main(argv)
+
+
 def cmd_reference(a) -> int:
     from .scene import reference_markdown
 
@@ -379,6 +388,15 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--svg", action="store_true")
     sw.add_argument("--quiet", action="store_true")
     sw.set_defaults(func=cmd_sweep)
+    pk = sub.add_parser("pack", help="settle a scene's bed once (packed.h5) and write a scene "
+                        "with its remaining stages that starts from it (for load sweeps)")
+    pk.add_argument("scene")
+    pk.add_argument("-o", "--output", metavar="DIR",
+                    help="folder (default <output.directory>/<name>_pack)")
+    pk.add_argument("--threads", type=int)
+    pk.add_argument("--force", action="store_true", help="pack again over an existing file")
+    pk.add_argument("--quiet", action="store_true")
+    pk.set_defaults(func=cmd_pack)
     sr = sub.add_parser("scene-reference", help="print the scene file reference (Markdown)")
     sr.set_defaults(func=cmd_reference)
     return p

@@ -2,14 +2,27 @@
 
 A sweep is a scene plus dotted-key value lists (``walls.top.load_kg=1,3,10``) and a number of
 seeds. Each case (one value combination and one seed) runs in its own process, writes
-``<out>/<case>/run.h5`` and then ``<out>/<case>/result.json`` (the EMA fit). A rerun skips
-cases that have a result; a failed case is recorded in ``<out>/<case>/error.txt`` and reported,
-and the other cases keep their results. Cases run in a local process pool by default, or on a
-Dask cluster (``scheduler`` = the address of a ``dask.distributed`` scheduler) for users who
-outgrow one machine.
+``<out>/<case>/run.h5`` and then ``<out>/<case>/result.json`` (the EMA fit, the stage logs and
+wall times). A rerun skips cases that have a result; a failed case is recorded in
+``<out>/<case>/error.txt`` and reported, and the other cases keep their results. That holds
+for a case whose process dies outright too (killed by a signal: the out-of-memory killer,
+``kill -9``; or a crash of the interpreter): locally every case has a process of its own, so
+a death loses that case only and its ``error.txt`` names the signal or exit code. Cases run
+locally by default (at most ``workers`` at a time), or on a Dask cluster (``scheduler`` = the
+address of a ``dask.distributed`` scheduler) for users who outgrow one machine.
+
+Pack once: a load sweep on one packing need not settle the bed for every case.
+:func:`pack_once` runs a scene's leading pack stage(s) once and writes the settled bed
+(``packed.h5``) and a scene that starts from it with the remaining stages (load, heat) and the
+same ``[sweep]`` table; ``tpd sweep`` on that scene then runs only the load and heat stages.
+From the shell: ``python -m tpd_taichi.sweep pack SCENE -o DIR``.
 
 The load exponent is the slope of log k_eff against log load, fitted by least squares with a
 Student-t confidence interval (Hertz point contacts alone give 1/3; the paper found 0.37).
+
+Test hook: if the environment variable ``TPD_TEST_KILL_CASE`` equals a case id, that case's
+worker process sends itself SIGKILL as the case starts (the sweep tests use it to check that a
+dead worker is reported and the other cases survive). Leave it unset otherwise.
 """
 
 from __future__ import annotations
@@ -18,9 +31,13 @@ import itertools
 import json
 import math
 import os
+import signal
+import time
 from pathlib import Path
 
 import numpy as np
+
+KILL_ENV = "TPD_TEST_KILL_CASE"   # test hook: the case id whose worker kills itself
 
 
 def parse_set(items: list[str]) -> dict:
@@ -59,23 +76,36 @@ def cases(sets: dict, seeds: int) -> list[dict]:
 
 def run_case(scene_path: str, case: dict, out_dir: str, robin: bool = True,
              threads: int | None = None) -> dict:
-    """Run one case to its run file and EMA fit; returns (and writes) its result dict."""
+    """Run one case to its run file and EMA fit; returns (and writes) its result dict.
+
+    The result holds the fit (alpha, k_eff with standard errors, Bi, residual rms, phi), the
+    load in N, the mean contact force, and per stage its convergence, reason, steps and wall
+    time (``stages``), plus the case's total wall time in s (``wall_time``).
+    """
     import tpd_taichi as tp
     from .analysis import fit_run
 
+    w0 = time.perf_counter()
     folder = Path(out_dir) / case["id"]
     folder.mkdir(parents=True, exist_ok=True)
+    if os.environ.get(KILL_ENV) == case["id"]:  # test hook (module docstring)
+        os.kill(os.getpid(), getattr(signal, "SIGKILL", signal.SIGTERM))
     scene = tp.load_scene(scene_path).replace(**case["overrides"])
     run = folder / "run.h5"
     sim = tp.Simulation(scene, threads=threads, output=run, force=True)
     sim.run()
     fit, data = fit_run(run, robin=robin)
     c = sim.contacts()
+    stages = {name: dict(kind=log.get("kind"), converged=bool(log.get("converged", True)),
+                         reason=str(log.get("reason", "")), steps=int(log.get("steps", 0)),
+                         wall_time=float(log.get("wall_time", math.nan)))
+              for name, log in sim.stage_log.items()}
     res = dict(id=case["id"], overrides=case["overrides"], alpha=fit.alpha,
                alpha_err=fit.alpha_err, k_eff=fit.k_eff, k_eff_err=fit.k_eff_err, bi=fit.bi,
                residual_rms=fit.residual_rms, phi=fit.phi,
                load_N=scene.walls["top"].load, mean_contact_force=float(np.mean(c["fn"]))
-               if len(c["fn"]) else math.nan, n=sim.n, steps=sim.steps)
+               if len(c["fn"]) else math.nan, n=sim.n, steps=sim.steps, stages=stages,
+               wall_time=time.perf_counter() - w0)
     (folder / "result.json").write_text(json.dumps(res, indent=1))
     err = folder / "error.txt"
     if err.exists():
@@ -83,21 +113,123 @@ def run_case(scene_path: str, case: dict, out_dir: str, robin: bool = True,
     return res
 
 
+def _failure(out_dir, case, msg: str) -> dict:
+    """Record a failed case in <out>/<case>/error.txt; returns its failure dict."""
+    folder = Path(out_dir) / case["id"]
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "error.txt").write_text(msg + "\n")
+    return {"id": case["id"], "overrides": case["overrides"], "error": msg}
+
+
 def _safe_case(scene_path, case, out_dir, robin, threads):
     try:
         return run_case(scene_path, case, out_dir, robin, threads)
     except BaseException as e:  # reported, not fatal for the sweep
-        folder = Path(out_dir) / case["id"]
-        folder.mkdir(parents=True, exist_ok=True)
-        msg = f"{type(e).__name__}: {e}"
-        (folder / "error.txt").write_text(msg + "\n")
-        return {"id": case["id"], "overrides": case["overrides"], "error": msg}
+        return _failure(out_dir, case, f"{type(e).__name__}: {e}")
+
+
+def _case_process(scene_path, case, out_dir, robin, threads) -> None:
+    """Body of a case's own worker process: the outcome goes to result.json or error.txt."""
+    _safe_case(scene_path, case, out_dir, robin, threads)
+
+
+def died_message(exitcode: int | None) -> str:
+    """Why a case's worker process ended without a result, from its exit code (negative:
+    the signal that killed it, as multiprocessing reports it)."""
+    if exitcode is not None and exitcode < 0:
+        try:
+            name = signal.Signals(-exitcode).name
+        except ValueError:
+            name = f"signal {-exitcode}"
+        hint = " (SIGKILL: often the out-of-memory killer)" if name == "SIGKILL" else ""
+        return (f"WorkerDied: the case's worker process was killed by {name} "
+                f"({-exitcode}){hint} before it wrote a result; its run.h5 is incomplete")
+    return (f"WorkerDied: the case's worker process exited with code {exitcode} before it "
+            "wrote a result; its run.h5 is incomplete")
+
+
+def _outcome(out_dir, case, exitcode) -> dict:
+    """The result of a finished case process: result.json, else error.txt, else a death."""
+    folder = Path(out_dir) / case["id"]
+    res, err = folder / "result.json", folder / "error.txt"
+    if res.exists():  # absent when the case started: a complete result wins
+        try:
+            return json.loads(res.read_text())
+        except ValueError:
+            res.unlink()  # half-written by a worker killed mid-write
+    if err.exists():
+        return {"id": case["id"], "overrides": case["overrides"],
+                "error": err.read_text().strip()}
+    out = _failure(out_dir, case, died_message(exitcode))
+    out["exitcode"] = exitcode
+    return out
+
+
+def _run_local(scene_path, todo, out_dir, workers, robin, progress) -> list[dict]:
+    """Run the cases, each in a fresh spawned process, at most ``workers`` at a time.
+
+    One process per case (rather than a pool of reused workers) makes a death exact to
+    attribute and harmless to the others: a pool breaks as a whole when one worker is killed
+    (BrokenProcessPool), losing every case in flight. The cost is one interpreter start and
+    Taichi JIT per case, seconds against minutes of simulation.
+    """
+    import multiprocessing as mp
+    from multiprocessing.connection import wait
+
+    ctx = mp.get_context("spawn")
+    n = workers or max(1, min(len(todo), os.cpu_count() or 1))
+    threads = 1 if n > 1 else None
+    queue, running, out = list(todo), {}, []
+    try:
+        while queue or running:
+            while queue and len(running) < n:
+                c = queue.pop(0)
+                stale = Path(out_dir) / c["id"] / "error.txt"  # from an earlier failed run
+                if stale.exists():
+                    stale.unlink()
+                p = ctx.Process(target=_case_process, name=f"tpd-case-{c['id']}",
+                                args=(scene_path, c, str(out_dir), robin, threads))
+                p.start()
+                running[p.sentinel] = (p, c)
+            for s in wait(list(running)):
+                p, c = running.pop(s)
+                p.join()
+                out.append(_outcome(out_dir, c, p.exitcode))
+                if progress:
+                    progress(out[-1])
+    finally:  # interrupted (Ctrl-C) or failing: stop the cases still running
+        for p, _ in running.values():
+            p.terminate()
+        for p, _ in running.values():
+            p.join()
+    return out
+
+
+def _run_dask(scene_path, todo, out_dir, scheduler, robin, progress) -> list[dict]:
+    from distributed import Client
+
+    out = []
+    with Client(scheduler) as client:
+        futs = [client.submit(_safe_case, scene_path, c, str(out_dir), robin, 1, pure=False)
+                for c in todo]
+        for c, fut in zip(todo, futs):
+            try:
+                out.append(fut.result())
+            except Exception as e:  # e.g. KilledWorker: the task's workers died
+                out.append(_outcome(out_dir, c, None) if (Path(out_dir) / c["id"] /
+                                                          "result.json").exists()
+                           else _failure(out_dir, c, f"WorkerDied: {type(e).__name__}: {e}"))
+            if progress:
+                progress(out[-1])
+    return out
 
 
 def run_sweep(scene_path, sets: dict, seeds: int = 1, out_dir=None, workers: int | None = None,
               scheduler: str | None = None, robin: bool = True, progress=None) -> dict:
     """Run every case not finished yet; returns {"results": [...], "failed": [...],
-    "skipped": [...], "slope": ...} (slope None with fewer than two loads)."""
+    "skipped": [...], "slope": ...} (slope None with fewer than two loads). A case whose
+    worker died is in "failed" (its error names the signal or exit code) like any other
+    failure; a rerun runs the failed and unfinished cases again and skips the finished ones."""
     scene_path = str(scene_path)
     out_dir = Path(out_dir or Path("outputs") / (Path(scene_path).stem + "_sweep"))
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -112,28 +244,9 @@ def run_sweep(scene_path, sets: dict, seeds: int = 1, out_dir=None, workers: int
     new = []
     if todo:
         if scheduler:
-            from distributed import Client
-
-            with Client(scheduler) as client:
-                futs = [client.submit(_safe_case, scene_path, c, str(out_dir), robin, 1,
-                                      pure=False) for c in todo]
-                for fut in futs:
-                    new.append(fut.result())
-                    if progress:
-                        progress(new[-1])
+            new = _run_dask(scene_path, todo, out_dir, scheduler, robin, progress)
         else:
-            import concurrent.futures as cf
-            import multiprocessing as mp
-
-            n = workers or max(1, min(len(todo), os.cpu_count() or 1))
-            threads = 1 if n > 1 else None
-            with cf.ProcessPoolExecutor(n, mp_context=mp.get_context("spawn")) as ex:
-                futs = [ex.submit(_safe_case, scene_path, c, str(out_dir), robin, threads)
-                        for c in todo]
-                for fut in cf.as_completed(futs):
-                    new.append(fut.result())
-                    if progress:
-                        progress(new[-1])
+            new = _run_local(scene_path, todo, out_dir, workers, robin, progress)
     results = done + [r for r in new if "error" not in r]
     failed = [r for r in new if "error" in r]
     out = {"results": sorted(results, key=lambda r: r["id"]), "failed": failed,
@@ -146,6 +259,141 @@ def run_sweep(scene_path, sets: dict, seeds: int = 1, out_dir=None, workers: int
     return out
 
 
+# ---------------------------------------------------------------------- pack once
+PACKED = "packed.h5"
+
+
+def max_overlaps(x, r, width: float, height: float) -> tuple[float, float]:
+    """Largest contact overlap of a bed relative to the smaller radius: (pairs, walls)."""
+    from .builder import find_pairs
+
+    x, r = np.asarray(x, float), np.asarray(r, float)
+    i, j = find_pairs(x, r)
+    pair = float(np.max((r[i] + r[j] - np.hypot(*(x[i] - x[j]).T)) /
+                        np.minimum(r[i], r[j]))) if len(i) else 0.0
+    gaps = np.stack([x[:, 0], width - x[:, 0], x[:, 1], height - x[:, 1]], axis=1)
+    wall = float(max(np.max(1.0 - gaps / r[:, None]), 0.0)) if len(r) else 0.0
+    return max(pair, 0.0), wall
+
+
+def _toml_module():
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10
+        import tomli as tomllib
+    return tomllib
+
+
+def _pack_fingerprint(scene, n_pack: int) -> str:
+    """Hash of what the packing depends on: the resolved scene less its later stages, the
+    sweep table, the output settings and the piston's load (parked during packing)."""
+    import copy
+    import hashlib
+
+    d = copy.deepcopy(scene.resolved)
+    d["stages"] = d.get("stages", [])[:n_pack]
+    for k in ("sweep", "output", "name"):
+        d.pop(k, None)
+    for k in ("load_kg", "load_N", "max_speed"):
+        d.get("walls", {}).get("top", {}).pop(k, None)
+    return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def pack_once(scene_path, out_dir=None, threads: int | None = None, force: bool = False,
+              progress: bool = False) -> dict:
+    """Settle a scene's bed once and write what a load sweep on that packing starts from.
+
+    Runs the scene's leading pack stage(s) and writes, in ``out_dir`` (default
+    ``<output.directory>/<name>_pack``):
+
+    * ``packed.h5``: datasets x (N, 2) m, r (N,) m, T (N,) K of the settled bed, its contacts
+      still compressed; attrs width, height (m), max_overlap_pair and max_overlap_wall
+      (largest overlap / radius), the pack stages' converged, reason, steps, sim_time (s),
+      wall_time (s), fingerprint, source;
+    * ``pack_run.h5``: the pack stage's run file (frames, series);
+    * ``<name>_from_pack.toml``: the scene with ``particles.generate = {kind = "file", file =
+      "packed.h5", overlaps = "keep"}`` (a restart: the compressed contacts are kept, so the
+      normal contact forces are those of the settled bed from the first step; velocities and
+      tangential springs start from zero), the box of the packed bed, the stages after the pack
+      stage(s) and the same ``[sweep]`` table: ``tpd sweep`` on it runs the load and heat stages
+      only.
+
+    An existing ``packed.h5`` made from the same scene is reused (the scene file is rewritten);
+    one made from a scene that packs differently is refused unless ``force``.
+
+    Returns: dict(packed=path, scene=path, run=path, reused=bool, info=attrs dict).
+    Raises: ValueError (no leading pack stage, a stale packed.h5), SceneError, SimulationError.
+    """
+    import h5py
+    import tomli_w
+
+    import tpd_taichi as tp
+
+    scene_path = Path(scene_path)
+    scene = tp.load_scene(scene_path)
+    n_pack = 0
+    while n_pack < len(scene.stages) and scene.stages[n_pack].kind == "pack":
+        n_pack += 1
+    if n_pack == 0:
+        raise ValueError(f"{scene_path}: stages: the first stage is not a pack stage; nothing "
+                         "to pack once")
+    out_dir = Path(out_dir) if out_dir else \
+        Path(scene.output["directory"]) / f"{scene.name}_pack"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    packed, run = out_dir / PACKED, out_dir / "pack_run.h5"
+    fp = _pack_fingerprint(scene, n_pack)
+    reused = packed.exists() and not force
+    if reused:
+        with h5py.File(packed, "r") as f:
+            info = {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()}
+        if info.get("fingerprint") != fp:
+            raise ValueError(f"{packed} was packed from a different scene (or version of it); "
+                             "pass force=True (--force) to pack again")
+    else:
+        sim = tp.Simulation(scene, threads=threads, output=run, force=True, progress=progress)
+        try:
+            logs = [sim.run_stage(st.name) for st in scene.stages[:n_pack]]
+        except BaseException as e:
+            sim.close(f"failed: {e}" if not isinstance(e, KeyboardInterrupt) else "interrupted")
+            raise
+        sim.close("complete")
+        p = sim.particles()
+        ov_pair, ov_wall = max_overlaps(p["x"], p["r"], sim.bed.width, sim.bed.height)
+        info = dict(width=sim.bed.width, height=sim.bed.height, max_overlap_pair=ov_pair,
+                    max_overlap_wall=ov_wall,
+                    converged=all(bool(g.get("converged", True)) for g in logs),
+                    reason="; ".join(str(g.get("reason", "")) for g in logs),
+                    steps=int(sum(g.get("steps", 0) for g in logs)), sim_time=sim.time,
+                    wall_time=float(sum(g.get("wall_time", 0.0) for g in logs)),
+                    fingerprint=fp, source=str(scene_path.resolve()), n=sim.n,
+                    tpd_version=tp.__version__)
+        tmp = packed.with_suffix(".h5.tmp")
+        with h5py.File(tmp, "w") as f:
+            f["x"], f["r"], f["T"] = p["x"], p["r"], p["T"]
+            f.attrs.update(info)
+        os.replace(tmp, packed)  # a half-written file is never taken for a finished pack
+    raw = _toml_module().loads(scene_path.read_text())
+    raw["name"] = f"{scene.name}_from_pack"
+    part = raw.setdefault("particles", {})
+    for k in ("radius", "radius_spread"):  # the file gives the radii
+        part.pop(k, None)
+    part["generate"] = {"kind": "file", "file": PACKED, "overlaps": "keep"}
+    raw["box"] = {"width": float(info["width"]), "height": float(info["height"])}
+    raw["stages"] = raw.get("stages", [])[n_pack:]
+    head = (f"# Written by tpd_taichi.sweep.pack_once from {scene_path.resolve()}:\n"
+            f"# the bed settled once by its pack stage ({info['wall_time']:.0f} s of wall time, "
+            f"converged: {bool(info['converged'])}), its contacts kept compressed (largest overlap "
+            f"{max(info['max_overlap_pair'], info['max_overlap_wall']):.2g} of the radius).\n"
+            "# Run the load sweep from here: tpd sweep "
+            f"{out_dir / (raw['name'] + '.toml')}\n")
+    scene_out = out_dir / f"{raw['name']}.toml"
+    scene_out.write_text(head + tomli_w.dumps(raw))
+    tp.load_scene(scene_out)  # the written scene must be valid
+    return dict(packed=str(packed), scene=str(scene_out), run=str(run), reused=reused,
+                info=info)
+
+
+# ---------------------------------------------------------------------- slope
 def load_slope(load, k, confidence: float = 0.95) -> dict:
     """Least-squares slope of log k against log load with a Student-t confidence interval."""
     from scipy import stats
@@ -188,3 +436,46 @@ def plot_slope(results: list[dict], slope: dict, path, svg: bool = False) -> lis
     ax.set_ylabel("k_eff (W/(m K))")
     ax.legend(fontsize=8)
     return save_figure(fig, path, svg)
+
+
+def main(argv=None) -> int:
+    """``python -m tpd_taichi.sweep pack SCENE [-o DIR] [--threads N] [--force]``: pack once.
+    Exit codes as ``tpd``: 0 done, 2 bad input, 3 simulation failure, 130 interrupted."""
+    import argparse
+    import sys
+
+    from .scene import SceneError
+
+    ap = argparse.ArgumentParser(prog="python -m tpd_taichi.sweep")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    pk = sub.add_parser("pack", help="settle a scene's bed once; write packed.h5 and a scene "
+                        "with the remaining stages that starts from it")
+    pk.add_argument("scene")
+    pk.add_argument("-o", "--output", help="folder (default <output.directory>/<name>_pack)")
+    pk.add_argument("--threads", type=int)
+    pk.add_argument("--force", action="store_true", help="pack again over an existing file")
+    pk.add_argument("--quiet", action="store_true")
+    a = ap.parse_args(argv)
+    try:
+        res = pack_once(a.scene, a.output, threads=a.threads, force=a.force,
+                        progress=not a.quiet)
+    except (SceneError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except RuntimeError as e:  # SimulationError
+        print(f"error: {e}", file=sys.stderr)
+        return 3
+    info = res["info"]
+    print(f"{'reused' if res['reused'] else 'packed'}: {res['packed']} ({info['n']} particles, "
+          f"converged: {bool(info['converged'])}, pack wall time {info['wall_time']:.1f} s, "
+          f"largest overlap {max(info['max_overlap_pair'], info['max_overlap_wall']):.2g} of the "
+          "radius)")
+    print(f"scene: {res['scene']}\nnext: tpd sweep {res['scene']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
