@@ -134,6 +134,8 @@ def test_pack_once_writes_a_bed_and_a_scene_that_loads_from_it(tmp_path):
                           workers=1)                      # load + heat only, from the packing
     assert not out["failed"] and set(out["results"][0]["stages"]) == {"load", "heat"}
     assert out["results"][0]["k_eff"] > 0
+    with pytest.raises(ValueError, match="identical replicas"):  # the seed no longer matters
+        sweep.run_sweep(res["scene"], {"walls.top.load_N": [5.0]}, 2, tmp_path / "sw2")
     from tpd_taichi.cli import main as tpd
 
     assert tpd(["pack", str(src), "-o", str(tmp_path / "pack"), "--quiet"]) == 0  # the CLI

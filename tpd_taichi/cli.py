@@ -277,8 +277,12 @@ def cmd_sweep(a) -> int:
             tag = "FAILED " + r["error"] if "error" in r else f"k_eff = {r['k_eff']:.5g} W/(m K)"
             print(f"  {r['id']}: {tag}", file=sys.stderr, flush=True)
 
-    res = run_sweep(a.scene, sets, seeds, out_dir, workers=a.workers, scheduler=a.scheduler,
-                    robin=not a.dirichlet, progress=progress)
+    try:
+        res = run_sweep(a.scene, sets, seeds, out_dir, workers=a.workers,
+                        scheduler=a.scheduler, robin=not a.dirichlet, progress=progress)
+    except ValueError as e:  # e.g. seeds > 1 on a bed from a file
+        _err(str(e))
+        return EXIT_INPUT
     if res["skipped"]:
         print(f"  {len(res['skipped'])} finished case(s) skipped (results kept)", file=sys.stderr)
     for r in res["results"]:

@@ -137,7 +137,8 @@ class Engine:
 
         if n == 0:
             return
-        self.x.from_numpy(np.asarray(x, np.float64))
+        fdt = np.float32 if real == ti.f32 else np.float64
+        self.x.from_numpy(np.asarray(x, fdt))
         self.r.from_numpy(np.asarray(r, np.float64))
         self.T.from_numpy(np.asarray(T, np.float64))
         self.m.from_numpy(np.asarray(mass, np.float64))

@@ -108,6 +108,7 @@ class Simulation:
         self._writer = None
         self._mode = None
         self._overshoot = 0.0  # largest excursion beyond the temperature bounds (fraction)
+        self._h_last = 0.0     # last step of an adaptive heat stage (s)
         self._build(threads)
         if output is not None:
             self._open_output(Path(output), force)
@@ -246,7 +247,7 @@ class Simulation:
                 a = np.asarray(arr, np.float64)
                 if a.shape != shape:
                     raise ValueError(f"expected shape {shape}, got {a.shape}")
-                fld.from_numpy(a)
+                fld.from_numpy(a.astype(fld.to_numpy().dtype, copy=False))  # f32 storage
         if T is not None:
             self._set_bounds(np.asarray(T, np.float64))
         if x is not None:  # contacts() and frames read the list: make it current now
@@ -443,7 +444,7 @@ class Simulation:
                               initial=0.0)),
                  float(np.max(2.0 * w["a"] / (math.pi * r[w["i"]]), initial=0.0)))
         self.checks["biot_max"] = bi
-        self.checks["contact_force_mean"] = float(np.mean(c["fn"]))
+        self.checks["contact_force_mean"] = float(np.mean(c["fn"])) if len(c["fn"]) else 0.0
         self._warn_biot(bi)
 
     def _heat_plan(self, st, dt):
@@ -602,6 +603,7 @@ class Simulation:
                      dt_largest=0.0)
         bar = self._bar(st, dur, unit="s")
         self._overshoot = 0.0
+        self._h_last = 0.0
         t, dt, cap = 0.0, min(dt0, dt_max), self.max_steps
         since = 0
         for mark in sorted(marks):
@@ -626,6 +628,7 @@ class Simulation:
                             self.time + h, self.stage_name)
                 stats["steps"] += 1
                 stats["dt_largest"] = max(stats["dt_largest"], h)
+                self._h_last = h
                 t = mark if h == mark - t else t + h
                 self.steps += 1
                 self.time += h
@@ -643,15 +646,22 @@ class Simulation:
                 since = 0
                 self._sample(check_T=True)
                 self._tick(st)
+            if cap is not None and stats["steps"] >= cap:
+                break  # --max-steps: no further switches or frames at the same time
             if mark in switch:
                 on[switch[mark]] = True
                 e.set_wall_heating(on)
+                dt = min(dt0, dt_max)  # a new front: small steps again (CN would ring)
             if mark in frames:
                 self._frame()
         if bar:
             bar.close()
         self.checks.update({f"heat_{k}": v for k, v in stats.items()})
         self.checks["heat_overshoot_max"] = self._overshoot
+        # Eq. 7 (quasi-steady contacts) for the largest step taken, not only the first
+        self.checks["eq7_ratio_max"] = self.checks["eq7_ratio_max"] * \
+            stats["dt_largest"] / dt0 if dt0 > 0 else self.checks["eq7_ratio_max"]
+        self._h_last = 0.0
         if self._overshoot > 1e-3:
             warnings.warn(f"stage {st.name!r}: {st.integrator} overshot the temperature bounds "
                           f"by {self._overshoot:.2g} of the span (not monotone at these steps); "
@@ -727,6 +737,12 @@ class Simulation:
             self._writer.sample(row)
         return row
 
+    def _h_ratio(self) -> float:
+        """The current heat step over the explicit limit (the last step of an adaptive stage)."""
+        lim = self.checks.get("dt_heat_limit", float("nan"))
+        return self._h_last / lim if self._h_last else self.checks.get("dt_heat_over_limit",
+                                                                        float("nan"))
+
     def _check_bounds(self, T) -> None:
         """Maximum principle: conduction creates no new extremes. Euler (below its limit) and
         implicit Euler are monotone, so any excursion beyond round-off is an instability.
@@ -750,8 +766,7 @@ class Simulation:
             raise SimulationError(
                 f"temperature {T[i]:.6g} K outside the bounds {lo:.6g}..{hi:.6g} K set by the "
                 "initial and wall temperatures (maximum principle): the heat step is unstable "
-                f"(integrator {integ}, dt_heat / limit = "
-                f"{self.checks.get('dt_heat_over_limit', float('nan')):.3g})",
+                f"(integrator {integ}, step / explicit limit = {self._h_ratio():.3g})",
                 self.steps, i, self.time, self.stage_name)
 
     def _frame(self) -> None:

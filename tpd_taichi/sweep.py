@@ -231,6 +231,14 @@ def run_sweep(scene_path, sets: dict, seeds: int = 1, out_dir=None, workers: int
     worker died is in "failed" (its error names the signal or exit code) like any other
     failure; a rerun runs the failed and unfinished cases again and skips the finished ones."""
     scene_path = str(scene_path)
+    if seeds > 1:
+        import tpd_taichi as tp
+
+        if tp.load_scene(scene_path).particles.generate.kind == "file":
+            raise ValueError(f"{scene_path}: seeds = {seeds}: the bed comes from a file "
+                             "(particles.generate.kind = 'file'), which the seed does not "
+                             "change, so the cases would be identical replicas; use seeds = 1 "
+                             "(or pack one bed per seed)")
     out_dir = Path(out_dir or Path("outputs") / (Path(scene_path).stem + "_sweep"))
     out_dir.mkdir(parents=True, exist_ok=True)
     todo, done = [], []
@@ -347,7 +355,8 @@ def pack_once(scene_path, out_dir=None, threads: int | None = None, force: bool 
         with h5py.File(packed, "r") as f:
             info = {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()}
         if info.get("fingerprint") != fp:
-            raise ValueError(f"{packed} was packed from a different scene (or version of it); "
+            raise ValueError(f"{packed} was packed from a different scene (its pack-relevant "
+                             "keys differ); "
                              "pass force=True (--force) to pack again")
     else:
         sim = tp.Simulation(scene, threads=threads, output=run, force=True, progress=progress)
@@ -380,6 +389,8 @@ def pack_once(scene_path, out_dir=None, threads: int | None = None, force: bool 
     part["generate"] = {"kind": "file", "file": PACKED, "overlaps": "keep"}
     raw["box"] = {"width": float(info["width"]), "height": float(info["height"])}
     raw["stages"] = raw.get("stages", [])[n_pack:]
+    if isinstance(raw.get("sweep"), dict):
+        raw["sweep"].pop("seeds", None)  # one packing: the seed no longer changes the bed
     head = (f"# Written by tpd_taichi.sweep.pack_once from {scene_path.resolve()}:\n"
             f"# the bed settled once by its pack stage ({info['wall_time']:.0f} s of wall time, "
             f"converged: {bool(info['converged'])}), its contacts kept compressed (largest overlap "

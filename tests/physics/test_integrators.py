@@ -146,3 +146,36 @@ def test_integrator_only_for_frozen_heat(tmp_path):
         {"kind": "heat", "mechanics": "coupled", "duration": 1e-6, "integrator": "rkl2"}])
     with pytest.raises(SceneError, match=r"stages\[0\]\.integrator"):
         simulation(d)
+
+
+def test_wall_switched_on_mid_stage_restarts_with_small_steps(tmp_path):
+    """The bottom wall switches on half-way (on_at): the steps, grown large by then, start
+    small again, so Crank-Nicolson meets the new front without ringing."""
+    on = 250.0
+    sim, frames = _sim(tmp_path, {"integrator": "crank_nicolson", "dt_growth": 1.5},
+                       **{"walls.bottom.on_at": on})
+    late = [(t - on, T) for t, T in frames if t > on]
+    assert len(late) >= 3 and all(np.allclose(T, T0) for t, T in frames if t <= on)
+    ref = reference_solution(sim.frozen_network, sim.heat_capacity, np.full(sim.n, T0),
+                             [0, 0, 1, 0], [0, 0, TW, 0], [t for t, _ in late])
+    err = max(float(np.abs(T - R).max()) for (_, T), R in zip(late, ref)) / (TW - T0)
+    assert err < 1e-2 and sim.checks["heat_overshoot_max"] < 1e-3, err
+
+
+def test_rkl2_second_order_at_a_fixed_stage_count(tmp_path):
+    """The full recurrence (s = 6 stages) converges at second order: steps of 2 and 1 times
+    the explicit limit against the exact solution (larger steps are not yet asymptotic: the
+    initial jump at the wall dominates)."""
+    sim, _ = _sim(tmp_path, {"integrator": "rkl2", "duration": 1e-6, "frames": 0})
+    net, lim = sim.engine.network, sim.checks["dt_heat_limit"]
+    t_end = 80 * lim
+    ref = reference_solution(sim.frozen_network, sim.heat_capacity, np.full(sim.n, T0),
+                             [0, 0, 1, 0], [0, 0, TW, 0], [t_end])[0]
+    errs = []
+    for h in (2 * lim, 1 * lim):
+        sim.engine.T.from_numpy(np.full(sim.n, T0))
+        for _ in range(int(round(t_end / h))):
+            net.rkl2(h, 6)
+        errs.append(float(np.abs(sim.engine.T.to_numpy() - ref).max()))
+    p = math.log2(errs[0] / errs[1])
+    assert 1.7 < p < 2.5, (errs, p)

@@ -146,3 +146,23 @@ def test_line_law_bounce_restitution(tmp_path):
     sim.run_stage("heat")
     vy = float(sim.particles()["v"][0, 1])
     assert vy > 0 and vy / 0.1 == pytest.approx(e, rel=0.1)
+
+
+def test_f32_mechanics_runs_and_keeps_the_heat_balance(tmp_path):
+    """precision.mechanics = "f32": positions are stored in f32, temperatures stay f64; a short
+    coupled heat stage stays finite and the stored heat equals the wall heat."""
+    d = particle_scene(tmp_path, _positions(False), R, np.array([300.0, 300.0, 400.0]),
+                       walls={"bottom": {"thermal": "fixed", "temperature": 350.0}},
+                       stages=[{"kind": "heat", "mechanics": "coupled", "duration": 2e-5,
+                                "series_every": 10}],
+                       **{"precision.mechanics": "f32", "contact.tangential": "none"})
+    sim = simulation(d)
+    sim.set_state(x=_positions(True))
+    assert sim.engine.x.to_numpy().dtype == np.float32
+    assert sim.engine.T.to_numpy().dtype == np.float64
+    h0 = sim.heat_stored()
+    sim.run_stage("heat")
+    p = sim.particles()
+    assert np.all(np.isfinite(p["x"])) and np.all(np.isfinite(p["T"]))
+    e = float(sim.engine.wall_energy.to_numpy().sum())
+    assert e > 0 and sim.heat_stored() - h0 == pytest.approx(e, rel=1e-6)

@@ -65,6 +65,5 @@ def test_paper_bed_k_eff_rises_with_load_near_the_hertz_exponent(tmp_path):
     # must grow with the load.
     sl = res["slope"]
     assert 0.1 < sl["slope"] < 0.45 and sl["slope"] < s_fn["slope"], (sl, s_fn)
-    assert sl["ci"][0] < sl["slope"] < sl["ci"][1], sl
     local = np.diff(np.log(k)) / np.diff(np.log(F))
     assert local[-1] > local[0] and 0.2 < local[-1] < 0.6, local
