@@ -208,25 +208,28 @@ def test_load_beyond_max_overlap_is_a_simulation_error(loaded):
     assert ei.value.particle in (9, 10) and ei.value.step == steps + 1
 
 
-@pytest.mark.parametrize("loaded", [1e3], indirect=True, ids=["k1000"])
-def test_after_a_failure_a_valid_state_steps_again(loaded):
-    sim = loaded["sim"]
+def _crush_pair(sim):
+    """Press the 1e3 N pair (particles 9, 10) to the 1e4 N overlap, 11 % of r."""
     x = load_layout(LOADS)[0]
     x[10, 0] = x[9, 0] + R_A + R_B - hertz_overlap(F_BIG, RS_PAIR, e_pair())
     sim.set_state(x=x, v=np.zeros((sim.n, 2)))
+
+
+@pytest.mark.parametrize("loaded", [1e3], indirect=True, ids=["k1000"])
+def test_after_a_failure_a_valid_state_steps_again(loaded):
+    sim = loaded["sim"]
+    _crush_pair(sim)
     with pytest.raises(SimulationError):
         sim.step(1)
     sim.set_state(x=load_layout(LOADS)[0], v=np.zeros((sim.n, 2)))   # nothing beyond 2.4 %
-    sim.step(1)                           # raises the stale overlap error of the state before
+    sim.step(1)                  # the earlier failure was cleared with the new state
     assert all_finite(sim)
 
 
 @pytest.mark.parametrize("loaded", [1e3], indirect=True, ids=["k1000"])
 def test_frozen_stage_refuses_an_overlap_beyond_max_overlap(loaded):
     sim = loaded["sim"]
-    x = load_layout(LOADS)[0]
-    x[10, 0] = x[9, 0] + R_A + R_B - hertz_overlap(F_BIG, RS_PAIR, e_pair())
-    sim.set_state(x=x, v=np.zeros((sim.n, 2)))
+    _crush_pair(sim)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)       # the Biot warning
         with pytest.raises(SimulationError, match="max_overlap"):
@@ -416,8 +419,8 @@ def test_forced_heat_step_above_the_limit_is_reported(tmp_path):
     """Unforced, 1.1 is refused (test_friction_load_stages.py); forced, the growing mode leaves
     the bounds of the maximum principle and the first sample (step 100) reports it."""
     sim, limit = _forced_pair(tmp_path, 1.1)
-    with pytest.raises(SimulationError, match=r"maximum principle.*dt_heat / limit = 1.1\b") \
-            as ei:
+    with pytest.raises(SimulationError,
+                       match=r"maximum principle.*step / explicit limit = 1.1\b") as ei:
         sim.run_stage("heat")
     assert sim.checks["dt_heat_limit"] == pytest.approx(limit, rel=1e-9)
     assert ei.value.particle in (0, 1) and ei.value.step == 100     # the first sample
