@@ -547,6 +547,9 @@ class Simulation:
             self._warn_biot(bi)
         self._mode = ("frozen",)
         if explicit:
+            lo, hi = self.T_bounds
+            span = max(hi - lo, 1.0)
+            e.network.set_bounds(lo - 1e-6 * span, hi + 1e-6 * span)
             return self._run_heat(st, self._advance_frozen, plan)
         return self._run_heat_adaptive(st, dt, limit)
 
@@ -694,7 +697,18 @@ class Simulation:
         self.time += done * dt
 
     def _advance_frozen(self, n: int, dt: float) -> None:
+        net = self.engine.network
+        p0 = int(net.passes[None])
         self.engine.frozen_steps(dt, n)
+        bad = net.violation()
+        if bad is not None:  # checked every explicit pass, not only at samples
+            k, i, T = bad[0] - p0, bad[1], bad[2]
+            lo, hi = self.T_bounds
+            raise SimulationError(
+                f"temperature {T:.6g} K outside the bounds {lo:.6g}..{hi:.6g} K set by the "
+                "initial and wall temperatures (maximum principle): the explicit heat step is "
+                f"not monotone (integrator euler, step / explicit limit = {self._h_ratio():.3g})",
+                self.steps + k, i, self.time + k * dt, self.stage_name)
         self.steps += n
         self.time += n * dt
 

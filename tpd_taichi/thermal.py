@@ -90,6 +90,13 @@ class FrozenNetwork:
         # CG: increment x, residual r, preconditioned z, direction p, A p, diagonal D
         self._cg = None
         self.sc = ti.field(ti.f64, 8)          # CG scalars: rz, pAp, rz0, rz_new
+        # explicit Euler's per-pass maximum-principle check (bounds in K, first violation)
+        self.bounds = ti.field(ti.f64, 2)
+        self.bounds.from_numpy(np.array([-np.inf, np.inf]))
+        self.passes = ti.field(ti.i64, ())     # explicit passes done
+        self.viol = ti.field(ti.i32, ())       # violations seen
+        self.viol_at = ti.field(ti.i64, 2)     # (pass, particle) of the first one
+        self.viol_T = ti.field(ti.f64, ())     # its temperature (K)
         self._row_sums()
 
     @ti.kernel
@@ -99,6 +106,19 @@ class FrozenNetwork:
             for c in range(self.off[i], self.off[i + 1]):
                 s += self.fH[c]
             self.Hsum[i] = s
+
+    def set_bounds(self, lo: float, hi: float) -> None:
+        """Temperatures (K) outside [lo, hi] after an explicit pass are flagged (read with
+        :meth:`violation`): forward Euler is monotone below its limit, so leaving the bounds
+        set by the initial and wall temperatures means the step is too large."""
+        self.bounds.from_numpy(np.array([lo, hi], np.float64))
+
+    def violation(self):
+        """(pass number from 1, particle, T in K) of the first bound violation, or None."""
+        if self.viol[None] == 0:
+            return None
+        at = self.viol_at.to_numpy()
+        return int(at[0]), int(at[1]), float(self.viol_T[None])
 
     def set_wall_heating(self, active) -> None:
         wH = self.wH.to_numpy()
@@ -129,8 +149,15 @@ class FrozenNetwork:
     @ti.func
     def _euler_pass(self, src: ti.template(), dst: ti.template(), dt):
         self._clear_qw()
+        self.passes[None] += 1
         for i in range(self.n):
-            dst[i] = src[i] + dt * self._q(src, i) * self.e.inv_C[i]
+            v = src[i] + dt * self._q(src, i) * self.e.inv_C[i]
+            dst[i] = v
+            if not (self.bounds[0] <= v <= self.bounds[1]):  # also true for NaN
+                if ti.atomic_add(self.viol[None], 1) == 0:
+                    self.viol_at[0] = self.passes[None]
+                    self.viol_at[1] = i
+                    self.viol_T[None] = v
         for w in ti.static(range(4)):
             self.e.wall_energy[w] += dt * self.qw[w]
 

@@ -417,24 +417,24 @@ def _forced_pair(tmp_path, factor, walls=False):
 
 def test_forced_heat_step_above_the_limit_is_reported(tmp_path):
     """Unforced, 1.1 is refused (test_friction_load_stages.py); forced, the growing mode leaves
-    the bounds of the maximum principle and the first sample (step 100) reports it."""
+    the bounds of the maximum principle at the first pass, and every pass is checked, so step 1
+    reports it."""
     sim, limit = _forced_pair(tmp_path, 1.1)
     with pytest.raises(SimulationError,
                        match=r"maximum principle.*step / explicit limit = 1.1\b") as ei:
         sim.run_stage("heat")
     assert sim.checks["dt_heat_limit"] == pytest.approx(limit, rel=1e-9)
-    assert ei.value.particle in (0, 1) and ei.value.step == 100     # the first sample
+    assert ei.value.particle in (0, 1) and ei.value.step == 1       # the first pass
     # dT_n = dT_0 (1 - 2 dt / limit)^n with dt / limit = 1.0989 (200 limits in 182 steps)
-    growth = abs(1 - 2 * sim.checks["dt_heat"] / limit) ** 100
+    growth = abs(1 - 2 * sim.checks["dt_heat"] / limit)
     T = float(str(ei.value).split("temperature ")[1].split(" K")[0])
     assert math.isfinite(T) and abs(T - 325.0) == pytest.approx(25.0 * growth, rel=1e-5)
 
 
-@pytest.mark.xfail(strict=True, reason="simulation.py _sample(check_T) runs only every "
-                   "series_every steps: a forced step between the Gershgorin limit and the true "
-                   "2/lambda_max limit overshoots the wall temperature for a few steps and decays; "
-                   "with series_every = 100 nothing is reported (series_every = 10 reports it)")
 def test_forced_non_monotone_heat_step_is_reported(tmp_path):
+    """A forced step between the Gershgorin limit and the true 2/lambda_max limit overshoots
+    the wall temperature for a few steps and then decays: every explicit pass is checked, so
+    it is reported even between the samples (series_every = 100)."""
     sim, _ = _forced_pair(tmp_path, 1.1, walls=True)
     with pytest.raises(SimulationError, match="maximum principle"):
         sim.run_stage("heat")

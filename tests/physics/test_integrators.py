@@ -94,7 +94,7 @@ def test_convergence_order(tmp_path, integrator, order):
     assert abs(p - order) < 0.3, (errs, p)
 
 
-@pytest.mark.parametrize("integrator", ["rkl2", "crank_nicolson"])
+@pytest.mark.parametrize("integrator", ["euler", "rkl2", "crank_nicolson"])
 def test_parallel_path_equals_serial(tmp_path, integrator):
     a, fa = _sim(tmp_path, {"integrator": integrator})
     b, fb = _sim(tmp_path, {"integrator": integrator}, parallel=True)
