@@ -20,7 +20,9 @@ particle), never NaN output.
   the contacts equal the brute-force pairs, heat balances.
 * Empty beds, touching and overlapping initial positions: what the builder accepts and refuses.
 
-Library defects found here are xfail(strict=True) tests; each reason says what goes wrong.
+The library defects these tests found (stale failure flags, the frozen stage's missing overlap
+check, Biot and Eq. 7 checks without wall contacts, the light-load servo, sample-only bound
+checks, packing messages) are fixed; their tests now assert the corrected behaviour.
 """
 
 import math
