@@ -31,6 +31,8 @@ For dissimilar solids k_h = 2 k_1 k_2 / (k_1 + k_2).
 
 import taichi as ti
 
+from .contact import line_half_width
+
 MODELS = ("radius", "line", "power")
 
 
@@ -44,7 +46,7 @@ def conductance_radius(a, k_h):
 def conductance_line(k_h, length, fn, r_i, r_j, r_eff, e_real):
     """H = pi k_h L / (ln(4 R_i / b) + ln(4 R_j / b)) (W/K), b = sqrt(4 F R* / (pi E* L)) (m);
     fn (N), radii (m), E* real (Pa). The log sum is kept >= 1 (the law needs b << R)."""
-    b = ti.sqrt(4.0 * ti.max(fn, 1e-300) * r_eff / (ti.math.pi * e_real * length))
+    b = line_half_width(fn, r_eff, e_real, length)
     return ti.math.pi * k_h * length / ti.max(ti.log(16.0 * r_i * r_j / (b * b)), 1.0)
 
 

@@ -102,6 +102,13 @@ def normal_line(delta, k_geo, e_eff, length):
 
 
 @ti.func
+def line_half_width(fn, r_eff, e_eff, length):
+    """Half-width b (m) of the contact strip of parallel cylinders: b = sqrt(4 F' R* / (pi E*)),
+    F' = F / L (Johnson 1985, Eq. 5.41); fn (N), R* (m), E* (Pa), L (m)."""
+    return ti.sqrt(4.0 * ti.max(fn, 1e-300) * r_eff / (ti.math.pi * e_eff * length))
+
+
+@ti.func
 def dashpot_linear(c, m_eff, k_n, v_n):
     """Linear dashpot force (N): -c sqrt(m* k_n) v_n with c = 2 zeta (see linear_damping)."""
     return -c * ti.sqrt(m_eff * k_n) * v_n

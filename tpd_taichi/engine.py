@@ -26,7 +26,8 @@ import taichi as ti
 
 from .conduction import conductance_line, conductance_power, conductance_radius
 from .contact import (contact_radius_hertz, contact_radius_scaled, damping_restitution,
-                      dashpot_linear, hertz_from_radius, normal_line, tangential_mindlin)
+                      dashpot_linear, hertz_from_radius, line_half_width, normal_line,
+                      tangential_mindlin)
 from .neighbors import NeighborList
 from .thermal import FrozenNetwork
 
@@ -200,7 +201,7 @@ class Engine:
         out = 0.0
         if ti.static(self.normal == "line" or self.cond == "line"):
             if ti.static(self.cond == "line"):
-                out = ti.sqrt(4.0 * fe * r_eff / (ti.math.pi * e_real * self.length))
+                out = line_half_width(fe, r_eff, e_real, self.length)
             else:
                 out = contact_radius_hertz(fe, r_eff, e_real)
         else:
@@ -261,14 +262,19 @@ class Engine:
 
     # ------------------------------------------------------------------ coupled step
     @ti.func
-    def _start(self, i, dt):
-        """First half kick and drift of particle i; flags NaN, leaving the box, rebuild."""
-        # arithmetic in f64; storage in self.real (f32 rounds here)
+    def _half_kick(self, i, dt):
+        """v += dt/2 F/m, omega += dt/2 tau/I of particle i; returns the new v in f64
+        (arithmetic in f64, storage in self.real: f32 rounds here)."""
         v = ti.cast(self.v[i], ti.f64) + 0.5 * dt * ti.cast(self.f[i], ti.f64) * self.inv_m[i]
         self.omega[i] = ti.cast(ti.cast(self.omega[i], ti.f64) + 0.5 * dt *
                                 ti.cast(self.tau[i], ti.f64) * self.inv_I[i], self.real)
-        p = ti.cast(self.x[i], ti.f64) + dt * v
         self.v[i] = ti.cast(v, self.real)
+        return v
+
+    @ti.func
+    def _start(self, i, dt):
+        """First half kick and drift of particle i; flags NaN, leaving the box, rebuild."""
+        p = self.xf(i) + dt * self._half_kick(i, dt)
         self.x[i] = ti.cast(p, self.real)
         if not (ti.abs(p[0]) < 1e30 and ti.abs(p[1]) < 1e30):  # also false for NaN
             self.flag(FAIL_NAN, i)
@@ -282,10 +288,7 @@ class Engine:
     @ti.func
     def _finish(self, i, dt, heat: ti.template()):
         """Second half kick of particle i and its explicit temperature update."""
-        self.v[i] = ti.cast(ti.cast(self.v[i], ti.f64) + 0.5 * dt *
-                            ti.cast(self.f[i], ti.f64) * self.inv_m[i], self.real)
-        self.omega[i] = ti.cast(ti.cast(self.omega[i], ti.f64) + 0.5 * dt *
-                                ti.cast(self.tau[i], ti.f64) * self.inv_I[i], self.real)
+        self._half_kick(i, dt)
         if ti.static(heat):
             self.T[i] += dt * self.Q[i] * self.inv_C[i]
 
@@ -589,7 +592,7 @@ class Engine:
         return e
 
     @ti.kernel
-    def _contacts(self, heat_T: ti.i32, cnt: ti.template(), ci: ti.template(),
+    def _contacts(self, cnt: ti.template(), ci: ti.template(),
                   cj: ti.template(), cfn: ti.template(), cft: ti.template(), ca: ti.template(),
                   cH: ti.template(), cq: ti.template()):
         for i in range(self.n):
@@ -621,23 +624,31 @@ class Engine:
                         ci[s], cj[s], cfn[s], cft[s], ca[s], cH[s] = i, j, fn, ft, a, H
                         cq[s] = H * (self.T[j] - self.T[i])  # heat from j into i (W)
 
+    def _collect(self, attr: str, kernel, keys, cap: int) -> dict:
+        """Run a contact-listing kernel into buffers (allocated once per attr: new fields
+        would recompile the kernel) and return its rows, sorted by its first two keys. The
+        first two keys are integer columns, the others f64."""
+        buf = getattr(self, attr)
+        if buf is None:
+            buf = (ti.field(ti.i32, ()), [ti.field(ti.i32, cap) for _ in range(2)]
+                   + [ti.field(ti.f64, cap) for _ in range(len(keys) - 2)])
+            setattr(self, attr, buf)
+        cnt, arrs = buf
+        cnt[None] = 0
+        if self.n:
+            kernel(cnt, *arrs)
+        m = cnt[None]
+        out = {k: a.to_numpy()[:m] for k, a in zip(keys, arrs)}
+        order = np.lexsort((out[keys[1]], out[keys[0]]))
+        return {k: v[order] for k, v in out.items()}
+
     def contacts(self) -> dict:
         """Touching particle pairs, each once (i < j), sorted by (i, j).
 
         Returns: dict of numpy arrays i, j; fn, ft (N); a (m); H (W/K); q (W, from j into i).
         """
-        if self._contact_buf is None:  # allocated once: new fields would recompile the kernel
-            cap = max(self.n * self.nl.capacity // 2 + 1, 1)
-            self._contact_buf = (ti.field(ti.i32, ()), [ti.field(ti.i32, cap), ti.field(ti.i32, cap)]
-                                 + [ti.field(ti.f64, cap) for _ in range(5)])
-        cnt, arrs = self._contact_buf
-        cnt[None] = 0
-        if self.n:
-            self._contacts(0, cnt, *arrs)
-        m = cnt[None]
-        out = {k: a.to_numpy()[:m] for k, a in zip(("i", "j", "fn", "ft", "a", "H", "q"), arrs)}
-        order = np.lexsort((out["j"], out["i"]))
-        return {k: v[order] for k, v in out.items()}
+        return self._collect("_contact_buf", self._contacts, ("i", "j", "fn", "ft", "a", "H", "q"),
+                             max(self.n * self.nl.capacity // 2 + 1, 1))
 
     @ti.kernel
     def _wall_contacts(self, cnt: ti.template(), ci: ti.template(), cw: ti.template(),
@@ -656,18 +667,8 @@ class Engine:
         """Particle-wall contacts, sorted by (i, wall): i, wall (0 left, 1 right, 2 bottom,
         3 top), fn (N, elastic), a (m, contact radius or line half-width), H (W/K), q (W, from
         the wall into the particle; 0 where the wall is insulated)."""
-        if self._wall_buf is None:
-            cap = max(4 * self.n, 1)
-            self._wall_buf = (ti.field(ti.i32, ()), [ti.field(ti.i32, cap), ti.field(ti.i32, cap)]
-                              + [ti.field(ti.f64, cap) for _ in range(3)])
-        cnt, arrs = self._wall_buf
-        cnt[None] = 0
-        if self.n:
-            self._wall_contacts(cnt, *arrs)
-        m = cnt[None]
-        out = {k: a.to_numpy()[:m] for k, a in zip(("i", "wall", "fn", "a", "H"), arrs)}
-        order = np.lexsort((out["wall"], out["i"]))
-        out = {k: v[order] for k, v in out.items()}
+        out = self._collect("_wall_buf", self._wall_contacts, ("i", "wall", "fn", "a", "H"),
+                            max(4 * self.n, 1))
         out["i"], out["wall"] = out["i"].astype(np.int64), out["wall"].astype(np.int64)
         T = self.T.to_numpy()[out["i"]]
         w = out["wall"]
