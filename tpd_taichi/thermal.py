@@ -87,9 +87,10 @@ class FrozenNetwork:
         self.qw = ti.field(ti.f64, 4)          # scratch: wall heat flows (W)
         # RKL2: ring of three stage vectors, Euler slope of Y_0, wall energies of the stages
         self._rk = None
-        # CG: increment x, residual r, preconditioned z, direction p, A p, diagonal D
+        # CG: increment x, residual r, preconditioned residual z (A p within an iteration),
+        # direction p, C/dt, Jacobi diagonal D
         self._cg = None
-        self.sc = ti.field(ti.f64, 8)          # CG scalars: rz, pAp, rz0, rz_new
+        self.sc = ti.field(ti.f64, 2)          # CG scalars: r.z now, r.z at the start
         # explicit Euler's per-pass maximum-principle check (bounds in K, first violation)
         self.bounds = ti.field(ti.f64, 2)
         self.bounds.from_numpy(np.array([-np.inf, np.inf]))
@@ -137,6 +138,13 @@ class FrozenNetwork:
         q = 0.0
         for c in range(self.off[i], self.off[i + 1]):
             q += self.fH[c] * (src[self.fj[c]] - Ti)
+        return q + self._wall_q(i, Ti)
+
+    @ti.func
+    def _wall_q(self, i, Ti):
+        """Heat flow (W) from the active walls into particle i at temperature Ti (K); adds
+        each wall's part to qw."""
+        q = 0.0
         if self.wall_Hsum[i] > 0.0:  # few particles touch an active wall
             for w in ti.static(range(4)):
                 if self.e.wall_on[w] and self.wH[i, w] > 0.0:
@@ -306,12 +314,12 @@ class FrozenNetwork:
 
     @ti.func
     def _cg_setup(self, dt, theta):
-        """x = 0, r = Q(T), z = r/D, p = z; sc[0] = r.z, sc[2] = r.z (initial)."""
-        x, r, z, p, Ap, D = ti.static(self._cg)
+        """x = 0, r = Q(T), z = r/D, p = z; sc[0] = sc[1] = r.z."""
+        x, r, z, p, cdt, D = ti.static(self._cg)
         rz = 0.0
         for i in range(self.n):
             ci = 1.0 / (self.e.inv_C[i] * dt)
-            Ap[i] = ci  # C_i / dt, kept for _apply
+            cdt[i] = ci
             D[i] = ci + theta * (self.Hsum[i] + self.wall_Hsum[i])
             q = self._q(self.e.T, i)
             r[i] = q
@@ -321,15 +329,15 @@ class FrozenNetwork:
             p[i] = zi
             rz += q * zi
         self.sc[0] = rz
-        self.sc[2] = rz
+        self.sc[1] = rz
 
     @ti.func
     def _cg_iteration(self, theta):
         """One PCG iteration; sc[0] becomes the new r.z."""
-        x, r, z, p, Ap, D = ti.static(self._cg)
+        x, r, z, p, cdt, D = ti.static(self._cg)
         pap = 0.0
         for i in range(self.n):
-            self._apply(p, z, i, Ap, theta)  # z holds A p for this pass
+            self._apply(p, z, i, cdt, theta)  # z holds (C/dt + theta A) p for this pass
             pap += p[i] * z[i]
         alpha = self.sc[0] / pap if pap > 0.0 else 0.0
         rz = 0.0
@@ -351,11 +359,7 @@ class FrozenNetwork:
         x = ti.static(self._cg[0])
         self._clear_qw()
         for i in range(self.n):
-            if self.wall_Hsum[i] > 0.0:
-                Tw = self.e.T[i] + theta * x[i]
-                for w in ti.static(range(4)):
-                    if self.e.wall_on[w] and self.wH[i, w] > 0.0:
-                        ti.atomic_add(self.qw[w], self.wH[i, w] * (self.e.wall_T[w] - Tw))
+            self._wall_q(i, self.e.T[i] + theta * x[i])
             self.e.T[i] += x[i]
         for w in ti.static(range(4)):
             self.e.wall_energy[w] += dt * self.qw[w]
@@ -364,7 +368,7 @@ class FrozenNetwork:
     def _theta_serial(self, dt: ti.f64, theta: ti.f64, tol2: ti.f64, maxit: ti.i32) -> ti.i32:
         self._cg_setup(dt, theta)
         k = 0
-        while k < maxit and self.sc[0] > tol2 * self.sc[2]:
+        while k < maxit and self.sc[0] > tol2 * self.sc[1]:
             self._cg_iteration(theta)
             k += 1
         self._cg_finish(dt, theta)
@@ -394,7 +398,7 @@ class FrozenNetwork:
         tol2 = tol * tol
         if not self.parallel:
             k = int(self._theta_serial(dt, theta, tol2, maxit))
-            return k, self.sc[0] <= tol2 * self.sc[2]
+            return k, self.sc[0] <= tol2 * self.sc[1]
         rz = rz0 = self._cg_setup_k(dt, theta)
         k = 0
         while k < maxit and rz > tol2 * rz0:
