@@ -239,6 +239,18 @@ def find_pairs(x: np.ndarray, r: np.ndarray, margin: float = 0.0):
     return lo[s], hi[s]
 
 
+def wall_overlaps(x: np.ndarray, r: np.ndarray, walls) -> np.ndarray:
+    """(N, 4) overlap (m) of each particle with the left, right, bottom and top wall at
+    walls = (x_left, x_right, y_bottom, y_top) (m); negative values are gaps."""
+    return r[:, None] - np.stack([x[:, 0] - walls[0], walls[1] - x[:, 0], x[:, 1] - walls[2],
+                                  walls[3] - x[:, 1]], axis=1)
+
+
+def pair_overlaps(x: np.ndarray, r: np.ndarray, i, j) -> np.ndarray:
+    """Overlap r_i + r_j - |x_i - x_j| (m) of the pairs (i, j); negative values are gaps."""
+    return r[i] + r[j] - np.hypot(*(x[i] - x[j]).T)
+
+
 def check_packing(bed: Bed, source: str, tol: float = 1e-9,
                   keep_up_to: float | None = None) -> None:
     """Refuse overlapping particles or particles outside the box (SceneError naming them);
@@ -251,23 +263,21 @@ def check_packing(bed: Bed, source: str, tol: float = 1e-9,
     x, r = bed.x, bed.r
     problems = []
     lim = (keep_up_to if keep_up_to is not None else 0.0) * r + tol * r
-    gaps = np.stack([x[:, 0] - r, bed.width - x[:, 0] - r, x[:, 1] - r,
-                     bed.height - x[:, 1] - r], axis=1)          # left, right, bottom, top
-    into = -gaps - lim[:, None]                                  # > 0: too far into a wall
+    depth = wall_overlaps(x, r, (0.0, bed.width, 0.0, bed.height))  # left, right, bottom, top
+    into = depth - lim[:, None]                                  # > 0: too far into a wall
     out = (into > 0).any(axis=1)
     how = "beyond the allowed overlap" if keep_up_to is not None else "outside the box"
     for i in np.flatnonzero(out)[:5]:
         w = int(np.argmax(into[i]))
         problems.append(f"{source}: particle {i} at ({x[i, 0]:.9g}, {x[i, 1]:.9g}) m with "
-                        f"r = {r[i]:.6g} m reaches {-gaps[i, w]:.3g} m into the "
+                        f"r = {r[i]:.6g} m reaches {depth[i, w]:.3g} m into the "
                         f"{('left', 'right', 'bottom', 'top')[w]} wall ({how}; box 0..{bed.width:.6g}"
                         f" x 0..{bed.height:.6g} m)")
     if out.sum() > 5:
         problems.append(f"{source}: {int(out.sum()) - 5} more particles {how}")
     i, j = find_pairs(x, r, margin=-tol * float(r.min()) if len(r) else 0.0)
     if keep_up_to is not None and len(i):
-        d = np.hypot(*(x[i] - x[j]).T)
-        bad = r[i] + r[j] - d > keep_up_to * np.minimum(r[i], r[j])
+        bad = pair_overlaps(x, r, i, j) > keep_up_to * np.minimum(r[i], r[j])
         i, j = i[bad], j[bad]
     expect = (f"expected at most {keep_up_to:g} of the smaller radius (contact.max_overlap)"
               if keep_up_to is not None else "expected no overlap (a compressed state such as a "

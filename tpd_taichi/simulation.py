@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__, runtime
-from .builder import build_bed
+from .builder import build_bed, pair_overlaps, wall_overlaps
 from .contact import (damping_coefficient, effective_modulus, effective_shear_modulus,
                       linear_damping)
 from .conduction import pair_conductivity
@@ -60,6 +60,12 @@ def _warn_biot(bi: float) -> None:
         warnings.warn(f"largest Biot number 2a/(pi r) = {bi:.3g} > 0.1: the lumped-particle "
                       "assumption (Vargas & McCarthy Eq. 6) is doubtful", RuntimeWarning,
                       stacklevel=5)
+
+
+# allowed excursion beyond the maximum-principle bounds, as a fraction of the temperature span:
+# round-off for the monotone schemes (euler below its limit, implicit_euler), an accuracy
+# margin for the stable but non-monotone ones (rkl2, crank_nicolson; see _check_bounds)
+BOUND_TOL_MONOTONE, BOUND_TOL_OVERSHOOT = 1e-6, 0.05
 
 
 class SimulationError(RuntimeError):
@@ -391,9 +397,8 @@ class Simulation:
             row = self._sample()
             ke_mean = row["ke"] / self.n
             wf = row["wall_force"]
-            balance = abs(wf[:, 1].sum() - self.weight) / max(self.weight + (top.load or 0.0)
-                                                             * (st.kind == "load"), 1e-300)
             carried = self.weight + (top.load or 0.0) * (st.kind == "load")
+            balance = abs(wf[:, 1].sum() - self.weight) / max(carried, 1e-300)
             ok = ke_mean < thr and (carried == 0 or balance < st.tolerance)
             if st.kind == "load":
                 err = abs(row["piston_force"] - top.load) / top.load
@@ -447,6 +452,12 @@ class Simulation:
         self.checks["contact_force_mean"] = float(np.mean(c["fn"])) if len(c["fn"]) else 0.0
         self._warn_biot(bi)
 
+    def _switch_on_times(self) -> list[tuple[int, float]]:
+        """(wall index, switch-on time in s relative to now on the heat clock) of each
+        fixed-temperature wall (negative: already due)."""
+        return [(w, self.scene.walls[wn].on_at - self.heat_time)
+                for w, wn in enumerate(WALL_NAMES) if self.scene.walls[wn].thermal == "fixed"]
+
     def _heat_plan(self, st, dt):
         """(nsteps, dt, frame steps, {step: walls switching on}) for a heat stage of step dt."""
         nsteps = max(int(math.ceil(st.duration / dt * (1 - 1e-12))), 1)
@@ -458,12 +469,10 @@ class Simulation:
         frames = {int(round(k * nsteps / st.frames)) for k in range(1, st.frames)} \
             if st.frames else set()
         switch: dict[int, list[int]] = {}
-        for w, wn in enumerate(WALL_NAMES):
-            wall = self.scene.walls[wn]
-            if wall.thermal == "fixed":
-                s = max(int(math.ceil((wall.on_at - self.heat_time) / dt - 1e-9)), 0)
-                if s < nsteps:
-                    switch.setdefault(s, []).append(w)
+        for w, t_on in self._switch_on_times():
+            s = max(int(math.ceil(t_on / dt - 1e-9)), 0)
+            if s < nsteps:
+                switch.setdefault(s, []).append(w)
         return nsteps, dt, {f for f in frames if 0 < f < nsteps}, switch
 
     def _run_heat(self, st, advance, plan) -> dict:
@@ -508,7 +517,7 @@ class Simulation:
         sumH = np.bincount(owner, weights=net["H"], minlength=self.n)
         fixed = np.array([self.scene.walls[w].thermal == "fixed" for w in WALL_NAMES])
         wH_fixed = net["wall_H"][:, fixed]
-        sumH = sumH + net["wall_H"][:, fixed].sum(axis=1)
+        sumH = sumH + wH_fixed.sum(axis=1)
         C = self.heat_capacity
         has = sumH > 0
         limit = float(np.min(C[has] / sumH[has])) if has.any() else math.inf
@@ -547,22 +556,18 @@ class Simulation:
             self._warn_biot(bi)
         self._mode = ("frozen",)
         if explicit:
-            lo, hi = self.T_bounds
-            span = max(hi - lo, 1.0)
-            e.network.set_bounds(lo - 1e-6 * span, hi + 1e-6 * span)
+            e.network.set_bounds(*self._allowed_bounds(BOUND_TOL_MONOTONE))
             return self._run_heat(st, self._advance_frozen, plan)
         return self._run_heat_adaptive(st, dt, limit)
 
     def _check_frozen_overlaps(self, owner, j) -> None:
         """A frozen network inherits its overlaps: refuse one beyond contact.max_overlap (the
         coupled stages flag it every step) with a SimulationError naming the particle."""
-        x, r = self.engine.x.to_numpy(), self.bed.r
+        x, r = self.engine.x.to_numpy().astype(np.float64), self.bed.r
         lim = self.scene.contact["max_overlap"]
-        d = r[owner] + r[j] - np.hypot(*(x[owner] - x[j]).T)
+        d = pair_overlaps(x, r, owner, j)
         bad = np.flatnonzero(d > lim * np.minimum(r[owner], r[j]))
-        pos = self.engine.wall_pos.to_numpy()
-        wd = r[:, None] - np.stack([x[:, 0] - pos[0], pos[1] - x[:, 0], x[:, 1] - pos[2],
-                                    pos[3] - x[:, 1]], axis=1)
+        wd = wall_overlaps(x, r, self.engine.wall_pos.to_numpy())
         wbad = np.argwhere(wd > lim * r[:, None])
         if len(bad) == 0 and len(wbad) == 0:
             return
@@ -589,12 +594,10 @@ class Simulation:
         frames = {k * dur / st.frames for k in range(1, st.frames)} if st.frames else set()
         marks |= frames
         switch: dict[float, list[int]] = {}
-        for w, wn in enumerate(WALL_NAMES):
-            wall = self.scene.walls[wn]
-            if wall.thermal == "fixed":
-                ts = max(wall.on_at - self.heat_time, 0.0)
-                if ts < dur:
-                    switch.setdefault(ts, []).append(w)
+        for w, t_on in self._switch_on_times():
+            ts = max(t_on, 0.0)
+            if ts < dur:
+                switch.setdefault(ts, []).append(w)
         marks |= set(switch)
         on = e.wall_on.to_numpy().astype(bool)
         if 0.0 in switch:
@@ -702,13 +705,8 @@ class Simulation:
         self.engine.frozen_steps(dt, n)
         bad = net.violation()
         if bad is not None:  # checked every explicit pass, not only at samples
-            k, i, T = bad[0] - p0, bad[1], bad[2]
-            lo, hi = self.T_bounds
-            raise SimulationError(
-                f"temperature {T:.6g} K outside the bounds {lo:.6g}..{hi:.6g} K set by the "
-                "initial and wall temperatures (maximum principle): the explicit heat step is "
-                f"not monotone (integrator euler, step / explicit limit = {self._h_ratio():.3g})",
-                self.steps + k, i, self.time + k * dt, self.stage_name)
+            k = bad[0] - p0
+            raise self._bounds_error(bad[2], bad[1], "euler", self.steps + k, self.time + k * dt)
         self.steps += n
         self.time += n * dt
 
@@ -757,6 +755,21 @@ class Simulation:
         return self._h_last / lim if self._h_last else self.checks.get("dt_heat_over_limit",
                                                                         float("nan"))
 
+    def _allowed_bounds(self, tol: float) -> tuple[float, float]:
+        """The maximum-principle bounds (K) widened by tol of the temperature span."""
+        lo, hi = self.T_bounds
+        span = max(hi - lo, 1.0)
+        return lo - tol * span, hi + tol * span
+
+    def _bounds_error(self, T: float, i: int, integ: str, step: int, time: float):
+        lo, hi = self.T_bounds
+        return SimulationError(
+            f"temperature {T:.6g} K outside the bounds {lo:.6g}..{hi:.6g} K set by the "
+            "initial and wall temperatures (maximum principle): the heat step is unstable or "
+            "not monotone "
+            f"(integrator {integ}, step / explicit limit = {self._h_ratio():.3g})",
+            step, i, time, self.stage_name)
+
     def _check_bounds(self, T) -> None:
         """Maximum principle: conduction creates no new extremes. Euler (below its limit) and
         implicit Euler are monotone, so any excursion beyond round-off is an instability.
@@ -769,19 +782,15 @@ class Simulation:
         integ = self.checks.get("heat_integrator", "euler") if self._mode == ("frozen",) \
             else "euler"
         over = max(float(np.max(T - hi, initial=0.0)), float(np.max(lo - T, initial=0.0))) / span
+        tol = BOUND_TOL_MONOTONE
         if integ in ("rkl2", "crank_nicolson"):
             self._overshoot = max(self._overshoot, over)
-            allowed = 0.05
-        else:
-            allowed = 1e-6
-        bad = (T < lo - allowed * span) | (T > hi + allowed * span) | ~np.isfinite(T)
+            tol = BOUND_TOL_OVERSHOOT
+        a, b = self._allowed_bounds(tol)
+        bad = (T < a) | (T > b) | ~np.isfinite(T)
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
-            raise SimulationError(
-                f"temperature {T[i]:.6g} K outside the bounds {lo:.6g}..{hi:.6g} K set by the "
-                "initial and wall temperatures (maximum principle): the heat step is unstable "
-                f"(integrator {integ}, step / explicit limit = {self._h_ratio():.3g})",
-                self.steps, i, self.time, self.stage_name)
+            raise self._bounds_error(float(T[i]), i, integ, self.steps, self.time)
 
     def _frame(self) -> None:
         sc = self.scene

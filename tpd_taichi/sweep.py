@@ -273,14 +273,13 @@ PACKED = "packed.h5"
 
 def max_overlaps(x, r, width: float, height: float) -> tuple[float, float]:
     """Largest contact overlap of a bed relative to the smaller radius: (pairs, walls)."""
-    from .builder import find_pairs
+    from .builder import find_pairs, pair_overlaps, wall_overlaps
 
     x, r = np.asarray(x, float), np.asarray(r, float)
     i, j = find_pairs(x, r)
-    pair = float(np.max((r[i] + r[j] - np.hypot(*(x[i] - x[j]).T)) /
-                        np.minimum(r[i], r[j]))) if len(i) else 0.0
-    gaps = np.stack([x[:, 0], width - x[:, 0], x[:, 1], height - x[:, 1]], axis=1)
-    wall = float(max(np.max(1.0 - gaps / r[:, None]), 0.0)) if len(r) else 0.0
+    pair = float(np.max(pair_overlaps(x, r, i, j) / np.minimum(r[i], r[j]))) if len(i) else 0.0
+    wall = float(max(np.max(wall_overlaps(x, r, (0.0, width, 0.0, height)) / r[:, None]), 0.0)) \
+        if len(r) else 0.0
     return max(pair, 0.0), wall
 
 
