@@ -49,6 +49,30 @@ FAIL_TEXT = {FAIL_NAN: "non-finite position or velocity",
              FAIL_LEFT_BOX: "particle left the box"}
 
 
+@ti.dataclass
+class Contact:
+    """One evaluated contact (pair or wall), as :meth:`Engine.pair_contact` and
+    :meth:`Engine.wall_contact` return it; every kernel that needs a contact reads this record.
+
+    n: unit normal (points from j, or from the wall, into i); delta: overlap (m); fe: elastic
+    normal force (N, sets the contact size and H); fn: the total normal force as applied,
+    max(fe + dashpot, 0) (N); fd = fn - fe: the dashpot part (N); ft: tangential force on i along
+    t = (-n_y, n_x) (N: Mindlin spring + its dashpot, capped at mu (fe + fd)); xi: the tangential
+    spring after this evaluation (m); a: contact radius or line half-width (m); H: conductance
+    (W/K).
+    """
+
+    n: ti.types.vector(2, ti.f64)
+    delta: ti.f64
+    fe: ti.f64
+    fn: ti.f64
+    fd: ti.f64
+    ft: ti.f64
+    xi: ti.f64
+    a: ti.f64
+    H: ti.f64
+
+
 @ti.data_oriented
 class Engine:
     """Fields and kernels for one bed. Built by :class:`~tpd_taichi.simulation.Simulation`.
@@ -255,6 +279,89 @@ class Engine:
         return ti.cast(self.x[i], ti.f64)
 
     @ti.func
+    def spring(self, i, k):
+        """Tangential spring (m) stored in neighbour slot k of particle i (0 without friction)."""
+        s = 0.0
+        if ti.static(self.friction):
+            s = self.nl.xi[i, k]
+        return s
+
+    @ti.func
+    def wall_spring(self, i, w: ti.template()):
+        """Tangential spring (m) of particle i against wall w (0 without friction)."""
+        s = 0.0
+        if ti.static(self.friction):
+            s = self.xi_w[i, w]
+        return s
+
+    @ti.func
+    def touching(self, xi_, ri, j):
+        """(d = x_i - x_j in m, |d|^2 in m^2, r_i + r_j in m): the pair touches when
+        |d|^2 < (r_i + r_j)^2. Every kernel that looks for contacts uses this test."""
+        d = xi_ - self.xf(j)
+        rsum = ri + self.r[j]
+        return d, d.dot(d), rsum
+
+    @ti.func
+    def pair_contact(self, ri, mi, ma, vi, wi, j, d, dist2, spring, dt, heat: ti.template()):
+        """The pair law, evaluated once for a touching pair (i, j): the only place it is
+        written. The force pass, the contact listing and the network compilation all call it.
+
+        Args: ri (m), mi (kg), ma (material index), vi (m/s, f64), wi (rad/s) of particle i;
+        j; d = x_i - x_j (m) and dist2 = |d|^2 from :meth:`touching`; spring: the tangential
+        spring before this evaluation (m); dt (s): the spring advances by v_t dt (0 evaluates
+        the law at the current state without advancing it); heat (static): also compute the
+        contact size and the conductance.
+
+        Returns: a :class:`Contact`.
+        """
+        rj = self.r[j]
+        dist = ti.sqrt(dist2)
+        nrm = d / dist
+        delta = ri + rj - dist
+        mb = self.mat[j]
+        meff = mi * self.m[j] / (mi + self.m[j])
+        reff, a_geo, fe, kn = self.pair_law(ri, rj, ma, mb, delta)
+        vrel = vi - ti.cast(self.v[j], ti.f64)
+        fn = ti.max(fe + self.dashpot(self.pc[ma, mb], meff, self.pE[ma, mb], a_geo, kn,
+                                      vrel.dot(nrm)), 0.0)
+        ft, xnew = 0.0, 0.0
+        if ti.static(self.friction):
+            t = ti.Vector([-nrm[1], nrm[0]])
+            vt = vrel.dot(t) - (ri * wi + rj * ti.cast(self.omega[j], ti.f64))
+            ft, xnew = tangential_mindlin(spring, vt, dt, self.pc[ma, mb], meff, self.pG[ma, mb],
+                                          a_geo, self.pmu[ma, mb], fn)
+        a, h = 0.0, 0.0
+        if ti.static(heat):
+            a, h = self.pair_heat(ri, rj, ma, mb, reff, a_geo, fe)
+        return Contact(n=nrm, delta=delta, fe=fe, fn=fn, fd=fn - fe, ft=ft, xi=xnew, a=a, H=h)
+
+    @ti.func
+    def wall_contact(self, w: ti.template(), ri, mi, ma, vi, wi, delta, spring, dt,
+                     heat: ti.template()):
+        """The wall twin of :meth:`pair_contact` for particle i touching wall w with overlap
+        delta = r_i - gap > 0 (m): the same laws with R* = r_i and m* = m_i; the wall moves
+        with the piston speed when it is the top wall."""
+        nrm = ti.Vector(WALL_NORMALS[w])
+        vw = ti.Vector([0.0, 0.0])
+        if ti.static(w == TOP):
+            vw = ti.Vector([0.0, self.v_top[None]])
+        a_geo, fe, kn = self.wall_law(w, ri, ma, delta)
+        vrel = vi - vw
+        fn = ti.max(fe + self.dashpot(self.wc[w, ma], mi, self.wE[w, ma], a_geo, kn,
+                                      vrel.dot(nrm)), 0.0)
+        ft, xnew = 0.0, 0.0
+        if ti.static(self.friction):
+            t = ti.Vector([-nrm[1], nrm[0]])
+            vt = vrel.dot(t) - ri * wi
+            ft, xnew = tangential_mindlin(spring, vt, dt, self.wc[w, ma], mi, self.wG[w, ma],
+                                          a_geo, self.wmu[w, ma], fn)
+        a, h = 0.0, 0.0
+        if ti.static(heat):
+            a, h = self.wall_heat(w, ri, ma, a_geo, fe)
+        return Contact(n=nrm, delta=delta, fe=fe, fn=fn, fd=fn - fe, ft=ft, xi=xnew, a=a, H=h)
+
+    @ti.func
     def flag(self, code, i):
         if ti.atomic_add(self.fail_count[None], 1) == 0:  # only the first failure is recorded
             self.fail_step[None] = self.step_no[None]
@@ -352,67 +459,41 @@ class Engine:
             q = 0.0
             for k in range(self.nl.count[i]):
                 j = self.nl.nbr[i, k]
-                d = xi_ - self.xf(j)
-                rj = self.r[j]
-                rsum = ri + rj
-                dist2 = d.dot(d)
+                d, dist2, rsum = self.touching(xi_, ri, j)
                 if dist2 < rsum * rsum:
-                    dist = ti.sqrt(dist2)
-                    nrm = d / dist
-                    delta = rsum - dist
-                    mb = self.mat[j]
-                    meff = mi * self.m[j] / (mi + self.m[j])
-                    reff, a_geo, fe, kn = self.pair_law(ri, rj, ma, mb, delta)
-                    vrel = vi - ti.cast(self.v[j], ti.f64)
-                    fn = ti.max(fe + self.dashpot(self.pc[ma, mb], meff, self.pE[ma, mb], a_geo,
-                                                  kn, vrel.dot(nrm)), 0.0)
-                    F += fn * nrm
+                    c = self.pair_contact(ri, mi, ma, vi, wi, j, d, dist2, self.spring(i, k), dt,
+                                          heat)
+                    F += c.fn * c.n
                     if ti.static(self.friction):
-                        t = ti.Vector([-nrm[1], nrm[0]])
-                        vt = vrel.dot(t) - (ri * wi + rj * ti.cast(self.omega[j], ti.f64))
-                        ft, xnew = tangential_mindlin(self.nl.xi[i, k], vt, dt, self.pc[ma, mb],
-                                                      meff, self.pG[ma, mb], a_geo,
-                                                      self.pmu[ma, mb], fn)
-                        self.nl.xi[i, k] = xnew
-                        F += ft * t
-                        tq -= ri * ft
+                        self.nl.xi[i, k] = c.xi
+                        F += c.ft * ti.Vector([-c.n[1], c.n[0]])
+                        tq -= ri * c.ft
                     if ti.static(heat):
-                        _, h = self.pair_heat(ri, rj, ma, mb, reff, a_geo, fe)
-                        q += h * (self.T[j] - Ti)
-                    if delta > self.max_overlap * ti.min(ri, rj):
+                        q += c.H * (self.T[j] - Ti)
+                    if c.delta > self.max_overlap * ti.min(ri, self.r[j]):
                         self.flag(FAIL_OVERLAP, i)
                 elif ti.static(self.friction):
                     self.nl.xi[i, k] = 0.0
             for w in ti.static(range(4)):
                 delta = ri - self.wall_gap(w, xi_)
                 if delta > 0.0:
-                    nrm = ti.Vector(WALL_NORMALS[w])
-                    vw = ti.Vector([0.0, 0.0])
-                    if ti.static(w == TOP):
-                        vw = ti.Vector([0.0, self.v_top[None]])
-                    a_geo, fe, kn = self.wall_law(w, ri, ma, delta)
-                    vrel = vi - vw
-                    fn = ti.max(fe + self.dashpot(self.wc[w, ma], mi, self.wE[w, ma], a_geo, kn,
-                                                  vrel.dot(nrm)), 0.0)
-                    Fw = fn * nrm
+                    # walls are few and touched by few particles: their float atomics are cheap
+                    c = self.wall_contact(w, ri, mi, ma, vi, wi, delta, self.wall_spring(i, w), dt,
+                                          heat)
+                    Fw = c.fn * c.n
                     if ti.static(self.friction):
-                        t = ti.Vector([-nrm[1], nrm[0]])
-                        vt = vrel.dot(t) - ri * wi
-                        ft, xnew = tangential_mindlin(self.xi_w[i, w], vt, dt, self.wc[w, ma], mi,
-                                                      self.wG[w, ma], a_geo, self.wmu[w, ma], fn)
-                        self.xi_w[i, w] = xnew
-                        Fw += ft * t
-                        tq -= ri * ft
+                        self.xi_w[i, w] = c.xi
+                        Fw += c.ft * ti.Vector([-c.n[1], c.n[0]])
+                        tq -= ri * c.ft
                     F += Fw
                     self.wall_force[w] += Fw
                     if ti.static(w == TOP):
-                        self.piston_fe[None] += fe
+                        self.piston_fe[None] += c.fe
                         self.piston_dsum[None] += delta
                         self.piston_cnt[None] += 1
                     if ti.static(heat):
                         if self.wall_on[w]:
-                            _, h = self.wall_heat(w, ri, ma, a_geo, fe)
-                            qw = h * (self.wall_T[w] - Ti)
+                            qw = c.H * (self.wall_T[w] - Ti)
                             q += qw
                             self.wall_q[w] += qw
                     if delta > self.max_overlap * ri:
@@ -505,11 +586,10 @@ class Engine:
     def _count_contacts(self, cnt: ti.template()):
         for i in range(self.n):
             c = 0
+            xi_, ri = self.xf(i), self.r[i]
             for k in range(self.nl.count[i]):
-                j = self.nl.nbr[i, k]
-                d = self.xf(i) - self.xf(j)
-                rsum = self.r[i] + self.r[j]
-                if d.dot(d) < rsum * rsum:
+                _, dist2, rsum = self.touching(xi_, ri, self.nl.nbr[i, k])
+                if dist2 < rsum * rsum:
                     c += 1
             cnt[i] = c
 
@@ -518,26 +598,23 @@ class Engine:
                       wH: ti.template()):
         for i in range(self.n):
             c = off[i]
-            ri, ma = self.r[i], self.mat[i]
+            xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
+            ri, mi, ma = self.r[i], self.m[i], self.mat[i]
             for k in range(self.nl.count[i]):
                 j = self.nl.nbr[i, k]
-                d = self.xf(i) - self.xf(j)
-                rj = self.r[j]
-                rsum = ri + rj
-                if d.dot(d) < rsum * rsum:
-                    delta = rsum - ti.sqrt(d.dot(d))
-                    mb = self.mat[j]
-                    reff, a_geo, fe, _ = self.pair_law(ri, rj, ma, mb, delta)
-                    _, h = self.pair_heat(ri, rj, ma, mb, reff, a_geo, fe)
+                d, dist2, rsum = self.touching(xi_, ri, j)
+                if dist2 < rsum * rsum:
+                    ct = self.pair_contact(ri, mi, ma, vi, wi, j, d, dist2, self.spring(i, k),
+                                           0.0, True)
                     fj[c] = j
-                    fH[c] = h
+                    fH[c] = ct.H
                     c += 1
             for w in ti.static(range(4)):
-                delta = ri - self.wall_gap(w, self.xf(i))
+                delta = ri - self.wall_gap(w, xi_)
                 h = 0.0
                 if delta > 0.0:
-                    a_geo, fe, _ = self.wall_law(w, ri, ma, delta)
-                    _, h = self.wall_heat(w, ri, ma, a_geo, fe)
+                    h = self.wall_contact(w, ri, mi, ma, vi, wi, delta, self.wall_spring(i, w),
+                                          0.0, True).H
                 wH[i, w] = h
 
     def freeze(self) -> dict:
@@ -592,37 +669,23 @@ class Engine:
         return e
 
     @ti.kernel
-    def _contacts(self, cnt: ti.template(), ci: ti.template(),
-                  cj: ti.template(), cfn: ti.template(), cft: ti.template(), ca: ti.template(),
-                  cH: ti.template(), cq: ti.template()):
+    def _contacts(self, cnt: ti.template(), ci: ti.template(), cj: ti.template(),
+                  cfn: ti.template(), cfd: ti.template(), cft: ti.template(), cxi: ti.template(),
+                  ca: ti.template(), cH: ti.template(), cq: ti.template()):
         for i in range(self.n):
-            xi_, ri, ma = self.xf(i), self.r[i], self.mat[i]
+            xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
+            ri, mi, ma = self.r[i], self.m[i], self.mat[i]
             for k in range(self.nl.count[i]):
                 j = self.nl.nbr[i, k]
                 if j > i:
-                    d = xi_ - self.xf(j)
-                    rj = self.r[j]
-                    rsum = ri + rj
-                    if d.dot(d) < rsum * rsum:
-                        dist = ti.sqrt(d.dot(d))
-                        nrm = d / dist
-                        delta = rsum - dist
-                        mb = self.mat[j]
-                        meff = self.m[i] * self.m[j] / (self.m[i] + self.m[j])
-                        reff, a_geo, fe, kn = self.pair_law(ri, rj, ma, mb, delta)
-                        vrel = ti.cast(self.v[i], ti.f64) - ti.cast(self.v[j], ti.f64)
-                        fn = ti.max(fe + self.dashpot(self.pc[ma, mb], meff, self.pE[ma, mb],
-                                                      a_geo, kn, vrel.dot(nrm)), 0.0)
-                        ft = 0.0
-                        if ti.static(self.friction):
-                            k_t = 8.0 * self.pG[ma, mb] * a_geo
-                            ft = -k_t * self.nl.xi[i, k]
-                            cap = self.pmu[ma, mb] * fn
-                            ft = ti.min(ti.max(ft, -cap), cap)
-                        a, H = self.pair_heat(ri, rj, ma, mb, reff, a_geo, fe)
+                    d, dist2, rsum = self.touching(xi_, ri, j)
+                    if dist2 < rsum * rsum:
+                        sp = self.spring(i, k)
+                        c = self.pair_contact(ri, mi, ma, vi, wi, j, d, dist2, sp, 0.0, True)
                         s = ti.atomic_add(cnt[None], 1)
-                        ci[s], cj[s], cfn[s], cft[s], ca[s], cH[s] = i, j, fn, ft, a, H
-                        cq[s] = H * (self.T[j] - self.T[i])  # heat from j into i (W)
+                        ci[s], cj[s], cfn[s], cfd[s], cft[s] = i, j, c.fe, c.fd, c.ft
+                        cxi[s], ca[s], cH[s] = sp, c.a, c.H
+                        cq[s] = c.H * (self.T[j] - self.T[i])  # heat from j into i (W)
 
     def _collect(self, attr: str, kernel, keys, cap: int) -> dict:
         """Run a contact-listing kernel into buffers (allocated once per attr: new fields
@@ -645,30 +708,45 @@ class Engine:
     def contacts(self) -> dict:
         """Touching particle pairs, each once (i < j), sorted by (i, j).
 
-        Returns: dict of numpy arrays i, j; fn, ft (N); a (m); H (W/K); q (W, from j into i).
+        Every value is the contact law evaluated at the current state (positions, velocities,
+        spins and spring history) by the same function the force pass applies, without
+        advancing the spring.
+
+        Returns: dict of numpy arrays i, j; fn (N): the elastic normal force, which sets the
+        contact radius and H; fd (N): the normal dashpot force (the normal force on i is
+        (fn + fd) n >= 0, n from j to i); ft (N): the tangential force on i along
+        t = (-n_y, n_x) (Mindlin spring and its dashpot, capped at mu (fn + fd); 0 without
+        friction); xi (m): the tangential spring; a (m): contact radius (line law: strip
+        half-width); H (W/K); q (W, from j into i).
         """
-        return self._collect("_contact_buf", self._contacts, ("i", "j", "fn", "ft", "a", "H", "q"),
+        return self._collect("_contact_buf", self._contacts,
+                             ("i", "j", "fn", "fd", "ft", "xi", "a", "H", "q"),
                              max(self.n * self.nl.capacity // 2 + 1, 1))
 
     @ti.kernel
     def _wall_contacts(self, cnt: ti.template(), ci: ti.template(), cw: ti.template(),
-                       cfn: ti.template(), ca: ti.template(), cH: ti.template()):
+                       cfn: ti.template(), cfd: ti.template(), cft: ti.template(),
+                       cxi: ti.template(), ca: ti.template(), cH: ti.template()):
         for i in range(self.n):
-            ri, ma = self.r[i], self.mat[i]
+            xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
+            ri, mi, ma = self.r[i], self.m[i], self.mat[i]
             for w in ti.static(range(4)):
-                delta = ri - self.wall_gap(w, self.xf(i))
+                delta = ri - self.wall_gap(w, xi_)
                 if delta > 0.0:
-                    a_geo, fe, _ = self.wall_law(w, ri, ma, delta)
-                    a, H = self.wall_heat(w, ri, ma, a_geo, fe)
+                    sp = self.wall_spring(i, w)
+                    c = self.wall_contact(w, ri, mi, ma, vi, wi, delta, sp, 0.0, True)
                     s = ti.atomic_add(cnt[None], 1)
-                    ci[s], cw[s], cfn[s], ca[s], cH[s] = i, w, fe, a, H
+                    ci[s], cw[s], cfn[s], cfd[s], cft[s] = i, w, c.fe, c.fd, c.ft
+                    cxi[s], ca[s], cH[s] = sp, c.a, c.H
 
     def wall_contacts(self, wall_temperature: np.ndarray, wall_active: np.ndarray) -> dict:
         """Particle-wall contacts, sorted by (i, wall): i, wall (0 left, 1 right, 2 bottom,
-        3 top), fn (N, elastic), a (m, contact radius or line half-width), H (W/K), q (W, from
-        the wall into the particle; 0 where the wall is insulated)."""
-        out = self._collect("_wall_buf", self._wall_contacts, ("i", "wall", "fn", "a", "H"),
-                            max(4 * self.n, 1))
+        3 top), fn (N, elastic), fd (N, dashpot), ft (N, tangential along t = (-n_y, n_x) of
+        the wall's inward normal n), xi (m, spring), a (m, contact radius or line half-width),
+        H (W/K), q (W, from the wall into the particle; 0 where the wall is insulated); the
+        same definitions as :meth:`contacts`."""
+        out = self._collect("_wall_buf", self._wall_contacts,
+                            ("i", "wall", "fn", "fd", "ft", "xi", "a", "H"), max(4 * self.n, 1))
         out["i"], out["wall"] = out["i"].astype(np.int64), out["wall"].astype(np.int64)
         T = self.T.to_numpy()[out["i"]]
         w = out["wall"]
