@@ -754,6 +754,35 @@ class Engine:
                             out["H"] * (np.asarray(wall_temperature, float)[w] - T), 0.0)
         return out
 
+    def state_fields(self) -> dict:
+        """The time-varying fields, by name: everything a bit-identical restart needs (particle
+        state x, v, omega, T, the forces and torques of the last force pass that the next half
+        kick uses, the Verlet list with its reference positions and tangential springs in its
+        order, wall positions and piston servo state, wall heat sums, the step counter).
+        The neighbour list's scratch arrays are rebuilt by every rebuild and are not state."""
+        nl = self.nl
+        d = dict(x=self.x, v=self.v, f=self.f, omega=self.omega, tau=self.tau, T=self.T,
+                 Q=self.Q, wall_pos=self.wall_pos, v_top=self.v_top, piston_on=self.piston_on,
+                 piston_target=self.piston_target, piston_vmax=self.piston_vmax,
+                 wall_force=self.wall_force, piston_fe=self.piston_fe,
+                 piston_dsum=self.piston_dsum, piston_cnt=self.piston_cnt, wall_T=self.wall_T,
+                 wall_on=self.wall_on, wall_q=self.wall_q, wall_energy=self.wall_energy,
+                 step_no=self.step_no, damping=self.damping, nl_nbr=nl.nbr, nl_count=nl.count,
+                 nl_x_ref=nl.x_ref, nl_rebuild=nl.rebuild, nl_builds=nl.builds_done)
+        if self.friction:
+            d.update(nl_xi=nl.xi, xi_w=self.xi_w)
+        return d
+
+    def get_state(self) -> dict:
+        """:meth:`state_fields` as NumPy arrays (copies)."""
+        return {k: f.to_numpy() for k, f in self.state_fields().items()}
+
+    def set_state(self, arrays: dict) -> None:
+        """Restore :meth:`get_state` arrays (same bed, same capacity and laws)."""
+        for k, f in self.state_fields().items():
+            f.from_numpy(np.asarray(arrays[k]))
+        self.clear_failure()
+
     def clear_failure(self) -> None:
         """Forget a recorded failure (the state was replaced or forces are recomputed)."""
         self.fail[None] = 0

@@ -219,7 +219,12 @@ OUTPUT_KEYS = {
     "directory": Key("path", "output root; the run goes to <directory>/<name>/run.h5 (relative "
                      "to the working directory)", "outputs"),
     "velocities": Key("bool", "store v and omega in frames", False),
-    "contacts": Key("bool", "store per-contact fields (i, j, fn, ft, a, H, q) in frames", True),
+    "contacts": Key("bool", "store per-contact fields (i, j, fn, fd, ft, xi, a, H, q) in "
+                    "frames", True),
+    "checkpoints": Key("str", "full-state checkpoints in the run file, for `tpd resume`: "
+                       "stages = at the start and the end of every stage, frames = also at "
+                       "every frame inside a stage (a resume then loses at most one frame "
+                       "interval), none = never", "stages", choices=("stages", "frames", "none")),
 }
 
 TOP_KEYS = {

@@ -115,6 +115,8 @@ class Simulation:
         self._mode = None
         self._overshoot = 0.0  # largest excursion beyond the temperature bounds (fraction)
         self._h_last = 0.0     # last step of an adaptive heat stage (s)
+        self._resume: dict | None = None   # checkpoint metadata a resumed run starts from
+        self._base: dict = {}  # clocks at the start of the running stage (checkpoints)
         self._build(threads)
         if output is not None:
             self._open_output(Path(output), force)
@@ -312,24 +314,46 @@ class Simulation:
         self._mode = "coupled"
 
     def run(self) -> None:
-        """Run every stage of the scene in order; write the run file if one was opened."""
+        """Run every stage of the scene in order (a resumed run: from its checkpoint on); write
+        the run file if one was opened.
+
+        Raises:
+            SimulationError: the run became unphysical; RunWriteError: the run file could not
+            be written (the file keeps what was flushed, status "failed").
+        """
         try:
-            if self._writer is not None and self._writer.nframes == 0:
-                self._frame()
-            for st in self.scene.stages:
-                self.run_stage(st.name)
+            start, progress = 0, None
+            if self._resume is not None:
+                start, progress = self._resume["stage_index"], self._resume["progress"]
+                self._resume = None
+            elif self._writer is not None and self._writer.nframes == 0:
+                self._frame(end=True)
+                self._checkpoint(0, None)
+            for st in self.scene.stages[start:]:
+                self.run_stage(st.name, _progress=progress)
+                progress = None
         except BaseException as e:
             self.close(f"failed: {e}" if not isinstance(e, KeyboardInterrupt) else "interrupted")
             raise
         self.close("complete")
 
     def close(self, status: str = "complete") -> None:
-        """Close the run file (idempotent)."""
-        if self._writer is not None:
-            self._writer.close(status)
-            self._writer = None
+        """Close the run file (idempotent): it is moved from ``<run>.part`` onto its path.
 
-    def run_stage(self, name: str) -> dict:
+        Raises:
+            RunWriteError: a complete run could not be finished on disk (it stays as .part).
+        """
+        if self._writer is not None:
+            w, self._writer = self._writer, None
+            problem = w.close(status)
+            if problem is not None and status == "complete":
+                from .io import RunWriteError
+
+                raise RunWriteError(problem)
+            if problem is not None:
+                warnings.warn(problem, RuntimeWarning, stacklevel=2)
+
+    def run_stage(self, name: str, _progress: dict | None = None) -> dict:
         """Run one stage by name; returns its log (steps, converged, reason, times)."""
         st = next((s for s in self.scene.stages if s.name == name), None)
         if st is None:
@@ -337,25 +361,122 @@ class Simulation:
                            f"{', '.join(s.name for s in self.scene.stages)}")
         self.stage_name = st.name
         self.stage_index = [s.name for s in self.scene.stages].index(st.name)
-        t0, w0, s0 = self.time, _time.perf_counter(), self.steps
+        w0 = _time.perf_counter()
+        if _progress is None:
+            self._base = dict(t0=self.time, s0=self.steps, heat_time0=self.heat_time)
+        else:  # resumed inside the stage: its clocks at the stage start come from the checkpoint
+            self._base = {k: _progress[k] for k in ("t0", "s0", "heat_time0")}
+            w0 -= _progress.get("wall_time", 0.0)
+        t0, s0 = self._base["t0"], self._base["s0"]
+        self._wall0 = w0
         if self.n == 0:
             info = dict(converged=True, reason="no particles")
         elif st.kind in ("pack", "load"):
-            info = self._run_mech(st)
+            info = self._run_mech(st, _progress)
         elif st.mechanics == "frozen":
-            info = self._run_frozen(st)
+            info = self._run_frozen(st, _progress)
         else:
-            info = self._run_coupled_heat(st)
+            info = self._run_coupled_heat(st, _progress)
         info.update(kind=st.kind, t_start=t0, t_end=self.time, steps=self.steps - s0,
                     wall_time=_time.perf_counter() - w0)
         self.stage_log[st.name] = info
         if self._writer is not None:
             self._writer.stage(st.name, info)
             self._writer.set_checks(self.checks)
-        self._frame()
+        self._frame(end=True)
+        self._checkpoint(self.stage_index + 1, None)
         if not info.get("converged", True):
             warnings.warn(f"stage {st.name!r}: {info['reason']}", RuntimeWarning, stacklevel=2)
         return info
+
+    # ------------------------------------------------------------------ checkpoints
+    def _checkpoint(self, stage_index: int, progress: dict | None) -> None:
+        """Write a full-state checkpoint (see :meth:`resume`) when the scene asks for one here:
+        output.checkpoints = 'stages' at the start and the end of every stage, 'frames' also
+        at every frame inside a stage, 'none' never."""
+        mode = self.scene.output.get("checkpoints", "stages")
+        if self._writer is None or mode == "none" or (progress is not None and mode != "frames"):
+            return
+        if progress is not None:
+            progress = dict(progress, **self._base,
+                            wall_time=_time.perf_counter() - self._wall0)
+        meta = dict(stage_index=stage_index, progress=progress, time=self.time,
+                    heat_time=self.heat_time, steps=self.steps, checks=self.checks,
+                    stage_log=self.stage_log, overshoot=self._overshoot, h_last=self._h_last,
+                    mode=list(self._mode) if isinstance(self._mode, tuple) else self._mode,
+                    T_bounds=list(self.T_bounds),
+                    frozen_passes=int(self.engine.network.passes[None])
+                    if self.engine.network is not None else None)
+        self._writer.checkpoint(self.engine.get_state(), meta)
+
+    @classmethod
+    def resume(cls, path: str | Path, output: str | Path | None = None, force: bool = False,
+               arch: str = "cpu", threads: int | None = None, max_steps: int | None = None,
+               progress: bool = False) -> "Simulation":
+        """A Simulation that continues a stopped run (interrupted, failed, or killed) from its
+        last checkpoint; call :meth:`run` to finish it.
+
+        The scene is read from the run file, the bed is rebuilt and the checkpoint's full state
+        (positions, velocities, spins, temperatures, forces of the last pass, the Verlet list
+        with its tangential springs, walls, piston servo, heat sums, clocks and step counters,
+        the heat integrator's step) replaces it; frames and series written after the
+        checkpoint are dropped. On the serial CPU path (beds below the parallel threshold, or
+        threads = 1) the resumed run is bit-identical to one that never stopped.
+
+        Args:
+            path: the run file (``run.h5``; a killed run's ``run.h5.part`` beside it is used).
+            output: write the continued run there instead of into the same file (the
+                original is not changed).
+            force: replace an existing ``output``.
+
+        Raises:
+            FileNotFoundError: no such run; ValueError: not a run file, already complete,
+            or no checkpoint; SceneError: its scene no longer validates.
+        """
+        from .io import FORMAT, RunWriter, read_checkpoint, resume_source
+        import h5py
+
+        try:
+            import tomllib
+        except ModuleNotFoundError:  # pragma: no cover
+            import tomli as tomllib
+        path = Path(path)
+        final = path.with_name(path.name[:-5]) if path.name.endswith(".part") else path
+        src = resume_source(path)
+        try:
+            with h5py.File(src, "r") as f:
+                if f.attrs.get("format") != FORMAT:
+                    raise ValueError(f"{src}: not a tpd run file")
+                status = str(f.attrs.get("status"))
+                text = f["scene"][()]
+        except OSError as e:
+            raise ValueError(f"{src}: cannot be read as a run file ({e})") from None
+        if status == "complete" and src == final:
+            raise ValueError(f"{final}: the run is complete; nothing to resume")
+        state, meta = read_checkpoint(src)
+        d = tomllib.loads(text.decode() if isinstance(text, bytes) else str(text))
+        scene = Scene.from_dict(d, source=str(final))
+        sim = cls(scene, arch=arch, threads=threads, output=None, max_steps=max_steps,
+                  progress=progress)
+        sim._restore(state, meta)
+        target = Path(output) if output is not None else final
+        sim._writer = RunWriter(target, force=force, resume_from=src)
+        sim._writer.truncate(meta["nframes"], meta["series_length"], list(meta["stage_log"]))
+        sim.output = target
+        sim._resume = meta
+        return sim
+
+    def _restore(self, state: dict, meta: dict) -> None:
+        """Put a checkpoint's state and clocks into this (freshly built) Simulation."""
+        self.engine.set_state(state)
+        self.time, self.heat_time, self.steps = meta["time"], meta["heat_time"], meta["steps"]
+        self.checks = dict(meta["checks"])
+        self.stage_log = dict(meta["stage_log"])
+        self._overshoot, self._h_last = meta["overshoot"], meta["h_last"]
+        m = meta["mode"]
+        self._mode = tuple(m) if isinstance(m, list) else m
+        self.T_bounds = tuple(meta["T_bounds"])
+        self._frozen_passes = meta.get("frozen_passes")
 
     # ------------------------------------------------------------------ stages
     def _ke_threshold(self, st) -> float:
@@ -364,10 +485,12 @@ class Simulation:
         g = self.scene.gravity if self.scene.gravity > 0 else 9.80665
         return 1e-7 * float(self.mass.mean()) * g * 2.0 * float(self.bed.r.mean())
 
-    def _run_mech(self, st) -> dict:
+    def _run_mech(self, st, resume: dict | None = None) -> dict:
         e = self.engine
         top = self.scene.walls["top"]
-        if st.kind == "pack":
+        if resume is not None:  # state, forces and servo come from the checkpoint
+            self._mode = "coupled"
+        elif st.kind == "pack":
             e.piston_on[None] = 0
             e.v_top[None] = 0.0
             if top.mechanics == "piston":  # park the piston at the top of the box
@@ -380,16 +503,19 @@ class Simulation:
             e.piston_vmax[None] = top.max_speed
             e.piston_on[None] = 1
         dt = self.dt_mech
-        e.damping[None] = st.damping
-        self._prime()
+        if resume is None:
+            e.damping[None] = st.damping
+            self._prime()
         thr = self._ke_threshold(st)
         max_steps = int(math.ceil(st.max_time / dt))
         if self.max_steps is not None:
             max_steps = min(max_steps, self.max_steps)
         frame_every = max(max_steps // st.frames, 1) if st.frames else None
         bar = self._bar(st, max_steps)
-        done, k, reason = False, 0, ""
+        done, k, reason = False, (resume or {}).get("k", 0), ""
         chunk = st.series_every
+        if bar and k:
+            bar.update(k)
         while k < max_steps:
             nstep = min(chunk, max_steps - k)
             self._advance_coupled(nstep, False)
@@ -418,7 +544,7 @@ class Simulation:
                           f"{balance:.2g}")
                 break
             if frame_every and k % frame_every < chunk and k < max_steps:
-                self._frame()
+                self._frame(progress=dict(k=k))
         if bar:
             bar.close()
         if not done:
@@ -452,10 +578,23 @@ class Simulation:
         self.checks["contact_force_mean"] = float(np.mean(c["fn"])) if len(c["fn"]) else 0.0
         self._warn_biot(bi)
 
+    def _warn_no_contacts(self, st, pairs: int | None = None, walls: int | None = None) -> None:
+        """Warn when a heat stage starts on a bed where nothing touches (e.g. a heat stage
+        before any pack): no heat can flow through contacts."""
+        if pairs is None:
+            pairs, walls = len(self.contacts()["i"]), len(self.wall_contacts()["i"])
+        if pairs == 0 and walls == 0:
+            what = "nothing can conduct" if st.mechanics == "frozen" else \
+                "nothing conducts until particles touch"
+            warnings.warn(f"stage {st.name!r}: the bed has no contacts (no particle touches "
+                          f"another or a wall): {what}; add a pack or load stage before it?",
+                          RuntimeWarning, stacklevel=4)
+
     def _switch_on_times(self) -> list[tuple[int, float]]:
-        """(wall index, switch-on time in s relative to now on the heat clock) of each
-        fixed-temperature wall (negative: already due)."""
-        return [(w, self.scene.walls[wn].on_at - self.heat_time)
+        """(wall index, switch-on time in s relative to the running stage's start on the heat
+        clock) of each fixed-temperature wall (negative: already due)."""
+        h0 = self._base.get("heat_time0", self.heat_time)
+        return [(w, self.scene.walls[wn].on_at - h0)
                 for w, wn in enumerate(WALL_NAMES) if self.scene.walls[wn].thermal == "fixed"]
 
     def _heat_plan(self, st, dt):
@@ -475,13 +614,17 @@ class Simulation:
                 switch.setdefault(s, []).append(w)
         return nsteps, dt, {f for f in frames if 0 < f < nsteps}, switch
 
-    def _run_heat(self, st, advance, plan) -> dict:
+    def _run_heat(self, st, advance, plan, resume: dict | None = None) -> dict:
         nsteps, dt, frames, switch = plan
         e = self.engine
         bar = self._bar(st, nsteps)
-        k = 0
+        k = (resume or {}).get("k", 0)
+        if bar and k:
+            bar.update(k)
         on = e.wall_on.to_numpy().astype(bool)
         for target in sorted(set(frames) | set(switch) | {nsteps}):
+            if resume is not None and target <= resume["k"]:
+                continue  # done before the checkpoint
             while k < target:
                 nstep = min(st.series_every, target - k)
                 advance(nstep, dt)
@@ -495,14 +638,14 @@ class Simulation:
                 on[switch[k]] = True
                 e.set_wall_heating(on)
             if k in frames:
-                self._frame()
+                self._frame(progress=dict(k=k))
         if bar:
             bar.close()
         capped = self.max_steps is not None and nsteps == self.max_steps
         return dict(converged=True, dt=dt,
                     reason="stopped at --max-steps" if capped else "duration reached")
 
-    def _run_frozen(self, st) -> dict:
+    def _run_frozen(self, st, resume: dict | None = None) -> dict:
         e = self.engine
         e.v_top[None] = 0.0
         e.piston_on[None] = 0
@@ -514,6 +657,10 @@ class Simulation:
         off = net["offsets"]
         owner = np.repeat(np.arange(self.n), np.diff(off))  # particle of each network entry
         self._check_frozen_overlaps(owner, net["j"])
+        if resume is None:
+            self._warn_no_contacts(st, len(net["j"]), int(np.count_nonzero(net["wall_H"])))
+        if resume is not None and getattr(self, "_frozen_passes", None) is not None:
+            e.network.passes[None] = self._frozen_passes
         sumH = np.bincount(owner, weights=net["H"], minlength=self.n)
         fixed = np.array([self.scene.walls[w].thermal == "fixed" for w in WALL_NAMES])
         wH_fixed = net["wall_H"][:, fixed]
@@ -557,8 +704,8 @@ class Simulation:
         self._mode = ("frozen",)
         if explicit:
             e.network.set_bounds(*self._allowed_bounds(BOUND_TOL_MONOTONE))
-            return self._run_heat(st, self._advance_frozen, plan)
-        return self._run_heat_adaptive(st, dt, limit)
+            return self._run_heat(st, self._advance_frozen, plan, resume)
+        return self._run_heat_adaptive(st, dt, limit, resume)
 
     def _check_frozen_overlaps(self, owner, j) -> None:
         """A frozen network inherits its overlaps: refuse one beyond contact.max_overlap (the
@@ -582,7 +729,8 @@ class Simulation:
                               "network would conduct through a blown-up contact", self.steps,
                               i, self.time, self.stage_name)
 
-    def _run_heat_adaptive(self, st, dt0: float, limit: float) -> dict:
+    def _run_heat_adaptive(self, st, dt0: float, limit: float,
+                           resume: dict | None = None) -> dict:
         """A frozen heat stage with rkl2 or an implicit integrator: steps grow geometrically
         from dt0 by st.dt_growth up to st.dt_max and are cut to land on every frame time,
         wall switch-on time and the stage end."""
@@ -608,11 +756,18 @@ class Simulation:
         stats = dict(steps=0, cg_iterations=0, cg_iterations_max=0, rkl2_stages_max=0,
                      dt_largest=0.0)
         bar = self._bar(st, dur, unit="s")
-        self._overshoot = 0.0
-        self._h_last = 0.0
         t, dt, cap = 0.0, min(dt0, dt_max), self.max_steps
+        if resume is None:
+            self._overshoot = 0.0
+            self._h_last = 0.0
+        else:  # overshoot and the last step were restored with the checkpoint
+            t, dt, stats = resume["t"], resume["dt"], dict(resume["stats"])
+            if bar:
+                bar.update(t)
         since = 0
         for mark in sorted(marks):
+            if resume is not None and mark <= resume["t"]:
+                continue  # done before the checkpoint
             while t < mark * (1.0 - 1e-12) and (cap is None or stats["steps"] < cap):
                 h = min(dt, mark - t)
                 if mark - t - h < 1e-3 * h:  # no sliver step before a mark
@@ -659,7 +814,7 @@ class Simulation:
                 e.set_wall_heating(on)
                 dt = min(dt0, dt_max)  # a new front: small steps again (CN would ring)
             if mark in frames:
-                self._frame()
+                self._frame(progress=dict(t=t, dt=dt, stats=stats))
         if bar:
             bar.close()
         self.checks.update({f"heat_{k}": v for k, v in stats.items()})
@@ -676,18 +831,23 @@ class Simulation:
         return dict(converged=True, dt=dt0, integrator=st.integrator, **stats,
                     reason="stopped at --max-steps" if capped else "duration reached")
 
-    def _run_coupled_heat(self, st) -> dict:
+    def _run_coupled_heat(self, st, resume: dict | None = None) -> dict:
         e = self.engine
         top = self.scene.walls["top"]
+        dt = self.dt_mech
+        plan = self._heat_plan(st, dt)
+        advance = lambda n, d: self._advance_coupled(n, True, d)  # noqa: E731
+        if resume is not None:  # forces and the servo come from the checkpoint
+            self._mode = "coupled"
+            return self._run_heat(st, advance, plan, resume)
         if top.mechanics == "piston" and "load" in [self.stage_log.get(n, {}).get("kind")
                                                     for n in self.stage_log]:
             e.piston_target[None] = top.load  # keep the load while heating
             e.piston_vmax[None] = top.max_speed
             e.piston_on[None] = 1
-        dt = self.dt_mech
-        plan = self._heat_plan(st, dt)
         self._prime()
-        return self._run_heat(st, lambda n, d: self._advance_coupled(n, True, d), plan)
+        self._warn_no_contacts(st)
+        return self._run_heat(st, advance, plan)
 
     # ------------------------------------------------------------------ stepping
     def _advance_coupled(self, n: int, heat: bool, dt: float | None = None) -> None:
@@ -792,7 +952,10 @@ class Simulation:
             i = int(np.flatnonzero(bad)[0])
             raise self._bounds_error(float(T[i]), i, integ, self.steps, self.time)
 
-    def _frame(self) -> None:
+    def _frame(self, progress: dict | None = None, end: bool = False) -> None:
+        """Write an output frame and call the frame callbacks. Inside a stage, ``progress`` is
+        the stage loop's position (a checkpoint there can resume the loop); ``end`` marks the
+        frames at a stage boundary (their checkpoints are written by the caller)."""
         sc = self.scene
         e = self.engine
         p = self.particles()
@@ -805,6 +968,8 @@ class Simulation:
         wcontacts = self.wall_contacts() if sc.output["contacts"] and self.n else None
         if self._writer is not None:
             self._writer.frame(attrs, data, contacts, wcontacts)
+            if not end and progress is not None:
+                self._checkpoint(self.stage_index, progress)
         for cb in self.callbacks:
             cb(self, {**attrs, **data, "contacts": contacts, "wall_contacts": wcontacts})
 
