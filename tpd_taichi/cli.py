@@ -6,6 +6,8 @@ Exit codes: 0 done, 2 bad input (scene, arguments, files), 3 simulation failure,
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
 import sys
 import time
 import warnings
@@ -15,6 +17,29 @@ from . import __version__
 from .scene import SceneError, load_scene
 
 EXIT_OK, EXIT_INPUT, EXIT_SIM = 0, 2, 3
+EXIT_INTERRUPT, EXIT_TERM = 130, 143  # Ctrl-C, SIGTERM (128 + signal number)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, turned into an interruption so a run ends as on Ctrl-C (status
+    "interrupted", the run file closed and readable)."""
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts():
+    """While a run is in progress, SIGTERM raises Terminated in the main thread."""
+    def handler(signum, frame):
+        raise Terminated()
+
+    try:
+        old = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread (e.g. called from a worker thread)
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 DEFAULT_SCENE = Path(__file__).resolve().parent / "scenes" / "quickstart.toml"
 
 
@@ -50,8 +75,7 @@ def cmd_run(a) -> int:
         except OSError as e:
             _err(f"output folder {root} is not writable: {e}")
             return EXIT_INPUT
-    from .render import RenderError
-    from .simulation import Simulation, SimulationError
+    from .simulation import Simulation
 
     if a.view:
         from .viewer import has_display
@@ -73,58 +97,123 @@ def cmd_run(a) -> int:
     log = (lambda *m: None) if a.quiet else (lambda *m: print(*m, file=sys.stderr))
     log(f"tpd {__version__}: scene {scene.name} ({scene_path})")
     t0 = time.perf_counter()
+
+    def build():
+        sim = Simulation(scene, arch=a.arch, threads=a.threads, output=out, force=a.force,
+                         max_steps=a.max_steps, progress=not a.quiet)
+        log(f"  {sim.n} particles, dt_mech = {sim.dt_mech:.3g} s "
+            f"({sim.checks['dt_mech_over_rayleigh']:.2f} of the Rayleigh time), arch {sim.arch}")
+        return sim
+
+    sim, code = _simulate(a, build, out, log, frames_dir)
+    if code is not None:
+        return code
+    _summary(sim, a, time.perf_counter() - t0)
+    print(f"output: {out}" if out is not None else "output: none (--no-output)")
+    if frames_dir is not None:
+        print(f"frames: {frames_dir}")
+    return EXIT_OK
+
+
+def _simulate(a, build, out, log, frames_dir):
+    """Build (``build()`` returns the Simulation) and run, turning every way a run can end
+    into a message and an exit code: (sim, None) when done, else (None or sim, code)."""
+    from .io import RunWriteError
+    from .render import RenderError
+    from .simulation import SimulationError
+
+    sim = None
     try:
-        with warnings.catch_warnings():
+        with _sigterm_interrupts(), warnings.catch_warnings():
             warnings.simplefilter("default")
-            sim = Simulation(scene, arch=a.arch, threads=a.threads, output=out, force=a.force,
-                             max_steps=a.max_steps, progress=not a.quiet)
-            if a.view:
+            try:
+                sim = build()
+            except KeyboardInterrupt as e:
+                _err(("terminated" if isinstance(e, Terminated) else "interrupted") +
+                     " while building the bed; nothing was run")
+                return None, EXIT_TERM if isinstance(e, Terminated) else EXIT_INTERRUPT
+            if getattr(a, "view", False):
                 from .viewer import Viewer
 
                 viewer = Viewer(sim, exit_at_end=True)
                 sim.on_tick(viewer.tick)
             if frames_dir is not None:
                 _render_while_running(sim, frames_dir)
-            log(f"  {sim.n} particles, dt_mech = {sim.dt_mech:.3g} s "
-                f"({sim.checks['dt_mech_over_rayleigh']:.2f} of the Rayleigh time), arch {sim.arch}")
             try:
                 sim.run()
-            except KeyboardInterrupt:
-                if not a.view:
-                    _err("interrupted" + (f"; partial run file (status 'interrupted'): {out}"
-                                          if out is not None else ""))
-                    return 130
-                log("viewer closed: run interrupted")
+            except KeyboardInterrupt as e:
+                if getattr(a, "view", False) and not isinstance(e, Terminated):
+                    log("viewer closed: run interrupted")
+                else:
+                    what = "terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted"
+                    _err(what + (f"; run file (status 'interrupted'): {out}; `tpd resume "
+                                 f"{out}` continues it" if out is not None else ""))
+                    return sim, EXIT_TERM if isinstance(e, Terminated) else EXIT_INTERRUPT
     except SceneError as e:
         _err(str(e))
-        return EXIT_INPUT
+        return sim, EXIT_INPUT
     except SimulationError as e:
         _err(str(e))
         if out is not None:
             print(f"partial run file (status 'failed'): {out}", file=sys.stderr)
-        return EXIT_SIM
+        return sim, EXIT_SIM
+    except RunWriteError as e:
+        _err(f"{e}; the run stopped (status 'failed'); what was written before stays "
+             f"readable in {out if out is not None and out.exists() else 'the .part file'}")
+        return sim, EXIT_SIM
     except (FileExistsError, RenderError) as e:
         _err(str(e))
+        return sim, EXIT_INPUT
+    return sim, None
+
+
+def _summary(sim, a, wall: float) -> None:
+    if a.quiet:
+        return
+    for name, s in sim.stage_log.items():
+        rate = sim.n * s["steps"] / s["wall_time"] if s["wall_time"] > 0 else float("nan")
+        print(f"  {name:<8s} {s['steps']:>9d} steps  {s['t_end'] - s['t_start']:.4g} s "
+              f"simulated  {s['wall_time']:.2f} s wall  {rate:.3g} particle-steps/s  "
+              f"{s['reason']}", file=sys.stderr)
+    for k in ("biot_max", "dt_heat", "dt_heat_over_limit", "eq7_ratio_max",
+              "slowest_mode_time", "heat_cg_iterations", "heat_rkl2_stages_max",
+              "heat_dt_largest"):
+        if sim.checks.get(k):
+            print(f"  check {k} = {sim.checks[k]:.4g}", file=sys.stderr)
+    if "heat_integrator" in sim.checks:
+        print(f"  check heat_integrator = {sim.checks['heat_integrator']}", file=sys.stderr)
+    print(f"done in {wall:.1f} s wall, {sim.steps} steps, "
+          f"{sim.n * sim.steps / wall:.3g} particle-steps/s", file=sys.stderr)
+
+
+def cmd_resume(a) -> int:
+    from .simulation import Simulation
+
+    run = Path(a.run)
+    out = Path(a.output) / "run.h5" if a.output else None
+    log = (lambda *m: None) if a.quiet else (lambda *m: print(*m, file=sys.stderr))
+    t0 = time.perf_counter()
+
+    def build():
+        sim = Simulation.resume(run, output=out, force=a.force, arch=a.arch, threads=a.threads,
+                                max_steps=a.max_steps, progress=not a.quiet)
+        m = sim._resume
+        where = (f"inside stage {sim.scene.stages[m['stage_index']].name!r}" if m["progress"]
+                 else (f"at the start of stage {sim.scene.stages[m['stage_index']].name!r}"
+                       if m["stage_index"] < len(sim.scene.stages) else "after the last stage"))
+        log(f"tpd {__version__}: resuming {run} from its checkpoint {where} "
+            f"(t = {sim.time:.6g} s, step {sim.steps}) into {sim.output}")
+        return sim
+
+    try:
+        sim, code = _simulate(a, build, out or run, log, None)
+    except (FileNotFoundError, ValueError) as e:
+        _err(str(e))
         return EXIT_INPUT
-    wall = time.perf_counter() - t0
-    if not a.quiet:
-        for name, s in sim.stage_log.items():
-            rate = sim.n * s["steps"] / s["wall_time"] if s["wall_time"] > 0 else float("nan")
-            print(f"  {name:<8s} {s['steps']:>9d} steps  {s['t_end'] - s['t_start']:.4g} s "
-                  f"simulated  {s['wall_time']:.2f} s wall  {rate:.3g} particle-steps/s  "
-                  f"{s['reason']}", file=sys.stderr)
-        for k in ("biot_max", "dt_heat", "dt_heat_over_limit", "eq7_ratio_max",
-                  "slowest_mode_time", "heat_cg_iterations", "heat_rkl2_stages_max",
-                  "heat_dt_largest"):
-            if sim.checks.get(k):
-                print(f"  check {k} = {sim.checks[k]:.4g}", file=sys.stderr)
-        if "heat_integrator" in sim.checks:
-            print(f"  check heat_integrator = {sim.checks['heat_integrator']}", file=sys.stderr)
-        print(f"done in {wall:.1f} s wall, {sim.steps} steps, "
-              f"{sim.n * sim.steps / wall:.3g} particle-steps/s", file=sys.stderr)
-    print(f"output: {out}" if out is not None else "output: none (--no-output)")
-    if frames_dir is not None:
-        print(f"frames: {frames_dir}")
+    if code is not None:
+        return code
+    _summary(sim, a, time.perf_counter() - t0)
+    print(f"output: {sim.output}")
     return EXIT_OK
 
 
@@ -333,6 +422,20 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--frames", action="store_true",
                    help="also render a thermal map PNG of every frame into <output>/frames")
     r.set_defaults(func=cmd_run)
+    rs = sub.add_parser("resume", help="continue an interrupted, failed or killed run from its "
+                        "last checkpoint (see output.checkpoints)",
+                        description="Continue a stopped run from its last full-state "
+                        "checkpoint, bit-identically to a run that never stopped (serial CPU "
+                        "path). Example: tpd resume outputs/paper_bed/run.h5")
+    rs.add_argument("run", help="the run file (run.h5; a killed run's run.h5.part is found)")
+    rs.add_argument("-o", "--output", metavar="DIR", help="write the continued run to "
+                    "DIR/run.h5 instead (the original is left as it is)")
+    rs.add_argument("--arch", default="cpu", choices=("cpu", "cuda", "vulkan", "gpu"))
+    rs.add_argument("--threads", type=int, metavar="N", help="CPU threads (default: all)")
+    rs.add_argument("--max-steps", type=int, metavar="N", help="cap the steps of each stage")
+    rs.add_argument("--force", action="store_true", help="replace an existing DIR/run.h5")
+    rs.add_argument("--quiet", action="store_true", help="no progress bars or summary")
+    rs.set_defaults(func=cmd_resume)
     v = sub.add_parser("validate", help="check a scene without running it")
     v.add_argument("scene")
     v.set_defaults(func=cmd_validate)

@@ -116,7 +116,8 @@ class RunWriter:
         writes it; RunWriteError / OSError: the folder cannot be created or written.
     """
 
-    RESERVE_BYTES = 1 << 20
+    RESERVE_BYTES = 1 << 20   # kept free beside the run until it is closed
+    MARGIN_BYTES = 256 << 10  # free space a write must leave (HDF5 metadata, object headers)
 
     def __init__(self, path: str | Path, force: bool = False,
                  resume_from: str | Path | None = None):
@@ -208,11 +209,26 @@ class RunWriter:
             self._reserve_path.unlink()
 
     @contextlib.contextmanager
-    def _writing(self, what: str):
-        """Turn any failure of a write into RunWriteError naming the file; after one, the file
-        takes no further writes (HDF5 cannot be trusted to write after a failed write)."""
+    def _writing(self, what: str, nbytes: int = 0):
+        """Guard one write of about ``nbytes`` bytes.
+
+        A write that would not fit the free space of the device is refused before HDF5 sees
+        it (a failed HDF5 write leaves its library state unusable, so a full disk is caught
+        here, not after). Any other failure becomes RunWriteError naming the file; after one,
+        the file takes no further writes."""
         if self.failed:
             raise RunWriteError(self.failed)
+        if nbytes:
+            try:
+                free = shutil.disk_usage(self.part.parent).free
+            except OSError:
+                free = None
+            need = int(1.5 * nbytes) + self.MARGIN_BYTES
+            if free is not None and free < need:
+                self.failed = (f"could not write {what} to {self.path}: no space left on the "
+                               f"device ({free} bytes free, about {need} needed)")
+                self._free_reserve()
+                raise RunWriteError(self.failed)
         try:
             yield
         except Exception as e:  # h5py reports I/O failures as OSError or RuntimeError
@@ -273,7 +289,7 @@ class RunWriter:
     def _flush_series(self) -> None:
         if not self._rows:
             return
-        with self._writing("the time series"):
+        with self._writing("the time series", 200 * len(self._rows)):
             n = len(self._rows)
             for name in SERIES_FIELDS:
                 ds = self.series[name]
@@ -289,7 +305,10 @@ class RunWriter:
     def frame(self, attrs: dict, data: dict, contacts: dict | None, wall_contacts: dict | None):
         name = f"{self.nframes:05d}"
         try:
-            with self._writing(f"frame {self.nframes}"):
+            size = sum(np.asarray(v).nbytes + 1024 for v in data.values()) + sum(
+                np.asarray(v).nbytes + 1024 for d in (contacts, wall_contacts) if d is not None
+                for v in d.values())
+            with self._writing(f"frame {self.nframes}", size):
                 g = self.frames.create_group(name)
                 for k, v in attrs.items():
                     g.attrs[k] = v
@@ -317,7 +336,8 @@ class RunWriter:
         checkpoint. Two slots are written in turn, each marked valid only once complete, so a
         kill during a checkpoint leaves the previous one intact."""
         self._flush_series()
-        with self._writing("a checkpoint"):
+        with self._writing("a checkpoint", sum(np.asarray(v).nbytes + 1024
+                                                for v in state.values())):
             root = self.f.require_group("checkpoint")
             seq = int(root.attrs.get("seq", 0)) + 1
             slot = root.require_group(f"slot{seq % 2}")

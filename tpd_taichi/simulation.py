@@ -209,9 +209,19 @@ class Simulation:
 
     def _open_output(self, path: Path, force: bool) -> None:
         from .io import RunWriter
-        import taichi as ti
 
         w = RunWriter(path, force=force)
+        try:
+            self._write_header(w)
+        except BaseException:
+            w.close("failed: the header could not be written")
+            raise
+        self._writer = w
+        self.output = path
+
+    def _write_header(self, w) -> None:
+        import taichi as ti
+
         sc = self.scene
         w.write_header(
             meta=dict(tpd_version=__version__, taichi_version=".".join(map(str, ti.__version__)),
@@ -222,8 +232,6 @@ class Simulation:
                            materials=self.material_names),
             stage_names=[s.name for s in sc.stages])
         w.set_checks(self.checks)
-        self._writer = w
-        self.output = path
 
     # ------------------------------------------------------------------ public API
     def on_tick(self, callback) -> None:
