@@ -163,7 +163,9 @@ PRECISION_KEYS = {
 NEIGHBOR_KEYS = {
     "skin": _f("Verlet skin as a fraction of the mean radius", 0.3, "-", gt=0, le=2),
     "capacity": Key("int", "neighbour slots per particle (overflow is an error naming the "
-                    "particle)", 16, ge=4),
+                    "particle); at most 4096 (a disk 19 times larger than its neighbours, the "
+                    "widest radius_spread, touches about 60); the run needs about "
+                    "capacity x 60 bytes per particle", 16, ge=4, le=4096),
 }
 
 TIME_KEYS = {
@@ -211,8 +213,11 @@ STAGE_KEYS = {
     "cg_max_iterations": Key("int", "heat, implicit: iteration cap per step (reaching it is a "
                              "SimulationError)", 5000, ge=1),
     "frames": Key("int", "frames written over the stage (evenly spaced; the stage end is "
-                  "always written); 0 = only the end", 1, ge=0),
-    "series_every": Key("int", "steps between time-series samples", 100, ge=1),
+                  "always written); 0 = only the end; at most 100000 (each frame is an HDF5 "
+                  "group of the run file, and `tpd validate` checks their size against the free "
+                  "disk space)", 1, ge=0, le=100_000),
+    "series_every": Key("int", "steps between time-series samples (at most 1e9: one engine "
+                        "launch counts its steps in 32 bits)", 100, ge=1, le=1_000_000_000),
 }
 
 OUTPUT_KEYS = {
@@ -374,10 +379,20 @@ class Scene:
 
 
 def set_dotted(d: dict, dotted: str, value) -> None:
-    """Set ``d["a"]["b"] = value`` for ``dotted = "a.b"`` (creating tables)."""
-    parts = dotted.split(".")
-    for p in parts[:-1]:
+    """Set ``d["a"]["b"] = value`` for ``dotted = "a.b"`` (creating tables).
+
+    Raises:
+        SceneError: the key is not a dotted name, or a part of it is not a table.
+    """
+    parts = dotted.split(".") if isinstance(dotted, str) else []
+    if not parts or not all(parts):
+        raise SceneError([f"{_show(dotted)}: expected a dotted scene key such as "
+                          "'walls.top.load_kg'"])
+    for n, p in enumerate(parts[:-1]):
         d = d.setdefault(p, {})
+        if not isinstance(d, dict):
+            raise SceneError([f"{dotted}: {'.'.join(parts[:n + 1])} is not a table (got "
+                              f"{_show(d)}), so it has no key {parts[n + 1]!r}"])
     d[parts[-1]] = value
 
 
@@ -394,7 +409,6 @@ def load_scene(path: str | os.PathLike) -> Scene:
         d = tomllib.loads(p.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise SceneError([f"{p}: not valid TOML: {e}"]) from None
-    d.setdefault("name", p.stem)
     return _build(d, str(p), str(p.parent.resolve()))
 
 
@@ -417,9 +431,13 @@ class _Checker:
     def err(self, path: str, msg: str) -> None:
         self.problems.append(f"{self.source}: {path or '<top>'}: {msg}")
 
-    def unknown(self, path: str, key: str, valid) -> None:
-        near = difflib.get_close_matches(key, list(valid), n=1, cutoff=0.5)
-        hint = f"; did you mean {near[0]!r}?" if near else f"; valid keys: {', '.join(valid)}"
+    def unknown(self, path: str, key, valid) -> None:
+        if not isinstance(key, str):
+            self.err(_join(path, _show(key)), f"key names must be strings, got a "
+                     f"{type(key).__name__}; valid keys: {', '.join(map(str, valid))}")
+            return
+        near = nearest_key(key, list(valid))
+        hint = f"; did you mean {near!r}?" if near else f"; valid keys: {', '.join(valid)}"
         self.err(_join(path, key), f"unknown key{hint}")
 
     def table(self, path: str, raw, keys: dict[str, Key], subtables=()) -> dict:
@@ -427,7 +445,7 @@ class _Checker:
         if raw is None:
             raw = {}
         if not isinstance(raw, dict):
-            self.err(path, f"expected a table, got {raw!r}")
+            self.err(path, f"expected a table, got {_show(raw)}")
             raw = {}
         out = {}
         for k in raw:
@@ -446,20 +464,30 @@ class _Checker:
         return out
 
     def value(self, kp: str, v, spec: Key):
-        bad = f"got {v!r}; expected {_expect(spec)}"
+        bad = f"got {_show(v)}; expected {_expect(spec)}"
         kind = spec.kind
         if kind == "float|auto":
-            if v == "auto":
+            if isinstance(v, str) and v == "auto":
                 return v
             kind = "float"
         if kind == "float":
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
                 self.err(kp, bad)
                 return None
-            v = float(v)
+            try:
+                v = float(v)
+            except OverflowError:  # an int beyond the f64 range
+                self.err(kp, f"{bad} (too large for a 64-bit float)")
+                return None
+            if not math.isfinite(v):
+                self.err(kp, bad)
+                return None
         elif kind == "int":
             if isinstance(v, bool) or not isinstance(v, int):
                 self.err(kp, bad)
+                return None
+            if not -INT64_MAX <= v <= INT64_MAX:  # TOML integers are 64-bit
+                self.err(kp, f"{bad} (beyond the 64-bit integer range)")
                 return None
         elif kind == "bool":
             if not isinstance(v, bool):
@@ -469,10 +497,14 @@ class _Checker:
             if not isinstance(v, str):
                 self.err(kp, bad)
                 return None
+            if kind == "path" and (not v or "\x00" in v):
+                self.err(kp, f"{bad} (not empty, no NUL character)")
+                return None
         if spec.choices and v not in spec.choices:
             near = difflib.get_close_matches(str(v), [str(c) for c in spec.choices], n=1)
             hint = f" (did you mean {near[0]!r}?)" if near else ""
-            self.err(kp, f"got {v!r}; expected one of {', '.join(map(repr, spec.choices))}{hint}")
+            self.err(kp, f"got {_show(v)}; expected one of {', '.join(map(repr, spec.choices))}"
+                     f"{hint}")
             return None
         if kind in ("float", "int"):
             if spec.gt is not None and not v > spec.gt:
@@ -487,9 +519,50 @@ class _Checker:
         return v
 
 
-def _plain_name(name: str) -> bool:
+INT64_MAX = 2 ** 63 - 1
+
+
+def nearest_key(key: str, valid: list[str]) -> str | None:
+    """The valid key a misspelt ``key`` most likely means, or None.
+
+    A case-insensitive exact match wins (``load_KG`` -> ``load_kg``, not ``load_N``); then the
+    close matches (difflib, case-insensitive) that keep the key's unit suffix (the part after
+    the last '_', e.g. ``_kg``); then the closest match.
+    """
+    low = {v.lower(): v for v in reversed(valid)}
+    if key.lower() in low:
+        return low[key.lower()]
+    near = difflib.get_close_matches(key.lower(), list(low), n=5, cutoff=0.5)
+    if not near:
+        return None
+    if "_" in key:
+        suffix = key.lower().rsplit("_", 1)[1]
+        same = [n for n in near if "_" in n and n.rsplit("_", 1)[1] == suffix]
+        if same:
+            return low[same[0]]
+    return low[near[0]]
+
+
+def _show(v, limit: int = 80) -> str:
+    """repr of a value for a message, shortened (a huge integer by its digit count)."""
+    if isinstance(v, int) and not isinstance(v, bool) and abs(v) > 10 ** 18:
+        sign = "a negative" if v < 0 else "an"
+        return f"{sign} integer of about {int(v.bit_length() * 0.30103) + 1} digits"
+    s = repr(v)
+    return s if len(s) <= limit else s[:limit - 5] + " ...)"
+
+
+def _plain_name(name) -> bool:
     """Names stored in run files (HDF5 groups, space-separated lists): no '/' or spaces."""
-    return bool(name) and all(c.isalnum() or c in "_-" for c in name)
+    return isinstance(name, str) and bool(name) and all(c.isalnum() or c in "_-" for c in name)
+
+
+def _file_name_ok(name) -> bool:
+    """A plain file name (the run folder <output.directory>/<name>): letters, digits, '_',
+    '-' and '.', not empty, not '.' or '..' (nor any '..'), so the run lands inside the
+    output folder."""
+    return (isinstance(name, str) and bool(name) and ".." not in name and name != "."
+            and all((c.isalnum() and c.isprintable()) or c in "_-." for c in name))
 
 
 def _absent(raw, key) -> bool:
@@ -526,23 +599,31 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
     subtables = ("materials", "particles", "box", "walls", "contact", "neighbors", "time",
                  "precision", "stages", "output", "sweep")
     top = ck.table("", d, TOP_KEYS, subtables)
-    if top["name"] is None:
-        top["name"] = Path(source).stem if source != "<dict>" else "scene"
+    if top["name"] is None and _absent(d, "name"):  # the file stem, made a plain file name
+        stem = Path(source).stem if source != "<dict>" else "scene"
+        top["name"] = "".join(c if c.isalnum() or c in "_-." else "_" for c in stem).strip(".") \
+            or "scene"
+    elif top["name"] is not None and not _file_name_ok(top["name"]):
+        ck.err("name", f"got {_show(top['name'])}; expected a plain file name (letters, digits, "
+               "'_', '-' and '.'; no path separator, no '..', not empty): the run is written to "
+               "<output.directory>/<name>/run.h5")
 
     # materials
     materials: dict[str, Material] = {}
     raw_mats = d.get("materials")
     resolved_mats = {}
     if not isinstance(raw_mats, dict) or not raw_mats:
-        ck.err("materials", "missing; expected at least one [materials.NAME] table "
+        how = "missing" if _absent(d, "materials") else f"got {_show(raw_mats)}"
+        ck.err("materials", f"{how}; expected at least one [materials.NAME] table "
                f"(presets: {', '.join(PRESETS)})")
         raw_mats = {}
     for mname, mraw in raw_mats.items():
-        mp = f"materials.{mname}"
+        mp = f"materials.{_show(mname) if not isinstance(mname, str) else mname}"
         if not _plain_name(mname):
             ck.err(mp, "material names use letters, digits, '_' or '-'")
-        if isinstance(mraw, dict) and mraw.get("preset") in PRESETS:
-            mraw = {**PRESETS[mraw["preset"]], **mraw}
+        preset = mraw.get("preset") if isinstance(mraw, dict) else None
+        if isinstance(preset, str) and preset in PRESETS:
+            mraw = {**PRESETS[preset], **mraw}
         vals = ck.table(mp, mraw, MATERIAL_KEYS)
         vals.pop("preset", None)
         resolved_mats[mname] = vals
@@ -557,9 +638,10 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
     graw = praw.get("generate") if isinstance(praw, dict) else None
     gvals = ck.table("particles.generate", graw, GENERATE_KEYS)
     pm = pvals.get("material")
+    mat_list = ", ".join(map(str, raw_mats)) or "none defined"
     if pm is not None and pm not in raw_mats:
-        ck.err("particles.material", f"got {pm!r}; expected one of the [materials] names "
-               f"({', '.join(raw_mats) or 'none defined'})")
+        ck.err("particles.material", f"got {_show(pm)}; expected one of the [materials] names "
+               f"({mat_list})")
     kind = gvals.get("kind")
     if kind == "hex":
         for k in ("nx", "ny"):
@@ -579,11 +661,16 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
         elif f is not None:
             fp = Path(f) if os.path.isabs(f) else Path(base_dir) / f
             if not fp.is_file():
-                ck.err("particles.generate.file", f"got {f!r}: file not found (looked for {fp})")
+                ck.err("particles.generate.file", f"got {_show(f)}: file not found (looked for "
+                       f"{fp})")
             gvals["file"] = str(fp)
 
     # box
     bvals = ck.table("box", d.get("box"), BOX_KEYS)
+    fh, bh = gvals.get("fill_height"), bvals.get("height")
+    if kind == "random" and fh is not None and bh is not None and fh > bh:
+        ck.err("particles.generate.fill_height", f"got {fh!r}; expected <= box.height = {bh!r} "
+               "m (the fill region lies inside the box)")
     if kind in ("random", "file"):
         for k in ("width", "height"):
             if _absent(d.get("box"), k):
@@ -593,7 +680,7 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
     # walls
     wraw = d.get("walls", {})
     if not isinstance(wraw, dict):
-        ck.err("walls", f"expected a table with {', '.join(WALL_NAMES)}, got {wraw!r}")
+        ck.err("walls", f"expected a table with {', '.join(WALL_NAMES)}, got {_show(wraw)}")
         wraw = {}
     for wn in wraw:
         if wn not in WALL_NAMES:
@@ -606,8 +693,8 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
         if wv["material"] is None:
             wv["material"] = pm
         elif wv["material"] not in raw_mats:
-            ck.err(f"{wp}.material", f"got {wv['material']!r}; expected one of the [materials] "
-                   f"names ({', '.join(raw_mats)})")
+            ck.err(f"{wp}.material", f"got {_show(wv['material'])}; expected one of the "
+                   f"[materials] names ({mat_list})")
         load = None
         if wv["mechanics"] == "piston":
             if wn != "top":
@@ -644,19 +731,28 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
     ovals = ck.table("output", d.get("output"), OUTPUT_KEYS)
 
     # sweep (used by `tpd sweep`): {"seeds": n, "set": {"dotted.key": [values]}}
-    sweep = d.get("sweep") or {}
+    sweep = d.get("sweep", {})
     if not isinstance(sweep, dict):
-        ck.err("sweep", f"expected a table with 'set' and 'seeds', got {sweep!r}")
+        ck.err("sweep", f"expected a table with 'set' and 'seeds', got {_show(sweep)}")
         sweep = {}
     for k in sweep:
-        if k not in ("set", "seeds"):
-            ck.unknown("sweep", k, ("set", "seeds"))
-    if "seeds" in sweep and (isinstance(sweep["seeds"], bool) or
-                             not isinstance(sweep["seeds"], int) or sweep["seeds"] < 1):
-        ck.err("sweep.seeds", f"got {sweep['seeds']!r}; expected an integer >= 1")
-    for k, v in (sweep.get("set") or {}).items():
+        if k not in SWEEP_KEYS:
+            ck.unknown("sweep", k, tuple(SWEEP_KEYS))
+    if "seeds" in sweep:
+        ck.value("sweep.seeds", sweep["seeds"], SWEEP_KEYS["seeds"])
+    sset = sweep.get("set", {})
+    if not isinstance(sset, dict):
+        ck.err("sweep.set", f"got {_show(sset)}; expected a table of dotted scene keys to value "
+               "lists, e.g. \"walls.top.load_kg\" = [1, 3, 10]")
+        sset = {}
+    for k, v in sset.items():
+        kp = f"sweep.set.{k}" if isinstance(k, str) else f"sweep.set.{_show(k)}"
+        if not isinstance(k, str) or not k or any(not p for p in k.split(".")):
+            ck.err(kp, "expected a dotted scene key (a string such as \"walls.top.load_kg\")")
         if not isinstance(v, list) or not v:
-            ck.err(f"sweep.set.{k}", f"got {v!r}; expected a non-empty list of values")
+            ck.err(kp, f"got {_show(v)}; expected a non-empty list of values")
+        elif not all(isinstance(x, (str, int, float, bool)) for x in v):
+            ck.err(kp, f"got {_show(v)}; expected a list of numbers, strings or booleans")
 
     # stages
     sraw = d.get("stages")
@@ -673,15 +769,15 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
         if sv["name"] is None:
             sv["name"] = sv["kind"] or f"stage{n}"
         if isinstance(sv["name"], str) and not _plain_name(sv["name"]):
-            ck.err(f"{sp}.name", f"got {sv['name']!r}; expected letters, digits, '_' or '-'")
+            ck.err(f"{sp}.name", f"got {_show(sv['name'])}; expected letters, digits, '_' or '-'")
         if sv["name"] in seen:
-            ck.err(f"{sp}.name", f"got {sv['name']!r}; stage names must be unique")
+            ck.err(f"{sp}.name", f"got {_show(sv['name'])}; stage names must be unique")
         seen.add(sv["name"])
         if sv["kind"] == "heat" and _absent(s, "duration"):
             ck.err(f"{sp}.duration", "missing; expected a number in s > 0 for kind = 'heat'")
         if sv["integrator"] not in (None, "euler") and (sv["kind"] != "heat"
                                                        or sv["mechanics"] != "frozen"):
-            ck.err(f"{sp}.integrator", f"got {sv['integrator']!r}; only a heat stage with "
+            ck.err(f"{sp}.integrator", f"got {_show(sv['integrator'])}; only a heat stage with "
                    "mechanics = 'frozen' has a choice of integrator (coupled heat is explicit at "
                    "dt_mech)")
         if sv["kind"] == "load" and walls.get("top") and walls["top"].mechanics != "piston":
