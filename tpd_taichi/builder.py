@@ -3,17 +3,44 @@
 Every generator returns a :class:`Bed` (positions, radii, temperatures and the box) in SI units.
 The initial packing is checked: overlapping particles or particles outside the box are a
 :class:`~tpd_taichi.scene.SceneError` naming the particles and the scene key.
+
+Before any array is made, the size of the run is bounded: :func:`estimate_memory` estimates
+the memory the run will allocate (Taichi fields, neighbour tables, the cell grid, contact
+buffers) and :func:`check_memory` refuses a scene that needs more than the machine has
+(:func:`memory_limit`); :func:`estimate_disk` and :func:`check_disk` do the same for the run
+file against the free space of the output folder. A random fill denser than
+:data:`RSA_MAX_FRACTION` is refused at once.
 """
 
 from __future__ import annotations
 
 import csv
 import math
+import os
+import shutil
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-from .scene import Scene, SceneError
+from .scene import NEIGHBOR_KEYS, Scene, SceneError
+
+#: Random sequential addition of equal disks in 2-D jams at an area fraction of about 0.547
+#: (Feder, J. Theor. Biol. 87:237, 1980; Hinrichsen, Feder & Jossang, J. Stat. Phys. 44:793,
+#: 1986) and approaches it ever more slowly: a random fill above this fraction of its region
+#: is refused at once instead of searching for minutes (0.5 leaves room for the walls, next
+#: to which the fill is sparser; at 0.5, 1000 disks take about 1 s).
+RSA_MAX_FRACTION = 0.5
+
+#: environment variables overriding the memory (RAM) and the disk limit, in bytes
+MEMORY_ENV, DISK_ENV = "TPD_MEMORY_LIMIT", "TPD_DISK_LIMIT"
+
+#: Taichi indexes fields with 32-bit integers: no field may hold more elements than this
+TAICHI_MAX_ELEMENTS = 2 ** 31 - 1
+
+#: contact pairs per particle assumed for the contact copies and the frame storage: 3 is the
+#: hexagonal kissing number 6 with each pair stored once (a jammed 2-D packing has about 2)
+PAIRS_PER_PARTICLE = 3
 
 
 @dataclass
@@ -30,9 +57,13 @@ class Bed:
 def build_bed(scene: Scene) -> Bed:
     """Generate the particles of a scene and check the packing.
 
+    The memory the run will need is checked first (:func:`check_memory`): for a hex lattice
+    and a random fill before any array is made, for a file once its size is known.
+
     Raises:
-        SceneError: the box cannot hold the particles, a file is malformed, or the initial
-            packing overlaps or leaves the box.
+        SceneError: the box cannot hold the particles, the run would not fit in memory, a
+            random fill is too dense, a file is malformed, or the initial packing overlaps or
+            leaves the box.
     """
     p = scene.particles
     g = p.generate
@@ -46,10 +77,241 @@ def build_bed(scene: Scene) -> Bed:
         bed = _random_fill(scene, rng)
     else:
         bed, is_run = _from_file(scene)
+        check_memory(scene, len(bed.r), bed.width, bed.height, float(bed.r.max()),
+                     float(bed.r.mean()), "particles.generate.file")
         keep = g.overlaps == "keep" or (g.overlaps == "auto" and is_run)
         where = f"{src}: particles.generate.file ({g.file})"
     check_packing(bed, where, keep_up_to=scene.contact["max_overlap"] if keep else None)
     return bed
+
+
+def _friction(scene: Scene) -> bool:
+    """Whether the run keeps tangential spring histories (Mindlin with any friction)."""
+    mu = [m.friction for m in scene.materials.values()]
+    return scene.contact["tangential"] == "mindlin" and max(mu, default=0.0) > 0
+
+
+def estimate_memory(scene: Scene, n: int, width: float, height: float, r_max: float,
+                    r_mean: float, capacity: int | None = None) -> dict:
+    """Estimate the memory (bytes) a run of the scene with n particles allocates.
+
+    Args:
+        scene: the scene (neighbors.capacity and skin, the friction law).
+        n: particle count. width, height: the box (m). r_max, r_mean: largest and mean
+            radius (m), which set the neighbour cell edge 2 r_max + skin. capacity:
+            neighbour slots per particle (default neighbors.capacity).
+
+    Returns: dict of bytes per part and their sum ``total``, plus ``slots`` (n * capacity
+    neighbour slots) and ``n_cells`` (cells in the grid); floats, so that absurd inputs give
+    ``inf`` rather than an overflow. The parts:
+
+    * ``particles``: the engine's per-particle fields (x, v, f: 2 f64 each; omega, tau, T,
+      Q, r, m, 1/m, 1/I, 1/C; the material index; the wall spring histories (N, 4) with
+      friction), the neighbour list's own (cell index, slot, order, counts, reference
+      positions), the frozen-network integrators' vectors (explicit buffers, RKL2 ring, CG
+      vectors) and the host copies (the bed, masses, a frame): about 40 f64 per particle;
+    * ``neighbors``: the Verlet tables nbr and new_nbr (N x capacity i32) and, with
+      friction, the spring histories xi and new_xi (N x capacity f64);
+    * ``network``: the frozen contact network (CSR, at most N x capacity i32 + f64);
+    * ``contacts``: the contact listing buffers (N capacity / 2 rows of 2 i32 + 5 f64) and
+      one frame's host copy of the contacts (PAIRS_PER_PARTICLE N rows of 7 values);
+    * ``cells``: the cell grid (two i32 per cell of edge 2 r_max + skin over the box).
+
+    Frames and the time series go to the run file as they are made (see
+    :func:`estimate_disk`). Taichi's own runtime (a few hundred MB) is not included.
+    """
+    cap = scene.neighbors["capacity"] if capacity is None else capacity
+    fric = _friction(scene)
+    n = float(n)
+    cell = 2.0 * r_max + scene.neighbors["skin"] * r_mean
+    with np.errstate(all="ignore"):
+        ncx = max(1.0, float(np.floor(np.float64(width) / cell)))
+        ncy = max(1.0, float(np.floor(np.float64(height) / cell)))
+    parts = {
+        "particles": n * (40 * 8 + (4 * 8 if fric else 0)),
+        "neighbors": n * cap * (2 * 4 + (2 * 8 if fric else 0)),
+        "network": n * cap * (4 + 8),
+        "contacts": n * (cap / 2.0) * (2 * 4 + 5 * 8) + n * PAIRS_PER_PARTICLE * 7 * 8,
+        "cells": 2 * 4 * ncx * ncy,
+    }
+    return dict(parts, total=sum(parts.values()), slots=n * cap, n_cells=ncx * ncy)
+
+
+def memory_limit() -> tuple[float, str]:
+    """(bytes, where it comes from) of memory a run may use: the environment variable
+    TPD_MEMORY_LIMIT (bytes) if set, else MemAvailable of /proc/meminfo, else the physical
+    memory (os.sysconf SC_PHYS_PAGES * SC_PAGE_SIZE); inf when none can be read."""
+    env = os.environ.get(MEMORY_ENV)
+    if env:
+        try:
+            return float(env), f"{MEMORY_ENV}={env}"
+        except ValueError:
+            raise SceneError([f"{MEMORY_ENV}={env!r}: expected a number of bytes"]) from None
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024.0, "MemAvailable in /proc/meminfo"
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return (float(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")),
+                "the physical memory")
+    except (ValueError, OSError, AttributeError):
+        return math.inf, "no limit known"
+
+
+def _bytes(b: float) -> str:
+    """A byte count for a message (decimal units)."""
+    if not math.isfinite(b):
+        return "an unbounded number of bytes"
+    for unit, f in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if b >= f:
+            return f"{b / f:.3g} {unit}"
+    return f"{b:.0f} bytes"
+
+
+def check_memory(scene: Scene, n: int, width: float, height: float, r_max: float,
+                 r_mean: float, key: str) -> dict:
+    """Refuse a run that cannot be allocated: the :func:`estimate_memory` total above
+    :func:`memory_limit`, or a field beyond Taichi's 32-bit indices. ``key`` names what sets
+    the particle count (e.g. particles.generate.count). Returns the estimate.
+
+    Raises:
+        SceneError: naming the key (or neighbors.capacity / box.width when those dominate),
+            the estimate and the limit.
+    """
+    src = scene.source or "<dict>"
+    est = estimate_memory(scene, n, width, height, r_max, r_mean)
+    cap = scene.neighbors["capacity"]
+    limit, origin = memory_limit()
+    if est["total"] > limit:
+        names = ("particles", "neighbors", "network", "contacts", "cells")
+        # the key to change: the box if the rest fits, the capacity if the default fits
+        default_cap = NEIGHBOR_KEYS["capacity"].default
+        if est["total"] - est["cells"] <= limit:
+            where = "box.width"
+        elif cap > default_cap and estimate_memory(scene, n, width, height, r_max, r_mean,
+                                                   default_cap)["total"] <= limit:
+            where = "neighbors.capacity"
+        else:
+            where = key
+        detail = ", ".join(f"{k} {_bytes(est[k])}" for k in names)
+        raise SceneError([f"{src}: {where}: {n:.6g} particles with neighbors.capacity = {cap} "
+                          f"in a box of {width:.4g} x {height:.4g} m need an estimated "
+                          f"{_bytes(est['total'])} of memory ({detail}); expected at most "
+                          f"{_bytes(limit)} ({origin}; set {MEMORY_ENV} in bytes to "
+                          "override)"])
+    problems = []
+    if est["slots"] > TAICHI_MAX_ELEMENTS:
+        problems.append(f"{src}: {key}: {n:.6g} particles x neighbors.capacity {cap} = "
+                        f"{est['slots']:.3g} neighbour slots; expected at most 2^31 - 1 "
+                        "(Taichi's 32-bit field indices): fewer particles or a smaller "
+                        "neighbors.capacity")
+    if est["n_cells"] > TAICHI_MAX_ELEMENTS:
+        problems.append(f"{src}: box.width: the box {width:.4g} x {height:.4g} m holds "
+                        f"{est['n_cells']:.3g} neighbour cells of edge 2 r_max + skin; expected at "
+                        "most 2^31 - 1 (Taichi's 32-bit field indices): a smaller box or larger "
+                        "particles")
+    if problems:
+        raise SceneError(problems)
+    return est
+
+
+def estimate_disk(scene: Scene, n: int, r_min: float | None = None) -> dict:
+    """Estimate the size (bytes) of the run file of a scene with n particles.
+
+    ``frames``: the initial frame plus max(frames, 1) per stage (an upper bound for pack and
+    load stages that converge early), each with x (2 f64), T (f64), the walls, v and omega
+    when output.velocities, and with output.contacts PAIRS_PER_PARTICLE contact rows (2 i32 +
+    5 f64) and one wall-contact row (2 i32 + 4 f64) per particle. ``series``: 23 f64 per
+    sample, one every series_every steps: for pack and load up to max_time / dt_mech, for
+    coupled heat duration / dt_mech, for frozen heat duration / time.dt_heat when that step
+    is given. r_min (m) sets dt_mech = 'auto' (default: the scene's smallest radius).
+
+    Returns: dict(frames, series, total, frame_bytes, n_frames, samples), floats.
+    """
+    from .timescales import rayleigh_time
+
+    out = scene.output
+    per = n * 3 * 8 + 4 * 8
+    if out["velocities"]:
+        per += n * 3 * 8
+    if out["contacts"]:
+        per += n * PAIRS_PER_PARTICLE * (2 * 4 + 5 * 8) + n * (2 * 4 + 4 * 8)
+    n_frames = 1 + sum(max(st.frames, 1) for st in scene.stages)
+    t = scene.time
+    if t["dt_mech"] == "auto":
+        mat = scene.materials[scene.particles.material]
+        r = r_min if r_min is not None else \
+            (scene.particles.radius or 1.0) * (1.0 - scene.particles.radius_spread)
+        dt_mech = t["mech_fraction"] * rayleigh_time(
+            r, mat.density, mat.youngs_modulus * scene.contact["softening"], mat.poisson_ratio)
+    else:
+        dt_mech = float(t["dt_mech"])
+    samples = 0.0
+    for st in scene.stages:
+        if st.kind in ("pack", "load"):
+            steps = st.max_time / dt_mech
+        elif st.mechanics == "coupled":
+            steps = st.duration / dt_mech
+        elif t["dt_heat"] != "auto":
+            steps = st.duration / float(t["dt_heat"])
+        else:
+            steps = 0.0
+        samples += steps / st.series_every
+    parts = {"frames": float(n_frames) * per, "series": samples * 23 * 8}
+    return dict(parts, total=sum(parts.values()), frame_bytes=float(per),
+                n_frames=n_frames, samples=samples)
+
+
+def disk_limit(directory) -> tuple[float, str]:
+    """(bytes, where from) free for a run file under directory: TPD_DISK_LIMIT (bytes) if
+    set, else shutil.disk_usage of the nearest existing parent of directory."""
+    env = os.environ.get(DISK_ENV)
+    if env:
+        try:
+            return float(env), f"{DISK_ENV}={env}"
+        except ValueError:
+            raise SceneError([f"{DISK_ENV}={env!r}: expected a number of bytes"]) from None
+    p = Path(directory).absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    try:
+        return float(shutil.disk_usage(p).free), f"free on {p}"
+    except OSError:
+        return math.inf, "free space unknown"
+
+
+def check_disk(scene: Scene, bed: Bed, directory=None) -> dict:
+    """Refuse a run whose run file (:func:`estimate_disk`) would not fit in the free space of
+    directory (default the scene's output.directory). Returns the estimate.
+
+    Raises:
+        SceneError: naming stages[k].frames (or stages[k].series_every), the estimate and
+            the limit.
+    """
+    src = scene.source or "<dict>"
+    directory = scene.output["directory"] if directory is None else directory
+    n = len(bed.r)
+    est = estimate_disk(scene, n, float(bed.r.min()) if n else None)
+    limit, origin = disk_limit(directory)
+    if est["total"] > limit:
+        idx = range(len(scene.stages))
+        if est["frames"] >= est["series"]:
+            k = max(idx, key=lambda i: scene.stages[i].frames)
+            key = f"stages[{k}].frames"
+            what = (f"{est['n_frames']} frames of {_bytes(est['frame_bytes'])}, {n} particles"
+                    f"{' with contacts' if scene.output['contacts'] else ''}")
+        else:
+            k = min(idx, key=lambda i: scene.stages[i].series_every)
+            key = f"stages[{k}].series_every"
+            what = (f"up to {est['samples']:.3g} time-series samples: max_time or duration / "
+                    "step / series_every")
+        raise SceneError([f"{src}: {key}: the run file would take an estimated "
+                          f"{_bytes(est['total'])} ({what}); expected at most "
+                          f"{_bytes(limit)} ({origin}; set {DISK_ENV} in bytes to override)"])
+    return est
 
 
 def _radii(scene: Scene, n: int, rng) -> np.ndarray:
@@ -62,22 +324,17 @@ def _radii(scene: Scene, n: int, rng) -> np.ndarray:
 def _hex(scene: Scene, rng) -> Bed:
     p, g, box = scene.particles, scene.particles.generate, scene.box
     n = g.nx * g.ny
-    r = _radii(scene, n, rng)
     r_max = p.radius * (1.0 + p.radius_spread)
     s = g.spacing * 2.0 * r_max
     dy = s * math.sqrt(3.0) / 2.0
-    col = np.tile(np.arange(g.nx), g.ny)
-    row = np.repeat(np.arange(g.ny), g.nx)
-    x = np.stack([s / 2 + col * s + (row % 2) * s / 2, s / 2 + row * dy], axis=1)
-    # Jitter stays inside the free gap, so no two particles overlap and none touches a wall.
-    amp = g.jitter * max(s - 2.0 * r_max, 0.0) / 2.0
-    if amp > 0:
-        ang = rng.uniform(0, 2 * np.pi, n)
-        rad = amp * np.sqrt(rng.uniform(0, 1, n))
-        x += np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=1)
     width = box["width"] if box["width"] is not None else (g.nx + 0.5) * s
     top = s / 2 + (g.ny - 1) * dy + s / 2
     height = box["height"] if box["height"] is not None else top + 0.1 * top
+    if not (math.isfinite(width) and math.isfinite(height) and math.isfinite(top)):
+        raise SceneError([f"{scene.source}: particles.generate.spacing: a hex lattice of "
+                          f"{g.nx} x {g.ny} at a spacing of {g.spacing:g} largest diameters "
+                          f"({s:.4g} m) spans {(g.nx + 0.5) * s:.4g} x {top:.4g} m; expected a "
+                          "finite box (smaller particles.radius, spacing, nx or ny)"])
     problems = []
     if width < (g.nx + 0.5) * s * (1 - 1e-12):
         problems.append(f"{scene.source}: box.width: got {width!r}; expected >= {(g.nx + 0.5) * s:.6g}"
@@ -87,6 +344,17 @@ def _hex(scene: Scene, rng) -> Bed:
                         f"hold {g.ny} hex rows")
     if problems:
         raise SceneError(problems)
+    check_memory(scene, n, width, height, r_max, p.radius, "particles.generate.nx")
+    r = _radii(scene, n, rng)
+    col = np.tile(np.arange(g.nx), g.ny)
+    row = np.repeat(np.arange(g.ny), g.nx)
+    x = np.stack([s / 2 + col * s + (row % 2) * s / 2, s / 2 + row * dy], axis=1)
+    # Jitter stays inside the free gap, so no two particles overlap and none touches a wall.
+    amp = g.jitter * max(s - 2.0 * r_max, 0.0) / 2.0
+    if amp > 0:
+        ang = rng.uniform(0, 2 * np.pi, n)
+        rad = amp * np.sqrt(rng.uniform(0, 1, n))
+        x += np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=1)
     T = np.full(n, p.initial_temperature)
     return Bed(x, r, T, float(width), float(height))
 
@@ -97,7 +365,18 @@ def _random_fill(scene: Scene, rng) -> Bed:
     W, H = box["width"], box["height"]
     fh = g.fill_height or H
     n = g.count
+    check_memory(scene, n, W, H, p.radius * (1.0 + p.radius_spread), p.radius,
+                 "particles.generate.count")
     r = _radii(scene, n, rng)
+    with np.errstate(over="ignore"):
+        phi = float(np.pi * np.sum(r * r)) / (W * fh)
+    if not phi <= RSA_MAX_FRACTION:
+        raise SceneError([f"{scene.source}: particles.generate.count: {n} particles of radius "
+                          f"{p.radius:.4g} m cover an area fraction {phi:.3g} of the fill region "
+                          f"{W:.4g} x {fh:.4g} m (sum pi r^2 / (box.width * fill_height)); "
+                          f"expected <= {RSA_MAX_FRACTION}: random sequential addition jams "
+                          "near 0.547 in 2-D, so use fewer particles, a larger box.width or "
+                          "fill_height, or kind = 'hex'"])
     r_max = float(r.max())
     cs = 2.0 * r_max
     ncx, ncy = max(int(W / cs), 1), max(int(fh / cs), 1)
@@ -136,10 +415,15 @@ def _from_file(scene: Scene) -> Bed:
     g, box, p = scene.particles.generate, scene.box, scene.particles
     path = g.file
     key = f"{scene.source}: particles.generate.file ({path})"
+    W, H = float(box["width"]), float(box["height"])
+
+    def fits(n):  # before the arrays are read: the per-particle memory of n particles
+        check_memory(scene, n, W, H, math.inf, math.inf, "particles.generate.file")
+
     try:
         is_run = False
-        if path.endswith((".h5", ".hdf5")):
-            x, r, T, is_run = _read_h5(path)
+        if path.lower().endswith((".h5", ".hdf5")):
+            x, r, T, is_run = _read_h5(path, fits)
         else:
             x, r, T = _read_csv(path)
     except (OSError, ValueError, KeyError) as e:
@@ -158,52 +442,133 @@ def _from_file(scene: Scene) -> Bed:
         i = int(np.flatnonzero(bad)[0])
         raise SceneError([f"{key}: row {i}: non-finite or non-positive value (x={x[i].tolist()}, "
                           f"r={r[i]}, T={T[i]}); expected finite x, y and r > 0, T > 0 K"])
-    return Bed(x, r, T, float(box["width"]), float(box["height"])), is_run
+    return Bed(x, r, T, W, H), is_run
+
+
+CSV_HEADER = "x,y,r[,T]"
 
 
 def _read_csv(path):
-    with open(path, newline="") as fh:
-        rows = list(csv.reader(fh))
+    """(x (N, 2), r, T or None) of a CSV with the header x,y,r[,T] (any order and case; a
+    UTF-8 byte-order mark is skipped; blank lines are ignored). ValueError names the line and
+    the column of a bad value."""
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            reader = csv.reader(fh)
+            try:
+                rows = list(reader)
+            except csv.Error as e:
+                raise ValueError(f"line {reader.line_num}: not readable as CSV ({e}); expected a "
+                                 f"header {CSV_HEADER} and one row of numbers per particle") \
+                    from None
+    except UnicodeDecodeError as e:
+        raise ValueError(f"not a UTF-8 text file (byte {e.start}: {e.reason}); expected a CSV "
+                         f"with the header {CSV_HEADER} (or an .h5 / .hdf5 file)") from None
+    while rows and not any(c.strip() for c in rows[0]):
+        rows.pop(0)
     if not rows:
-        raise ValueError("empty file; expected a header x,y,r[,T] and one row per particle")
+        raise ValueError(f"empty file; expected a header {CSV_HEADER} and one row per particle")
     head = [h.strip().lower() for h in rows[0]]
     for need in ("x", "y", "r"):
         if need not in head:
-            raise ValueError(f"header {rows[0]} lacks column {need!r}; expected x,y,r[,T]")
-    idx = {h: head.index(h) for h in head}
+            raise ValueError(f"header {rows[0]} lacks column {need!r}; expected {CSV_HEADER}")
+    cols = [c for c in ("x", "y", "r", "t") if c in head]
+    for c in cols:
+        if head.count(c) > 1:
+            raise ValueError(f"header {rows[0]} has column {c!r} {head.count(c)} times; "
+                             f"expected each of {CSV_HEADER} once")
+    idx = {c: head.index(c) for c in cols}
+    need = max(idx.values()) + 1
     data = []
     for n, row in enumerate(rows[1:], start=2):
         if not any(c.strip() for c in row):
             continue
-        try:
-            data.append([float(row[idx[c]]) for c in head if c in ("x", "y", "r", "t")])
-        except (ValueError, IndexError):
-            raise ValueError(f"line {n}: {row!r} is not a row of numbers") from None
+        if len(row) < need:
+            raise ValueError(f"line {n}: {len(row)} field(s) {row!r}; expected {need} (header "
+                             f"{','.join(rows[0])})")
+        vals = []
+        for c in cols:
+            try:
+                vals.append(float(row[idx[c]]))
+            except ValueError:
+                name = "T" if c == "t" else c
+                raise ValueError(f"line {n}, column {name!r}: {row[idx[c]]!r} is not a number "
+                                 f"(row {row!r})") from None
+        data.append(vals)
     if not data:
         raise ValueError("no particle rows after the header")
-    cols = [c for c in head if c in ("x", "y", "r", "t")]
     a = np.array(data, dtype=float)
     get = {c: a[:, k] for k, c in enumerate(cols)}
     x = np.stack([get["x"], get["y"]], axis=1)
     return x, get["r"], get.get("t")
 
 
-def _read_h5(path):
+def _dataset(group, name: str, prefix: str = ""):
+    """A numeric dataset of an HDF5 group, or ValueError naming it and what it holds."""
     import h5py
 
-    with h5py.File(path, "r") as f:
+    obj = group.get(name)
+    full = prefix + name
+    if obj is None:
+        raise ValueError(f"dataset {full!r} is missing; expected datasets x, y, r[, T] (or x "
+                         "of shape (N, 2)), or a tpd run file")
+    if not isinstance(obj, h5py.Dataset):
+        raise ValueError(f"{full!r} is a {type(obj).__name__.lower()}, not a dataset; expected "
+                         "an array of numbers")
+    if obj.dtype.kind not in "iuf":
+        what = "compound records" if obj.dtype.names else f"dtype {obj.dtype}"
+        raise ValueError(f"dataset {full!r} holds {what}; expected numbers (integer or float)")
+    return obj
+
+
+def _read_h5(path, fits=None):
+    """(x (N, 2), r, T or None, is_run) of an HDF5 file: datasets x, y, r[, T] (or x of shape
+    (N, 2)), or a tpd run file's last frame. Shapes and types are checked before reading;
+    ``fits(N)`` is called before the arrays are read (e.g. :func:`check_memory`)."""
+    import h5py
+
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise ValueError(f"cannot be opened as HDF5 ({e}); expected an HDF5 file with "
+                         f"datasets x, y, r[, T] or a tpd run file") from None
+    with f:
         if "frames" in f and "particles" in f:  # a tpd run file: its last frame
-            names = sorted(f["frames"].keys())
+            frames = f["frames"]
+            names = sorted(frames.keys()) if isinstance(frames, h5py.Group) else []
             if not names:
                 raise ValueError("run file has no frames")
-            fr = f["frames"][names[-1]]
-            return np.asarray(fr["x"]), np.asarray(f["particles/r"]), np.asarray(fr["T"]), True
-        if "x" in f and f["x"].ndim == 2:
-            x = np.asarray(f["x"])
+            pre = f"frames/{names[-1]}/"
+            fr = frames[names[-1]]
+            if not isinstance(fr, h5py.Group):
+                raise ValueError(f"{pre[:-1]!r} is not a group; expected a run-file frame")
+            ds = {"x": _dataset(fr, "x", pre), "r": _dataset(f, "particles/r"),
+                  "T": _dataset(fr, "T", pre)}
+            n = ds["r"].shape[0] if ds["r"].ndim == 1 else -1
+            want = {"x": (n, 2), "r": (n,), "T": (n,)}
+            full = {"x": pre + "x", "r": "particles/r", "T": pre + "T"}
+            is_run = True
         else:
-            x = np.stack([np.asarray(f["x"]), np.asarray(f["y"])], axis=1)
-        T = np.asarray(f["T"]) if "T" in f else None
-        return x, np.asarray(f["r"]), T, False
+            ds = {k: _dataset(f, k) for k in ("x", "r")}
+            if ds["x"].ndim == 1:
+                ds["y"] = _dataset(f, "y")
+            if "T" in f:
+                ds["T"] = _dataset(f, "T")
+            n = ds["r"].shape[0] if ds["r"].ndim == 1 else -1
+            want = {"x": (n,) if "y" in ds else (n, 2), "y": (n,), "r": (n,), "T": (n,)}
+            full = {k: k for k in ds}
+            is_run = False
+        for k, d in ds.items():
+            if d.shape != want[k] or n < 1:
+                shapes = ", ".join(f"{full[j]} {e.shape}" for j, e in ds.items())
+                raise ValueError(f"dataset {full[k]!r} has shape {d.shape}; expected "
+                                 f"{'(N, 2)' if want[k][1:] else '(N,)'} with N >= 1 "
+                                 f"particles, the length of r (got {shapes})")
+        if fits is not None:
+            fits(n)
+        arr = {k: np.asarray(d[()], dtype=float) for k, d in ds.items()}
+    x = arr["x"] if arr["x"].ndim == 2 else np.stack([arr["x"], arr["y"]], axis=1)
+    return x, arr["r"], arr.get("T"), is_run
 
 
 def find_pairs(x: np.ndarray, r: np.ndarray, margin: float = 0.0):

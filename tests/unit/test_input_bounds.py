@@ -63,10 +63,42 @@ def test_plain_names_pass_and_a_file_stem_is_made_plain(tmp_path):
     assert load_scene(_write(tmp_path, d, "my bed (2).toml")).name == "my_bed__2_"
 
 
-# ------------------------------------------------------------------------ schema bounds
+# ------------------------------------------------------------------------ resources
+def test_huge_hex_lattice_refused_at_once():
+    sc = Scene.from_dict(make_scene({"particles.generate.nx": 1_000_000_000}))
+    t0 = time.perf_counter()
+    (msg,) = _problems(build_bed, sc)
+    assert time.perf_counter() - t0 < 1.0
+    assert msg.startswith("<dict>: particles.generate.nx: 3e+09 particles")    # nx * ny
+    assert "estimated" in msg and "TB of memory" in msg
+    assert f"at most {LIMIT / 1e9:.3g} GB" in msg and "TPD_MEMORY_LIMIT" in msg
+
+
+def test_huge_random_count_refused_at_once():
+    sc = Scene.from_dict(make_scene({"particles.generate": {"kind": "random",
+                                                            "count": 10 ** 9},
+                                     "box": {"width": 1e3, "height": 1e3}}))
+    t0 = time.perf_counter()
+    msg = _one(_problems(build_bed, sc), "particles.generate.count", "estimated", "memory")
+    assert time.perf_counter() - t0 < 1.0
+    assert "TPD_MEMORY_LIMIT" in msg
+
+
+def test_huge_box_refused_for_its_cell_grid():
+    sc = Scene.from_dict(make_scene({"box": {"width": 1e6, "height": 1e6}}))
+    _one(_problems(build_bed, sc), "box.width", "estimated", "cells")
+
+
 def test_neighbor_capacity_bounded():
     probs = _problems(Scene.from_dict, make_scene({"neighbors.capacity": 1_000_000_000}))
     _one(probs, "neighbors.capacity", "1000000000", "<= 4096")
+
+
+def test_large_capacity_on_a_large_bed_names_the_capacity():
+    """The default capacity would fit: the capacity is what to change."""
+    sc = Scene.from_dict(make_scene({"neighbors.capacity": 4096, "particles.generate.nx": 2000,
+                                     "particles.generate.ny": 1000}))
+    _one(_problems(build_bed, sc), "neighbors.capacity", "2e+06 particles", "estimated")
 
 
 def test_frames_and_series_every_bounded():
@@ -78,11 +110,107 @@ def test_frames_and_series_every_bounded():
     _one(probs, "stages[0].series_every", "<= 1e+09")
 
 
+def test_random_fill_beyond_the_jamming_limit_refused_at_once():
+    n, W = 1000, 0.1
+    fh = n * math.pi * R0 ** 2 / (0.6 * W)          # area fraction 0.6 > RSA's 0.547
+    sc = Scene.from_dict(make_scene({"particles.generate": {"kind": "random", "count": n,
+                                                            "fill_height": fh},
+                                     "box": {"width": W, "height": 2 * fh}}))
+    t0 = time.perf_counter()
+    msg = _one(_problems(build_bed, sc), "particles.generate.count", "area fraction 0.6",
+               "<= 0.5", "0.547")
+    assert time.perf_counter() - t0 < 1.0, msg
+
+
 def test_fill_region_inside_the_box():
     W = 0.1
     d = make_scene({"particles.generate": {"kind": "random", "count": 10, "fill_height": 0.5},
                     "box": {"width": W, "height": 0.1}})
     _one(_problems(Scene.from_dict, d), "particles.generate.fill_height", "<= box.height")
+
+
+# --------------------------------------------------------------------- particle files
+def _file_scene(tmp_path, name):
+    d = make_scene({"particles.generate": {"kind": "file", "file": name},
+                    "box": {"width": 0.02, "height": 0.02}})
+    return load_scene(_write(tmp_path, d))
+
+
+def test_csv_with_byte_order_mark(tmp_path):
+    (tmp_path / "p.csv").write_bytes("\ufeffx,y,r,T\n0.005,0.005,0.001,310\n".encode())
+    bed = build_bed(_file_scene(tmp_path, "p.csv"))
+    assert bed.x.tolist() == [[0.005, 0.005]] and bed.T.tolist() == [310.0]
+
+
+def _h5(**data):
+    def write(path):
+        with h5py.File(path, "w") as f:
+            for k, v in data.items():
+                if isinstance(v, str) and v == "group":
+                    f.create_group(k)
+                else:
+                    f[k] = v
+    return write
+
+
+COMP = np.zeros(2, dtype=[("a", "f8"), ("b", "i4")])
+BAD_FILES = [  # (file name, content: bytes or a writer, words the message must hold)
+    ("text.csv", b"x,y,r\n0.005,0.005,0.001\n0.01,abc,0.001\n", ["line 3", "column 'y'", "'abc'"]),
+    ("textT.csv", b"x,y,r,T\n0.005,0.005,0.001,hot\n", ["line 2", "column 'T'", "'hot'"]),
+    ("short.csv", b"x,y,r\n0.005,0.005\n", ["line 2", "2 field(s)", "expected 3"]),
+    ("empty.csv", b"", ["empty file", "x,y,r[,T]"]),
+    ("nocol.csv", b"x,y\n0.005,0.005\n", ["lacks column 'r'"]),
+    ("twice.csv", b"x,y,r,r\n0.005,0.005,0.001,0.001\n", ["column 'r' 2 times"]),
+    ("nul.csv", b"x,y,r\n0.005,0.0\x0005,0.001\n", ["line 2", "column 'y'"]),
+    ("binary.csv", b"\xff\xfe\x00\x01garbage", ["not a UTF-8 text file"]),
+    ("empty.h5", b"", ["cannot be opened as HDF5"]),
+    ("text.h5", _h5(x=np.array([b"a", b"b"]), y=[0.005, 0.015], r=[1e-3, 1e-3]),
+     ["dataset 'x'", "dtype |S1", "expected numbers"]),
+    ("compound.h5", _h5(x=COMP, y=[0.005, 0.015], r=[1e-3, 1e-3]),
+     ["dataset 'x'", "compound", "expected numbers"]),
+    ("textT.h5", _h5(x=[0.005], y=[0.005], r=[1e-3], T="hot"), ["dataset 'T'", "expected numbers"]),
+    ("shape.h5", _h5(x=np.zeros((2, 3)), r=[1e-3, 1e-3]), ["dataset 'x'", "shape (2, 3)",
+                                                          "(N, 2)"]),
+    ("shape3.h5", _h5(x=np.zeros((2, 2, 2)), r=[1e-3, 1e-3]), ["dataset 'x'", "(2, 2, 2)"]),
+    ("length.h5", _h5(x=[0.005, 0.015], y=[0.005], r=[1e-3, 1e-3]), ["dataset 'y'", "shape (1,)"]),
+    ("group.h5", _h5(x="group", y=[0.005], r=[1e-3]), ["'x' is a group", "not a dataset"]),
+    ("nor.h5", _h5(x=[0.005], y=[0.005]), ["dataset 'r' is missing"]),
+    ("run.h5", _h5(frames="group", particles="group"), ["run file has no frames"]),
+]
+
+
+def test_malformed_particle_files(tmp_path):
+    """Every malformed file: one SceneError naming the scene, the key, the file and what is
+    wrong (the line and column, or the dataset); never another exception."""
+    failures = []
+    for name, content, words in BAD_FILES:
+        p = tmp_path / name
+        p.write_bytes(content) if isinstance(content, bytes) else content(p)
+        sc = _file_scene(tmp_path, name)
+        try:
+            build_bed(sc)
+            failures.append(f"{name}: no error")
+            continue
+        except SceneError as e:
+            msgs = e.problems
+        except Exception as e:  # noqa: BLE001 - the point of the test
+            failures.append(f"{name}: {type(e).__name__}: {e}")
+            continue
+        head = f"{tmp_path / 's.toml'}: particles.generate.file ({tmp_path / name}): "
+        if len(msgs) != 1 or not msgs[0].startswith(head) or not all(w in msgs[0] for w in words):
+            failures.append(f"{name}: {msgs} lacks {words}")
+    assert not failures, "\n".join(failures)
+
+
+def test_hdf5_size_checked_before_reading(tmp_path):
+    """A dataset declared huge (no storage written) is refused from its shape, unread."""
+    with h5py.File(tmp_path / "big.h5", "w") as f:
+        for k in ("x", "y", "r"):
+            f.create_dataset(k, shape=(10 ** 9,), dtype="f8")
+    t0 = time.perf_counter()
+    msg = _one(_problems(build_bed, _file_scene(tmp_path, "big.h5")), "particles.generate.file",
+               "1e+09 particles", "estimated")
+    assert time.perf_counter() - t0 < 1.0, msg
 
 
 # ------------------------------------------------------------------------ near misses
