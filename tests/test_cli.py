@@ -206,3 +206,129 @@ def test_shipped_scene_runs_a_few_steps(path, tmp_path, monkeypatch, capsys):
     assert main(["run", str(path), "--max-steps", "20", "--no-output", "--quiet"]) == 0
     assert "output: none" in capsys.readouterr().out
     assert not any(tmp_path.iterdir())
+
+
+# ---------------------------------------------------------------- bad input, no traceback
+def test_scene_name_cannot_leave_the_output_folder(tmp_path, monkeypatch, capsys):
+    work = tmp_path / "a" / "b"
+    work.mkdir(parents=True)
+    monkeypatch.chdir(work)
+    scene = _write(work / "s.toml", make_scene({"name": "../../escape"}))
+    assert main(["run", str(scene), "--max-steps", "1", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "s.toml: name: got '../../escape'; expected a plain file name" in err
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["a", "b", "s.toml"]
+
+
+def test_validate_refuses_a_huge_bed_at_once(tmp_path, monkeypatch, capsys):
+    import time
+
+    monkeypatch.setenv("TPD_MEMORY_LIMIT", str(8 * 10 ** 9))
+    scene = _write(tmp_path / "huge.toml", make_scene({"particles.generate.nx": 1_000_000_000,
+                                                       "particles.generate.ny": 1}))
+    t0 = time.perf_counter()
+    assert main(["validate", str(scene)]) == 2
+    assert time.perf_counter() - t0 < 1.0
+    err = capsys.readouterr().err
+    assert "huge.toml: particles.generate.nx: 1e+09 particles" in err and "8 GB" in err
+    assert "Traceback" not in err
+
+
+def test_validate_checks_the_run_file_against_the_free_disk(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("TPD_DISK_LIMIT", str(10 ** 6))
+    d = make_scene()
+    d["stages"][1]["frames"] = 100_000                 # 1e5 frames of 12 particles: 250 MB
+    scene = _write(tmp_path / "frames.toml", d)
+    assert main(["validate", str(scene)]) == 2
+    err = capsys.readouterr().err
+    assert "frames.toml: stages[1].frames: the run file would take an estimated" in err
+    assert "100002 frames" in err and "at most 1 MB (TPD_DISK_LIMIT" in err
+    d = make_scene()
+    d["stages"][0].update(max_time=1e4, series_every=1)   # ~1e11 samples
+    assert main(["validate", str(_write(tmp_path / "series.toml", d))]) == 2
+    err = capsys.readouterr().err
+    assert "series.toml: stages[0].series_every: the run file would take" in err
+    monkeypatch.setenv("TPD_DISK_LIMIT", str(10 ** 12))
+    assert main(["validate", str(scene)]) == 0
+
+
+@pytest.mark.parametrize("argv", [
+    ["render", "RUN", "--fps", "0", "--movie", "OUT/m.gif"],
+    ["render", "RUN", "--fps", "-3", "-o", "OUT"],
+    ["render", "RUN", "--what", "flux", "--flux-cell", "0", "-o", "OUT"],
+    ["render", "RUN", "--what", "flux", "--flux-cell", "-0.01", "-o", "OUT"],
+    ["analyze", "RUN", "--bin", "-1", "-o", "OUT"],
+    ["analyze", "RUN", "--bin", "0", "-o", "OUT"],
+    ["sweep", "SCENE", "--seeds", "-2", "-o", "OUT"],
+    ["sweep", "SCENE", "--seeds", "0", "-o", "OUT"],
+    ["sweep", "SCENE", "--workers", "0", "-o", "OUT"],
+], ids=lambda a: " ".join(a[2:4]))
+def test_bad_arguments_refused_before_any_work(small_run, tmp_path, argv, capsys):
+    scene = _write(tmp_path / "sw.toml", make_scene({"time.dt_mech": 1e-2, "time.force": True,
+                                                     "sweep.set": {"seed": [0]}}))
+    out = tmp_path / "out"
+    args = [{"RUN": str(small_run["h5"]), "SCENE": str(scene)}.get(a, a.replace("OUT", str(out)))
+            for a in argv]
+    capsys.readouterr()
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert argv[2] in err and "expected" in err and "Traceback" not in err, err
+    assert not out.exists()
+
+
+def _damaged_runs(small_run, tmp):
+    """A missing file, a non-HDF5 file, a run file cut to half its size, and one whose
+    frames lack T."""
+    import shutil
+
+    text = tmp / "notes.h5"
+    text.write_text("not a run file\n")
+    half = tmp / "half.h5"
+    data = small_run["h5"].read_bytes()
+    half.write_bytes(data[:len(data) // 2])
+    noT = tmp / "noT.h5"
+    shutil.copy(small_run["h5"], noT)
+    with h5py.File(noT, "a") as f:
+        for k in f["frames"]:
+            del f["frames"][k]["T"]
+    return {"missing": (tmp / "missing.h5", "not found"), "text": (text, "not a readable HDF5"),
+            "half": (half, "not a readable HDF5"), "noT": (noT, "missing")}
+
+
+@pytest.mark.parametrize("verb", ["analyze", "info"])
+def test_damaged_run_files_are_clear_errors(small_run, tmp_path, verb, capsys):
+    for name, (path, words) in _damaged_runs(small_run, tmp_path).items():
+        if verb == "info" and name == "noT":
+            continue                          # info reads no frame data
+        out = tmp_path / f"out_{name}"
+        argv = [verb, str(path)] + (["-o", str(out)] if verb != "info" else [])
+        capsys.readouterr()
+        assert main(argv) == 2, (name, capsys.readouterr())
+        err = capsys.readouterr().err
+        assert str(path) in err and words in err and "Traceback" not in err, (name, err)
+        assert not out.exists()
+
+
+@pytest.mark.parametrize("verb", ["analyze", "render"])
+def test_unwritable_output_folder_is_a_clear_error(small_run, tmp_path, verb, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    out = blocker / "sub"                     # cannot be made: its parent is a file
+    assert main([verb, str(small_run["h5"]), "-o", str(out)] +
+                (["--frames", "-1"] if verb == "render" else [])) == 2
+    err = capsys.readouterr().err
+    assert str(out) in err and "Traceback" not in err, err
+
+
+def test_info_into_a_closed_pipe_ends_quietly(small_run):
+    """`tpd info RUN.h5 | head -1`: the reader is gone before tpd writes; no traceback."""
+    import os
+    import subprocess
+    import sys
+
+    r, w = os.pipe()
+    os.close(r)                                  # every write to w fails with EPIPE
+    p = subprocess.run([sys.executable, "-m", "tpd_taichi", "info", str(small_run["h5"])],
+                       stdout=w, stderr=subprocess.PIPE, cwd=ROOT, timeout=120)
+    os.close(w)
+    assert p.stderr.decode() == "" and p.returncode in (0, 141), p

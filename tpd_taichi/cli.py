@@ -1,11 +1,14 @@
 """Command line: ``tpd run``, ``tpd validate``, ``tpd info``.
 
-Exit codes: 0 done, 2 bad input (scene, arguments, files), 3 simulation failure, 130 interrupted.
+Exit codes: 0 done, 2 bad input (scene, arguments, files), 3 simulation failure, 130 interrupted,
+141 stdout closed by its reader (a pipe into ``head``; nothing is printed about it).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import sys
 import time
 import warnings
@@ -15,6 +18,7 @@ from . import __version__
 from .scene import SceneError, load_scene
 
 EXIT_OK, EXIT_INPUT, EXIT_SIM = 0, 2, 3
+EXIT_PIPE = 128 + 13  # stdout closed under us (`tpd info RUN.h5 | head -1`), as for SIGPIPE
 DEFAULT_SCENE = Path(__file__).resolve().parent / "scenes" / "quickstart.toml"
 
 
@@ -152,6 +156,9 @@ def cmd_validate(a) -> int:
         from .simulation import mechanical_step
 
         dt, dt_r = mechanical_step(scene, bed)
+        from .builder import check_disk
+
+        check_disk(scene, bed)  # the run file against the free space of output.directory
     except SceneError as e:
         _err(str(e))
         return EXIT_INPUT
@@ -161,15 +168,51 @@ def cmd_validate(a) -> int:
     return EXIT_OK
 
 
+def _run_file_problem(run, e: Exception) -> str:
+    """A message for a run file that cannot be read (missing, not HDF5, truncated, lacking a
+    dataset)."""
+    if isinstance(e, KeyError):
+        what = str(e.args[0]) if e.args else str(e)
+        return (f"{run}: incomplete run file: a group or dataset is missing ({what}); expected "
+                "a complete tpd run file (see README, Run file layout)")
+    if isinstance(e, OSError) and not Path(run).is_file():
+        return f"{run}: run file not found"
+    if isinstance(e, OSError):
+        return (f"{run}: not a readable HDF5 run file (not HDF5, truncated or damaged: {e}); "
+                "expected a run.h5 written by tpd run")
+    text = str(e)
+    return text if text.startswith(str(run)) else f"{run}: {text}"
+
+
 def cmd_info(a) -> int:
     from .io import info
 
     try:
-        print(info(a.run))
+        text = info(a.run)
     except (OSError, ValueError, KeyError) as e:
-        _err(f"{a.run}: {e}")
+        _err(_run_file_problem(a.run, e))
         return EXIT_INPUT
+    print(text)
     return EXIT_OK
+
+
+def _positive(kind, what: str, minimum=None):
+    """An argparse type: a finite number of ``kind`` (int or float) > 0 (or >= minimum)."""
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            v = None
+        ok = v is not None and math.isfinite(v) and (v >= minimum if minimum is not None
+                                                     else v > 0)
+        if not ok:
+            bound = f">= {minimum}" if minimum is not None else "> 0"
+            raise argparse.ArgumentTypeError(
+                f"expected {'an integer' if kind is int else 'a number'} {bound} ({what}), "
+                f"got {text!r}")
+        return v
+    parse.__name__ = kind.__name__  # argparse names the type in its messages
+    return parse
 
 
 def _size(text: str):
@@ -192,6 +235,12 @@ def cmd_render(a) -> int:
                          flux_cell=a.flux_cell, progress=not a.quiet)
     except RenderError as e:
         _err(str(e))
+        return EXIT_INPUT
+    except (OSError, KeyError) as e:  # an unwritable output, or a damaged frame
+        if isinstance(e, OSError) and e.filename is not None:
+            _err(f"cannot write {e.filename}: {e.strerror or e}")
+        else:
+            _err(_run_file_problem(a.run, e))
         return EXIT_INPUT
     if res["note"]:
         print(res["note"], file=sys.stderr)
@@ -235,16 +284,20 @@ def cmd_analyze(a) -> int:
         return EXIT_INPUT
     try:
         fit, data = fit_run(run, frames=a.frames, robin=a.robin, bin_height=a.bin)
-    except (ValueError, KeyError, RenderError) as e:
-        _err(f"{run}: {e}")
+    except (OSError, ValueError, KeyError, RenderError) as e:
+        _err(_run_file_problem(run, e))
         return EXIT_INPUT
     out_dir = Path(a.output) if a.output else run.parent
     target = out_dir / ("profiles_robin.png" if a.robin else "profiles.png")
     if target.exists() and not a.force:
         _err(f"{target} exists; pass --force to overwrite it")
         return EXIT_INPUT
-    out_dir.mkdir(parents=True, exist_ok=True)
-    files = plot_profiles(fit, data, target, svg=a.svg)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        files = plot_profiles(fit, data, target, svg=a.svg)
+    except OSError as e:
+        _err(f"cannot write {target}: {e}")
+        return EXIT_INPUT
     bc = "Robin bottom (alpha, Bi_w fitted)" if a.robin else "fixed bottom temperature"
     print(f"EMA slab fit, {bc}, H = {fit.H * 1e3:.4g} mm, {len(data['profiles'])} frames:")
     print(f"  {fit.summary()}")
@@ -258,7 +311,7 @@ def cmd_sweep(a) -> int:
     try:
         scene = load_scene(a.scene)
         sets = parse_set(a.set) if a.set else dict(scene.sweep.get("set", {}))
-        seeds = a.seeds or int(scene.sweep.get("seeds", 1))
+        seeds = a.seeds if a.seeds is not None else int(scene.sweep.get("seeds", 1))
         if not sets:
             raise ValueError("nothing to sweep: give --set KEY=V1,V2,... or a [sweep] table")
         for key, vals in sets.items():  # every case must be a valid scene before any runs
@@ -282,6 +335,9 @@ def cmd_sweep(a) -> int:
                         scheduler=a.scheduler, robin=not a.dirichlet, progress=progress)
     except ValueError as e:  # e.g. seeds > 1 on a bed from a file
         _err(str(e))
+        return EXIT_INPUT
+    except OSError as e:  # the output folder cannot be made or written
+        _err(f"{out_dir}: {e}")
         return EXIT_INPUT
     if res["skipped"]:
         print(f"  {len(res['skipped'])} finished case(s) skipped (results kept)", file=sys.stderr)
@@ -343,7 +399,8 @@ def build_parser() -> argparse.ArgumentParser:
     vw.add_argument("scene", nargs="?", help="scene TOML file (default: the quickstart scene)")
     vw.add_argument("--arch", default="cpu", choices=("cpu", "cuda", "vulkan", "gpu"))
     vw.add_argument("--threads", type=int, metavar="N")
-    vw.add_argument("--width", type=int, default=1200, help="window width in px")
+    vw.add_argument("--width", type=_positive(int, "window width in px", 64), default=1200,
+                    help="window width in px")
     vw.add_argument("--save-dir", metavar="DIR", help="where s saves frames (default: "
                     "outputs/<scene name>)")
     vw.add_argument("--max-steps", type=int, metavar="N", help="cap the steps of each stage")
@@ -355,10 +412,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="frame selection (Python slice over the saved frames; default all)")
     rd.add_argument("--what", default="thermal", choices=("thermal", "chains", "flux", "panel"))
     rd.add_argument("--movie", metavar="OUT.mp4|OUT.gif", help="write one movie instead of PNGs")
-    rd.add_argument("--fps", type=int, default=10)
+    rd.add_argument("--fps", type=_positive(int, "frames per second"), default=10)
     rd.add_argument("--size", type=_size, default=(1280, 720), metavar="WxH")
     rd.add_argument("--cmap", default="inferno", help="matplotlib colormap (default inferno)")
-    rd.add_argument("--flux-cell", type=float, metavar="M",
+    rd.add_argument("--flux-cell", type=_positive(float, "cell size in m"), metavar="M",
                     help="average the heat-flow arrows over square cells of this size (m)")
     rd.add_argument("-o", "--output", metavar="DIR", help="folder for PNGs (default: "
                     "frames/ next to the run file)")
@@ -371,7 +428,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="frames to fit (heated ones are used; default all)")
     an.add_argument("--robin", action="store_true",
                     help="fit the wall Biot number too (finite wall conductance)")
-    an.add_argument("--bin", type=float, metavar="M", help="bin height (m; default one diameter)")
+    an.add_argument("--bin", type=_positive(float, "bin height in m"), metavar="M",
+                    help="bin height (m; default one diameter)")
     an.add_argument("-o", "--output", metavar="DIR", help="folder for the plot (default: next "
                     "to the run file)")
     an.add_argument("--svg", action="store_true", help="also write an SVG")
@@ -382,8 +440,10 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--set", action="append", metavar="KEY=V1,V2,...",
                     help="dotted scene key and its values (repeatable); default: the scene's "
                     "[sweep] table")
-    sw.add_argument("--seeds", type=int, help="seeds per combination (default 1 or [sweep])")
-    sw.add_argument("--workers", type=int, help="local processes (default: one per core)")
+    sw.add_argument("--seeds", type=_positive(int, "seeds per combination"),
+                    help="seeds per combination (default 1 or [sweep])")
+    sw.add_argument("--workers", type=_positive(int, "local processes"),
+                    help="local processes (default: one per core)")
     sw.add_argument("--scheduler", metavar="ADDRESS",
                     help="run the cases on a dask.distributed scheduler instead")
     sw.add_argument("--dirichlet", action="store_true",
@@ -418,7 +478,23 @@ def main(argv=None) -> int:
     if getattr(a, "max_steps", None) is not None and a.max_steps < 1:
         _err(f"--max-steps: got {a.max_steps}; expected an integer >= 1")
         return EXIT_INPUT
-    return a.func(a)
+    try:
+        rc = a.func(a)
+        sys.stdout.flush()  # a closed pipe shows here, not at exit
+    except BrokenPipeError:  # `tpd info RUN.h5 | head -1`: the reader is gone; end quietly
+        _silence_stdout()
+        return EXIT_PIPE
+    return rc
+
+
+def _silence_stdout() -> None:
+    """Point stdout at the null device, so that the flush at exit cannot fail again (the
+    recipe of the Python documentation, "Note on SIGPIPE")."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):  # stdout without a file descriptor
+        sys.stdout = open(os.devnull, "w")
 
 
 if __name__ == "__main__":  # pragma: no cover
