@@ -184,6 +184,9 @@ def _check_failed_run(run: Path, err: str):
 
 def test_disk_full_ends_the_run_cleanly(tmp_path, capsys, monkeypatch):
     scene = _many_frames(tmp_path)
+    # the up-front estimate (which `tpd run` checks first) is passed: the disk fills while the
+    # run goes, as when another program fills it
+    monkeypatch.setenv("TPD_DISK_LIMIT", "1e12")
     mnt = tmp_path / "small"
     mounted = _tmpfs(mnt, "3m")
     try:
@@ -208,6 +211,16 @@ def test_disk_full_ends_the_run_cleanly(tmp_path, capsys, monkeypatch):
     finally:
         if mounted:
             subprocess.run(["umount", str(mnt)], capture_output=True)
+
+
+def test_a_run_file_that_cannot_fit_is_refused_before_any_work(tmp_path, capsys,
+                                                                monkeypatch):
+    monkeypatch.setenv("TPD_DISK_LIMIT", "100000")
+    code = cli.main(["run", str(_many_frames(tmp_path)), "-o", str(tmp_path / "x"), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "stages[1].frames" in err and "TPD_DISK_LIMIT" in err
+    assert not (tmp_path / "x" / "run.h5").exists()
+    assert not (tmp_path / "x" / "run.h5.part").exists()
 
 
 def test_a_failing_hdf5_write_ends_the_run_cleanly(tmp_path, capsys, monkeypatch):

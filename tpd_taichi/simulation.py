@@ -208,8 +208,10 @@ class Simulation:
         tab["kh"][idx] = pair_conductivity(ma.conductivity, mb.conductivity)
 
     def _open_output(self, path: Path, force: bool) -> None:
+        from .builder import check_disk
         from .io import RunWriter
 
+        check_disk(self.scene, self.bed, path.parent)  # the whole run file must fit
         w = RunWriter(path, force=force)
         try:
             self._write_header(w)
