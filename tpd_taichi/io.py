@@ -1,4 +1,5 @@
-"""HDF5 run files: one per run, written as the run goes and flushed at every frame.
+"""HDF5 run files: one per run, written as the run goes and flushed at every frame, to
+``<run>.part`` and moved onto the run file when closed (see :class:`RunWriter`).
 
 Layout (all SI units; documented in the README section "Run file layout"):
 
@@ -19,9 +20,13 @@ Layout (all SI units; documented in the README section "Run file layout"):
 ``/frames/<00000>``
     attributes time (s), heat_time (s), stage, step; datasets ``x`` (N,2) m, ``T`` (N,) K,
     optionally ``v`` (N,2) m/s and ``omega`` (N,) rad/s; ``walls`` (4,) wall positions (x of
-    left/right, y of bottom/top, m); groups ``contacts`` (``i, j, fn, ft, H, a, q``: pairs
-    i < j, q from j into i) and ``wall_contacts`` (``i, wall, fn, a, H, q``: q from the wall
-    into the particle).
+    left/right, y of bottom/top, m); groups ``contacts`` (``i, j, fn, fd, ft, xi, a, H, q``:
+    pairs i < j, fn the elastic normal force, fd the dashpot, ft the tangential force N, xi the
+    spring m, q from j into i) and ``wall_contacts`` (``i, wall, fn, fd, ft, xi, a, H, q``: q
+    from the wall into the particle).
+``/checkpoint/slot0``, ``slot1``
+    the two newest full-state checkpoints, written in turn (attributes ``seq``, ``valid``,
+    ``meta`` as JSON); see :meth:`RunWriter.checkpoint` and ``Simulation.resume``.
 ``/series``
     one row per sample: ``time`` s, ``stage`` (index into the attribute ``stages``), ``step``,
     ``ke`` J (kinetic energy), ``heat_stored`` J (sum C_i T_i), ``piston_y`` m,
