@@ -29,7 +29,8 @@ Models and assumptions:
   doi:10.1007/s11071-010-9830-3). The kernels invert delta(s) by Newton's method. Its dashpot
   is the linear-spring one, -2 zeta sqrt(m* k_n) v_n with zeta(e) of a linear oscillator (the
   law is nearly linear: restitution within a few percent of e).
-* ``tangential_mindlin``: Mindlin (1949) no-slip stiffness k_t = 8 G* sqrt(R* delta) on an
+* ``tangential_mindlin`` (2-D, a scalar spring along t) and ``tangential_mindlin_3d`` (a spring
+  vector rotated into the current tangent plane each step): Mindlin (1949) no-slip stiffness k_t = 8 G* sqrt(R* delta) on an
   incremental tangential displacement (history per contact), a dashpot with the same
   coefficient c, and a Coulomb cap |F_t| <= mu F_n (slip resets the spring to the cap).
   Mindlin-Deresiewicz load-history effects are not modelled.
@@ -131,6 +132,35 @@ def tangential_mindlin(xi, v_t, dt, c, m_eff, g_eff, a_geo, mu, fn):
     if ti.abs(ft) > cap:
         ft = ti.math.sign(ft) * cap
         xi_new = -ft / k_t if k_t > 0 else 0.0
+    return ft, xi_new
+
+
+@ti.func
+def tangential_mindlin_3d(xi, n, v_t, dt, c, m_eff, g_eff, a_geo, mu, fn):
+    """The 3-D Mindlin spring + dashpot with a Coulomb cap, for spheres.
+
+    The spring vector xi (m) lives in the tangent plane of the contact; as the contact rolls
+    and turns, it is first rotated into the plane of the current unit normal n by removing its
+    normal component and rescaling it to its old length (the treatment of LAMMPS ``mindlin``
+    and Yade ``ScGeom::rotate``), then advanced by v_t dt (v_t: the tangential slip velocity
+    vector, m/s). F_t = -k_t xi - c sqrt(m* k_t) v_t with k_t = 8 G* sqrt(R* delta); if
+    |F_t| > mu F_n, F_t is scaled to mu F_n and the spring reset to -F_t / k_t (slip).
+
+    Returns: (F_t vector in N, updated xi vector in m).
+    """
+    old = xi.norm()
+    xp = xi - xi.dot(n) * n
+    pn = xp.norm()
+    if pn > 0.0:
+        xp *= old / pn
+    k_t = 8.0 * g_eff * a_geo
+    xi_new = xp + v_t * dt
+    ft = -k_t * xi_new - c * ti.sqrt(m_eff * k_t) * v_t
+    cap = mu * fn
+    f = ft.norm()
+    if f > cap:
+        ft *= cap / f
+        xi_new = -ft / k_t if k_t > 0 else ti.Vector([0.0, 0.0, 0.0])
     return ft, xi_new
 
 

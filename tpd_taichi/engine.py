@@ -15,8 +15,15 @@ Order of operations of one coupled step (velocity Verlet, dt = dt_mech):
 A frozen heat stage compiles the touching pairs once into a CSR network (j, H) and then only
 integrates the temperatures on it (no search, no forces): see :mod:`tpd_taichi.thermal`.
 
-Walls: left x = 0, right x = width, bottom y = 0, top y = y_top (a fixed wall or the piston);
-normals point into the bed. A wall contact uses the same laws with R* = r_i and m* = m_i.
+Dimension: one source for 2-D (a monolayer of cylinders: positions in the plane, omega and torque
+about z, a scalar tangential spring along t = (-n_y, n_x)) and 3-D (spheres: omega, torque and
+the tangential spring are 3-vectors; the spring is rotated into the current tangent plane every
+step), chosen by ``dim`` at build time (``ti.static``). Vertical is the last axis.
+
+Walls: 2 * dim planes, wall 2a at x_a = low and wall 2a + 1 at x_a = high for axis a: in 2-D
+left, right, bottom, top; in 3-D left, right, front, back, bottom, top. The last one (top) can
+be the piston; normals point into the bed. A wall contact uses the same laws with R* = r_i and
+m* = m_i.
 Fields are f64 (SI units) throughout; temperatures and heat sums are always f64.
 """
 
@@ -27,12 +34,19 @@ import taichi as ti
 from .conduction import conductance_line, conductance_power, conductance_radius
 from .contact import (contact_radius_hertz, contact_radius_scaled, damping_restitution,
                       dashpot_linear, hertz_from_radius, line_half_width, normal_line,
-                      tangential_mindlin)
+                      tangential_mindlin, tangential_mindlin_3d)
 from .neighbors import NeighborList
 from .thermal import FrozenNetwork
 
 WALL_NORMALS = ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))  # left, right, bottom, top
-TOP = 3
+TOP = 3  # the top wall of a 2-D box (in general: 2 * dim - 1)
+
+
+def wall_normal(dim: int, w: int) -> tuple:
+    """Inward unit normal of wall w of a box in dim dimensions (wall 2a: +e_a, 2a + 1: -e_a)."""
+    n = [0.0] * dim
+    n[w // 2] = 1.0 if w % 2 == 0 else -1.0
+    return tuple(n)
 # A parallel Taichi launch costs about 100 us on the 2-core CI machine (thread wake-up), more
 # than a whole serial step of a 20k bed's frozen heat pass; measured in bench/throughput.py.
 # Beds below these sizes run many steps per launch in one serial loop, larger ones one parallel
@@ -73,18 +87,35 @@ class Contact:
     H: ti.f64
 
 
+@ti.dataclass
+class Contact3:
+    """:class:`Contact` of spheres in 3-D: ft (N) and xi (m) are vectors in the tangent plane."""
+
+    n: ti.types.vector(3, ti.f64)
+    delta: ti.f64
+    fe: ti.f64
+    fn: ti.f64
+    fd: ti.f64
+    ft: ti.types.vector(3, ti.f64)
+    xi: ti.types.vector(3, ti.f64)
+    a: ti.f64
+    H: ti.f64
+
+
 @ti.data_oriented
 class Engine:
     """Fields and kernels for one bed. Built by :class:`~tpd_taichi.simulation.Simulation`.
 
     Args:
-        n: particle count. x, r, T: initial positions (N,2) m, radii (N,) m, temperatures (N,) K.
+        n: particle count. x, r, T: initial positions (N, dim) m, radii (N,) m, temperatures
+            (N,) K. dim: 2 (cylinders in a monolayer) or 3 (spheres).
         mass, inertia, heat_cap: (N,) kg, kg m^2, J/K. mat: (N,) material index.
         pair: dict of (M, M) tables E (Pa, E* of the force law), Er (Pa, the real E*), As
             ((E*/E*_real)^(1/3), the contact-radius scale), G (Pa, G*), mu, c (damping
             coefficient of the normal law), kh (W/(m K)).
-        wall: dict of (4, M) tables with the same keys for wall-particle pairs.
-        width, height: box (m). gravity (m/s^2). friction: tangential law on.
+        wall: dict of (2 dim, M) tables with the same keys for wall-particle pairs.
+        width, height (and depth in 3-D): box (m), x in [0, width], y in [0, depth] (3-D),
+            the vertical in [0, height]. gravity (m/s^2). friction: tangential law on.
         normal: "hertz" or "line". conductance: "radius", "line" or "power" (power_C in
             W/K/N^N, power_N). length: cylinder length L (m).
         skin (m), capacity: neighbour list. max_overlap (-).
@@ -94,9 +125,14 @@ class Engine:
 
     def __init__(self, *, x, r, T, mass, inertia, heat_cap, mat, pair, wall, width, height,
                  gravity, friction, conductance, skin, capacity, max_overlap, normal="hertz",
-                 length=1.0, power_C=0.0, power_N=1.0, real=ti.f64):
+                 length=1.0, power_C=0.0, power_N=1.0, real=ti.f64, dim=2, depth=None):
         n = len(r)
         self.n = n
+        D = self.dim = int(dim)
+        nw = self.nw = 2 * D          # walls
+        self.top = nw - 1             # the top wall (the piston)
+        self.Contact = Contact if D == 2 else Contact3
+        self.depth = float(depth) if depth is not None else 0.0
         self.friction = bool(friction)
         self.normal, self.cond, self.real = normal, conductance, real
         self.length, self.power_C, self.power_N = float(length), float(power_C), float(power_N)
@@ -104,11 +140,15 @@ class Engine:
         self.max_overlap = float(max_overlap)
         self.skin = float(skin)
         nm = pair["E"].shape[0]
-        self.x = ti.Vector.field(2, real, n)        # position (m)
-        self.v = ti.Vector.field(2, real, n)        # velocity (m/s)
-        self.f = ti.Vector.field(2, real, n)        # force incl. gravity (N)
-        self.omega = ti.field(real, n)              # angular velocity about z (rad/s)
-        self.tau = ti.field(real, n)                # torque (N m)
+        self.x = ti.Vector.field(D, real, n)        # position (m)
+        self.v = ti.Vector.field(D, real, n)        # velocity (m/s)
+        self.f = ti.Vector.field(D, real, n)        # force incl. gravity (N)
+        if D == 2:
+            self.omega = ti.field(real, n)          # angular velocity about z (rad/s)
+            self.tau = ti.field(real, n)            # torque (N m)
+        else:
+            self.omega = ti.Vector.field(3, real, n)
+            self.tau = ti.Vector.field(3, real, n)
         self.T = ti.field(ti.f64, n)                # temperature (K)
         self.Q = ti.field(ti.f64, n)                # net heat flow into the particle (W)
         self.r = ti.field(ti.f64, n)                # radius (m)
@@ -124,27 +164,28 @@ class Engine:
         self.pmu = ti.field(ti.f64, (nm, nm))
         self.pc = ti.field(ti.f64, (nm, nm))
         self.pkh = ti.field(ti.f64, (nm, nm))
-        self.wE = ti.field(ti.f64, (4, nm))
-        self.wEr = ti.field(ti.f64, (4, nm))
-        self.wAs = ti.field(ti.f64, (4, nm))
-        self.wG = ti.field(ti.f64, (4, nm))
-        self.wmu = ti.field(ti.f64, (4, nm))
-        self.wc = ti.field(ti.f64, (4, nm))
-        self.wkh = ti.field(ti.f64, (4, nm))
-        self.xi_w = ti.field(ti.f64, (n, 4) if self.friction else (1, 1))  # wall history (m)
-        self.wall_pos = ti.field(ti.f64, 4)         # x of left/right, y of bottom/top (m)
-        self.v_top = ti.field(ti.f64, ())           # piston speed along +y (m/s)
+        self.wE = ti.field(ti.f64, (nw, nm))
+        self.wEr = ti.field(ti.f64, (nw, nm))
+        self.wAs = ti.field(ti.f64, (nw, nm))
+        self.wG = ti.field(ti.f64, (nw, nm))
+        self.wmu = ti.field(ti.f64, (nw, nm))
+        self.wc = ti.field(ti.f64, (nw, nm))
+        self.wkh = ti.field(ti.f64, (nw, nm))
+        hist = (n, nw) if self.friction else (1, 1)    # wall spring history (m)
+        self.xi_w = ti.field(ti.f64, hist) if D == 2 else ti.Vector.field(3, ti.f64, hist)
+        self.wall_pos = ti.field(ti.f64, nw)        # coordinate of each wall along its axis (m)
+        self.v_top = ti.field(ti.f64, ())           # piston speed along the vertical (m/s)
         self.piston_on = ti.field(ti.i32, ())       # 1: servo active
         self.piston_target = ti.field(ti.f64, ())   # target force on the bed (N)
         self.piston_vmax = ti.field(ti.f64, ())     # servo speed cap (m/s)
-        self.wall_force = ti.Vector.field(2, ti.f64, 4)  # force of each wall on the bed (N)
+        self.wall_force = ti.Vector.field(D, ti.f64, nw)  # force of each wall on the bed (N)
         self.piston_fe = ti.field(ti.f64, ())       # elastic part of the top wall's force (N)
         self.piston_dsum = ti.field(ti.f64, ())     # sum of the top wall's overlaps (m)
         self.piston_cnt = ti.field(ti.i32, ())      # particles touching the top wall
-        self.wall_T = ti.field(ti.f64, 4)           # wall temperature (K)
-        self.wall_on = ti.field(ti.i32, 4)          # 1: the wall passes heat
-        self.wall_q = ti.field(ti.f64, 4)           # heat flow from each wall into the bed (W)
-        self.wall_energy = ti.field(ti.f64, 4)      # heat passed since the start (J)
+        self.wall_T = ti.field(ti.f64, nw)          # wall temperature (K)
+        self.wall_on = ti.field(ti.i32, nw)         # 1: the wall passes heat
+        self.wall_q = ti.field(ti.f64, nw)          # heat flow from each wall into the bed (W)
+        self.wall_energy = ti.field(ti.f64, nw)     # heat passed since the start (J)
         self.fail = ti.field(ti.i32, ())
         self.fail_count = ti.field(ti.i32, ())
         self.fail_step = ti.field(ti.i64, ())
@@ -154,7 +195,8 @@ class Engine:
         self.frozen_parallel = n >= FROZEN_PARALLEL_MIN
         self.always_rebuild = False  # benchmark: rebuild the cell list every step (no skin reuse)
         cell = 2.0 * float(np.max(r)) + self.skin if n else 1.0
-        self.nl = NeighborList(max(n, 1), capacity, width, height, cell, self.skin, self.friction)
+        extent = (width, height) if D == 2 else (width, self.depth, height)
+        self.nl = NeighborList(max(n, 1), capacity, extent, cell, self.skin, self.friction)
         # frozen network (CSR) and its integrators, built by freeze()
         self.network = None
         self._contact_buf = None
@@ -177,7 +219,8 @@ class Engine:
         for name, fld in (("E", self.wE), ("Er", self.wEr), ("As", self.wAs), ("G", self.wG),
                           ("mu", self.wmu), ("c", self.wc), ("kh", self.wkh)):
             fld.from_numpy(np.asarray(wall[name], np.float64))
-        self.wall_pos.from_numpy(np.array([0.0, width, 0.0, height]))
+        self.wall_pos.from_numpy(np.array([0.0, width, 0.0, height] if D == 2 else
+                                          [0.0, width, 0.0, self.depth, 0.0, height]))
         self.nl.build(self.x, self.r)
 
     # ------------------------------------------------------------------ contact geometry
@@ -185,14 +228,10 @@ class Engine:
     def wall_gap(self, w: ti.template(), p):
         """Distance (m) from the centre p to wall w along the wall's inward normal."""
         g = 0.0
-        if ti.static(w == 0):
-            g = p[0] - self.wall_pos[0]
-        elif ti.static(w == 1):
-            g = self.wall_pos[1] - p[0]
-        elif ti.static(w == 2):
-            g = p[1] - self.wall_pos[2]
+        if ti.static(w % 2 == 0):
+            g = p[w // 2] - self.wall_pos[w]
         else:
-            g = self.wall_pos[3] - p[1]
+            g = self.wall_pos[w] - p[w // 2]
         return g
 
     # ------------------------------------------------------------------ contact laws
@@ -281,15 +320,23 @@ class Engine:
     @ti.func
     def spring(self, i, k):
         """Tangential spring (m) stored in neighbour slot k of particle i (0 without friction)."""
-        s = 0.0
+        s = self.zero_t()
         if ti.static(self.friction):
             s = self.nl.xi[i, k]
         return s
 
     @ti.func
+    def zero_t(self):
+        """A zero tangential quantity: a scalar along t in 2-D, a 3-vector in 3-D."""
+        if ti.static(self.dim == 2):
+            return 0.0
+        else:
+            return ti.Vector([0.0, 0.0, 0.0])
+
+    @ti.func
     def wall_spring(self, i, w: ti.template()):
         """Tangential spring (m) of particle i against wall w (0 without friction)."""
-        s = 0.0
+        s = self.zero_t()
         if ti.static(self.friction):
             s = self.xi_w[i, w]
         return s
@@ -325,16 +372,24 @@ class Engine:
         vrel = vi - ti.cast(self.v[j], ti.f64)
         fn = ti.max(fe + self.dashpot(self.pc[ma, mb], meff, self.pE[ma, mb], a_geo, kn,
                                       vrel.dot(nrm)), 0.0)
-        ft, xnew = 0.0, 0.0
+        ft, xnew = self.zero_t(), self.zero_t()
         if ti.static(self.friction):
-            t = ti.Vector([-nrm[1], nrm[0]])
-            vt = vrel.dot(t) - (ri * wi + rj * ti.cast(self.omega[j], ti.f64))
-            ft, xnew = tangential_mindlin(spring, vt, dt, self.pc[ma, mb], meff, self.pG[ma, mb],
-                                          a_geo, self.pmu[ma, mb], fn)
+            if ti.static(self.dim == 2):
+                t = ti.Vector([-nrm[1], nrm[0]])
+                vt = vrel.dot(t) - (ri * wi + rj * ti.cast(self.omega[j], ti.f64))
+                ft, xnew = tangential_mindlin(spring, vt, dt, self.pc[ma, mb], meff,
+                                              self.pG[ma, mb], a_geo, self.pmu[ma, mb], fn)
+            else:  # the contact point moves with both spins: v_c = v_rel - (r_i w_i + r_j w_j) x n
+                wsum = ri * wi + rj * ti.cast(self.omega[j], ti.f64)
+                vc = vrel - wsum.cross(nrm)
+                vt = vc - vc.dot(nrm) * nrm
+                ft, xnew = tangential_mindlin_3d(spring, nrm, vt, dt, self.pc[ma, mb], meff,
+                                                 self.pG[ma, mb], a_geo, self.pmu[ma, mb], fn)
         a, h = 0.0, 0.0
         if ti.static(heat):
             a, h = self.pair_heat(ri, rj, ma, mb, reff, a_geo, fe)
-        return Contact(n=nrm, delta=delta, fe=fe, fn=fn, fd=fn - fe, ft=ft, xi=xnew, a=a, H=h)
+        return self.Contact(n=nrm, delta=delta, fe=fe, fn=fn, fd=fn - fe, ft=ft, xi=xnew, a=a,
+                            H=h)
 
     @ti.func
     def wall_contact(self, w: ti.template(), ri, mi, ma, vi, wi, delta, spring, dt,
@@ -342,24 +397,31 @@ class Engine:
         """The wall twin of :meth:`pair_contact` for particle i touching wall w with overlap
         delta = r_i - gap > 0 (m): the same laws with R* = r_i and m* = m_i; the wall moves
         with the piston speed when it is the top wall."""
-        nrm = ti.Vector(WALL_NORMALS[w])
-        vw = ti.Vector([0.0, 0.0])
-        if ti.static(w == TOP):
-            vw = ti.Vector([0.0, self.v_top[None]])
+        nrm = ti.Vector(ti.static(wall_normal(self.dim, w)))
+        vw = ti.Vector([0.0] * self.dim)
+        if ti.static(w == self.top):
+            vw = ti.Vector([0.0] * (self.dim - 1) + [self.v_top[None]])
         a_geo, fe, kn = self.wall_law(w, ri, ma, delta)
         vrel = vi - vw
         fn = ti.max(fe + self.dashpot(self.wc[w, ma], mi, self.wE[w, ma], a_geo, kn,
                                       vrel.dot(nrm)), 0.0)
-        ft, xnew = 0.0, 0.0
+        ft, xnew = self.zero_t(), self.zero_t()
         if ti.static(self.friction):
-            t = ti.Vector([-nrm[1], nrm[0]])
-            vt = vrel.dot(t) - ri * wi
-            ft, xnew = tangential_mindlin(spring, vt, dt, self.wc[w, ma], mi, self.wG[w, ma],
-                                          a_geo, self.wmu[w, ma], fn)
+            if ti.static(self.dim == 2):
+                t = ti.Vector([-nrm[1], nrm[0]])
+                vt = vrel.dot(t) - ri * wi
+                ft, xnew = tangential_mindlin(spring, vt, dt, self.wc[w, ma], mi, self.wG[w, ma],
+                                              a_geo, self.wmu[w, ma], fn)
+            else:
+                vc = vrel - (ri * wi).cross(nrm)
+                vt = vc - vc.dot(nrm) * nrm
+                ft, xnew = tangential_mindlin_3d(spring, nrm, vt, dt, self.wc[w, ma], mi,
+                                                 self.wG[w, ma], a_geo, self.wmu[w, ma], fn)
         a, h = 0.0, 0.0
         if ti.static(heat):
             a, h = self.wall_heat(w, ri, ma, a_geo, fe)
-        return Contact(n=nrm, delta=delta, fe=fe, fn=fn, fd=fn - fe, ft=ft, xi=xnew, a=a, H=h)
+        return self.Contact(n=nrm, delta=delta, fe=fe, fn=fn, fd=fn - fe, ft=ft, xi=xnew, a=a,
+                            H=h)
 
     @ti.func
     def flag(self, code, i):
@@ -383,11 +445,19 @@ class Engine:
         """First half kick and drift of particle i; flags NaN, leaving the box, rebuild."""
         p = self.xf(i) + dt * self._half_kick(i, dt)
         self.x[i] = ti.cast(p, self.real)
-        if not (ti.abs(p[0]) < 1e30 and ti.abs(p[1]) < 1e30):  # also false for NaN
-            self.flag(FAIL_NAN, i)
-        elif p[0] < self.wall_pos[0] or p[0] > self.wall_pos[1] or p[1] < self.wall_pos[2] \
-                or p[1] > self.height + self.r[i]:
-            self.flag(FAIL_LEFT_BOX, i)
+        if ti.static(self.dim == 2):
+            if not (ti.abs(p[0]) < 1e30 and ti.abs(p[1]) < 1e30):  # also false for NaN
+                self.flag(FAIL_NAN, i)
+            elif p[0] < self.wall_pos[0] or p[0] > self.wall_pos[1] or p[1] < self.wall_pos[2] \
+                    or p[1] > self.height + self.r[i]:
+                self.flag(FAIL_LEFT_BOX, i)
+        else:
+            if not (ti.abs(p[0]) < 1e30 and ti.abs(p[1]) < 1e30 and ti.abs(p[2]) < 1e30):
+                self.flag(FAIL_NAN, i)
+            elif p[0] < self.wall_pos[0] or p[0] > self.wall_pos[1] or p[1] < self.wall_pos[2] \
+                    or p[1] > self.wall_pos[3] or p[2] < self.wall_pos[4] \
+                    or p[2] > self.height + self.r[i]:
+                self.flag(FAIL_LEFT_BOX, i)
         d = p - self.nl.x_ref[i]
         if d.dot(d) > 0.25 * self.skin * self.skin:
             self.nl.rebuild[None] = 1
@@ -403,7 +473,7 @@ class Engine:
     def _finish_walls(self, dt, heat: ti.template()):
         """Serial tail of a step: wall heat integral, step counter, piston servo speed."""
         if ti.static(heat):
-            for w in ti.static(range(4)):
+            for w in ti.static(range(self.nw)):
                 self.wall_energy[w] += dt * self.wall_q[w]
         if self.piston_on[None]:
             # The servo reads the elastic force only: the dashpot part is proportional to the
@@ -423,7 +493,7 @@ class Engine:
     def drift(self, dt):
         for i in range(self.n):
             self._start(i, dt)
-        self.wall_pos[TOP] += dt * self.v_top[None]
+        self.wall_pos[self.top] += dt * self.v_top[None]
 
     @ti.func
     def kick(self, dt, heat: ti.template()):
@@ -440,12 +510,30 @@ class Engine:
             self._finish(i, dt, heat)
             self._start(i, dt)
         self._finish_walls(dt, heat)
-        self.wall_pos[TOP] += dt * self.v_top[None]
+        self.wall_pos[self.top] += dt * self.v_top[None]
+
+    @ti.func
+    def tangent_force(self, c):
+        """The tangential force of a contact as a vector (N)."""
+        if ti.static(self.dim == 2):
+            return c.ft * ti.Vector([-c.n[1], c.n[0]])
+        else:
+            return c.ft
+
+    @ti.func
+    def lever(self, c):
+        """Torque per unit radius on i of a contact's tangential force: (r_i n x F_t) / r_i
+        (the contact point is at -r_i n from the centre, so the torque is -r_i times this);
+        in 2-D its z component, F_t along t."""
+        if ti.static(self.dim == 2):
+            return c.ft
+        else:
+            return c.n.cross(c.ft)
 
     @ti.func
     def interact(self, dt, heat: ti.template()):
-        for w in ti.static(range(4)):
-            self.wall_force[w] = ti.Vector([0.0, 0.0])
+        for w in ti.static(range(self.nw)):
+            self.wall_force[w] = ti.Vector([0.0] * self.dim)
             self.wall_q[w] = 0.0
         self.piston_fe[None] = 0.0
         self.piston_dsum[None] = 0.0
@@ -454,8 +542,9 @@ class Engine:
             xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
             ri, mi, Ti = self.r[i], self.m[i], self.T[i]
             ma = self.mat[i]
-            F = ti.Vector([0.0, -self.gravity * mi]) - self.damping[None] * mi * vi
-            tq = 0.0
+            F = ti.Vector([0.0] * (self.dim - 1) + [-self.gravity * mi]) - \
+                self.damping[None] * mi * vi
+            tq = self.zero_t()
             q = 0.0
             for k in range(self.nl.count[i]):
                 j = self.nl.nbr[i, k]
@@ -466,15 +555,15 @@ class Engine:
                     F += c.fn * c.n
                     if ti.static(self.friction):
                         self.nl.xi[i, k] = c.xi
-                        F += c.ft * ti.Vector([-c.n[1], c.n[0]])
-                        tq -= ri * c.ft
+                        F += self.tangent_force(c)
+                        tq -= ri * self.lever(c)
                     if ti.static(heat):
                         q += c.H * (self.T[j] - Ti)
                     if c.delta > self.max_overlap * ti.min(ri, self.r[j]):
                         self.flag(FAIL_OVERLAP, i)
                 elif ti.static(self.friction):
-                    self.nl.xi[i, k] = 0.0
-            for w in ti.static(range(4)):
+                    self.nl.xi[i, k] = self.zero_t()
+            for w in ti.static(range(self.nw)):
                 delta = ri - self.wall_gap(w, xi_)
                 if delta > 0.0:
                     # walls are few and touched by few particles: their float atomics are cheap
@@ -483,11 +572,11 @@ class Engine:
                     Fw = c.fn * c.n
                     if ti.static(self.friction):
                         self.xi_w[i, w] = c.xi
-                        Fw += c.ft * ti.Vector([-c.n[1], c.n[0]])
-                        tq -= ri * c.ft
+                        Fw += self.tangent_force(c)
+                        tq -= ri * self.lever(c)
                     F += Fw
                     self.wall_force[w] += Fw
-                    if ti.static(w == TOP):
+                    if ti.static(w == self.top):
                         self.piston_fe[None] += c.fe
                         self.piston_dsum[None] += delta
                         self.piston_cnt[None] += 1
@@ -499,7 +588,7 @@ class Engine:
                     if delta > self.max_overlap * ri:
                         self.flag(FAIL_OVERLAP, i)
                 elif ti.static(self.friction):
-                    self.xi_w[i, w] = 0.0
+                    self.xi_w[i, w] = self.zero_t()
             self.f[i] = ti.cast(F, self.real)
             self.tau[i] = ti.cast(tq, self.real)
             if ti.static(heat):
@@ -577,9 +666,9 @@ class Engine:
         """Forget all tangential springs (after positions were overwritten)."""
         if ti.static(self.friction):
             for i, k in self.nl.xi:
-                self.nl.xi[i, k] = 0.0
+                self.nl.xi[i, k] = self.zero_t()
             for i, w in self.xi_w:
-                self.xi_w[i, w] = 0.0
+                self.xi_w[i, w] = self.zero_t()
 
     # ------------------------------------------------------------------ frozen network
     @ti.kernel
@@ -609,7 +698,7 @@ class Engine:
                     fj[c] = j
                     fH[c] = ct.H
                     c += 1
-            for w in ti.static(range(4)):
+            for w in ti.static(range(self.nw)):
                 delta = ri - self.wall_gap(w, xi_)
                 h = 0.0
                 if delta > 0.0:
@@ -621,7 +710,7 @@ class Engine:
         """Compile the touching pairs into a fixed network of conductances (CSR).
 
         Returns:
-            dict with numpy arrays: offsets (N+1), j, H (W/K), wall_H (N, 4) (W/K).
+            dict with numpy arrays: offsets (N+1), j, H (W/K), wall_H (N, 2 dim) (W/K).
         """
         n = self.n
         self.nl.build(self.x, self.r)
@@ -635,7 +724,7 @@ class Engine:
         f_off.from_numpy(off)
         fj = ti.field(ti.i32, nnz)
         fH = ti.field(ti.f64, nnz)
-        wH = ti.field(ti.f64, (n, 4))
+        wH = ti.field(ti.f64, (n, self.nw))
         self._fill_network(f_off, fj, fH, wH)
         wall_H = wH.to_numpy()
         self.network = FrozenNetwork(self, f_off, fj, fH, wH, self.frozen_parallel)
@@ -664,8 +753,12 @@ class Engine:
     def kinetic_energy(self) -> ti.f64:
         e = 0.0
         for i in range(self.n):
-            e += 0.5 * self.m[i] * self.v[i].dot(self.v[i]) + \
-                0.5 * self.omega[i] ** 2 / self.inv_I[i]
+            w2 = 0.0
+            if ti.static(self.dim == 2):
+                w2 = self.omega[i] ** 2
+            else:
+                w2 = self.omega[i].dot(self.omega[i])
+            e += 0.5 * self.m[i] * self.v[i].dot(self.v[i]) + 0.5 * w2 / self.inv_I[i]
         return e
 
     @ti.kernel
@@ -690,11 +783,15 @@ class Engine:
     def _collect(self, attr: str, kernel, keys, cap: int) -> dict:
         """Run a contact-listing kernel into buffers (allocated once per attr: new fields
         would recompile the kernel) and return its rows, sorted by its first two keys. The
-        first two keys are integer columns, the others f64."""
+        first two keys are integer columns, the others f64 (ft and xi: 3-vectors in 3-D)."""
         buf = getattr(self, attr)
         if buf is None:
+            def col(k):
+                if self.dim == 3 and k in ("ft", "xi"):
+                    return ti.Vector.field(3, ti.f64, cap)
+                return ti.field(ti.f64, cap)
             buf = (ti.field(ti.i32, ()), [ti.field(ti.i32, cap) for _ in range(2)]
-                   + [ti.field(ti.f64, cap) for _ in range(len(keys) - 2)])
+                   + [col(k) for k in keys[2:]])
             setattr(self, attr, buf)
         cnt, arrs = buf
         cnt[None] = 0
@@ -714,9 +811,10 @@ class Engine:
 
         Returns: dict of numpy arrays i, j; fn (N): the elastic normal force, which sets the
         contact radius and H; fd (N): the normal dashpot force (the normal force on i is
-        (fn + fd) n >= 0, n from j to i); ft (N): the tangential force on i along
-        t = (-n_y, n_x) (Mindlin spring and its dashpot, capped at mu (fn + fd); 0 without
-        friction); xi (m): the tangential spring; a (m): contact radius (line law: strip
+        (fn + fd) n >= 0, n from j to i); ft (N): the tangential force on i, in 2-D a scalar
+        along t = (-n_y, n_x), in 3-D an (M, 3) vector in the tangent plane (Mindlin spring and
+        its dashpot, capped at mu (fn + fd); 0 without friction); xi (m): the tangential
+        spring (a scalar or (M, 3), like ft); a (m): contact radius (line law: strip
         half-width); H (W/K); q (W, from j into i).
         """
         return self._collect("_contact_buf", self._contacts,
@@ -730,7 +828,7 @@ class Engine:
         for i in range(self.n):
             xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
             ri, mi, ma = self.r[i], self.m[i], self.mat[i]
-            for w in ti.static(range(4)):
+            for w in ti.static(range(self.nw)):
                 delta = ri - self.wall_gap(w, xi_)
                 if delta > 0.0:
                     sp = self.wall_spring(i, w)
@@ -740,13 +838,15 @@ class Engine:
                     cxi[s], ca[s], cH[s] = sp, c.a, c.H
 
     def wall_contacts(self, wall_temperature: np.ndarray, wall_active: np.ndarray) -> dict:
-        """Particle-wall contacts, sorted by (i, wall): i, wall (0 left, 1 right, 2 bottom,
-        3 top), fn (N, elastic), fd (N, dashpot), ft (N, tangential along t = (-n_y, n_x) of
-        the wall's inward normal n), xi (m, spring), a (m, contact radius or line half-width),
+        """Particle-wall contacts, sorted by (i, wall): i, wall (2-D: 0 left, 1 right, 2 bottom,
+        3 top; 3-D: 0 left, 1 right, 2 front, 3 back, 4 bottom, 5 top), fn (N, elastic), fd (N,
+        dashpot), ft (N, tangential: along t = (-n_y, n_x) of the wall's inward normal n in
+        2-D, a vector in 3-D), xi (m, spring), a (m, contact radius or line half-width),
         H (W/K), q (W, from the wall into the particle; 0 where the wall is insulated); the
         same definitions as :meth:`contacts`."""
         out = self._collect("_wall_buf", self._wall_contacts,
-                            ("i", "wall", "fn", "fd", "ft", "xi", "a", "H"), max(4 * self.n, 1))
+                            ("i", "wall", "fn", "fd", "ft", "xi", "a", "H"),
+                            max(self.nw * self.n, 1))
         out["i"], out["wall"] = out["i"].astype(np.int64), out["wall"].astype(np.int64)
         T = self.T.to_numpy()[out["i"]]
         w = out["wall"]

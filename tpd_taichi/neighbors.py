@@ -14,28 +14,33 @@ A full list is never truncated silently: ``overflow`` holds the particle and the
 """
 
 
+import itertools
+
 import numpy as np
 import taichi as ti
 
 
 @ti.data_oriented
 class NeighborList:
-    """Cell list + Verlet list for N particles in the box [0, width] x [0, height] (m).
+    """Cell list + Verlet list for N particles in a box [0, L_0] x ... x [0, L_(d-1)] (m), in 2-D
+    or 3-D (the cell stencil is 3^d cells).
 
     Args:
-        n: particle count. capacity: slots per particle. width, height: box (m).
+        n: particle count. capacity: slots per particle. extent: box edges (m), (width,
+            height) in 2-D, (width, depth, height) in 3-D.
         cell_size: smallest cell edge (m), >= 2 r_max + skin. skin: Verlet skin (m).
-        friction: keep a tangential history per slot.
+        friction: keep a tangential history per slot (a scalar in 2-D, a 3-vector in 3-D).
     """
 
-    def __init__(self, n: int, capacity: int, width: float, height: float, cell_size: float,
+    def __init__(self, n: int, capacity: int, extent, cell_size: float,
                  skin: float, friction: bool):
         self.n, self.capacity, self.skin, self.friction = n, capacity, skin, friction
-        self.ncx = max(1, int(width // cell_size))
-        self.ncy = max(1, int(height // cell_size))
-        self.inv_cw = self.ncx / width
-        self.inv_ch = self.ncy / height
-        ncell = self.ncx * self.ncy
+        self.dim = len(extent)
+        self.nc = tuple(max(1, int(e // cell_size)) for e in extent)  # cells per axis
+        self.inv_c = tuple(c / e for c, e in zip(self.nc, extent))
+        self.ncx, self.ncy = self.nc[0], self.nc[1]
+        ncell = self.ncell = int(np.prod(self.nc))
+        self.stencil = list(itertools.product(range(-1, 2), repeat=self.dim))
         self.cell_count = ti.field(ti.i32, ncell)
         self.cell_start = ti.field(ti.i32, ncell + 1)
         self.cell_of = ti.field(ti.i32, n)
@@ -46,37 +51,55 @@ class NeighborList:
         self.new_nbr = ti.field(ti.i32, (n, capacity))
         self.new_count = ti.field(ti.i32, n)
         hist = (n, capacity) if friction else (1, 1)
-        self.xi = ti.field(ti.f64, hist)  # tangential spring displacement per slot (m)
-        self.new_xi = ti.field(ti.f64, hist)
-        self.x_ref = ti.Vector.field(2, ti.f64, n)  # positions at the last build (m)
+        if self.dim == 2:
+            self.xi = ti.field(ti.f64, hist)  # tangential spring displacement per slot (m)
+            self.new_xi = ti.field(ti.f64, hist)
+        else:
+            self.xi = ti.Vector.field(3, ti.f64, hist)
+            self.new_xi = ti.Vector.field(3, ti.f64, hist)
+        self.x_ref = ti.Vector.field(self.dim, ti.f64, n)  # positions at the last build (m)
         self.rebuild = ti.field(ti.i32, ())
         self.overflow = ti.field(ti.i32, ())  # particle id + 1 of an overflowing list, or 0
         self.overflow_need = ti.field(ti.i32, ())
         self.builds_done = ti.field(ti.i32, ())
 
     @ti.func
-    def cell_xy(self, p):
-        cx = ti.min(ti.max(ti.cast(ti.floor(p[0] * self.inv_cw), ti.i32), 0), self.ncx - 1)
-        cy = ti.min(ti.max(ti.cast(ti.floor(p[1] * self.inv_ch), ti.i32), 0), self.ncy - 1)
-        return cx, cy
+    def cell_of_pos(self, p):
+        """Integer cell coordinates of position p (m), clamped to the grid."""
+        return ti.Vector([ti.min(ti.max(ti.cast(ti.floor(p[a] * self.inv_c[a]), ti.i32), 0),
+                                 self.nc[a] - 1) for a in ti.static(range(self.dim))])
+
+    @ti.func
+    def _zero_spring(self):
+        if ti.static(self.dim == 2):
+            return 0.0
+        else:
+            return ti.Vector([0.0, 0.0, 0.0])
+
+    @ti.func
+    def cell_index(self, c):
+        """Linear index of cell coordinates c (x fastest)."""
+        idx = c[self.dim - 1]
+        for a in ti.static(list(reversed(range(self.dim - 1)))):
+            idx = idx * self.nc[a] + c[a]
+        return idx
 
     @ti.func
     def _bin(self, x: ti.template()):
-        for c in range(self.ncx * self.ncy):
+        for c in range(self.ncell):
             if self.rebuild[None]:
                 self.cell_count[c] = 0
         for i in range(self.n):
             if not self.rebuild[None]:
                 continue
-            cx, cy = self.cell_xy(x[i])
-            c = cy * self.ncx + cx
+            c = self.cell_index(self.cell_of_pos(x[i]))
             self.cell_of[i] = c
             self.slot[i] = ti.atomic_add(self.cell_count[c], 1)
 
     @ti.func
     def _prefix(self):
         if self.rebuild[None]:
-            for c in range(self.ncx * self.ncy):  # serial: inside a branch
+            for c in range(self.ncell):  # serial: inside a branch
                 self.cell_start[c + 1] = self.cell_start[c] + self.cell_count[c]
 
     @ti.func
@@ -91,22 +114,25 @@ class NeighborList:
             if not self.rebuild[None]:
                 continue
             xi_, ri = x[i], r[i]
-            cx, cy = self.cell_xy(xi_)
+            c0 = self.cell_of_pos(xi_)
             cnt = 0
-            for oy in ti.static(range(-1, 2)):
-                for ox in ti.static(range(-1, 2)):
-                    nx, ny = cx + ox, cy + oy
-                    if 0 <= nx < self.ncx and 0 <= ny < self.ncy:
-                        c = ny * self.ncx + nx
-                        for s in range(self.cell_start[c], self.cell_start[c + 1]):
-                            j = self.sorted[s]
-                            if j != i:
-                                d = xi_ - x[j]
-                                reach = ri + r[j] + self.skin
-                                if d.dot(d) < reach * reach:
-                                    if cnt < self.capacity:
-                                        self.new_nbr[i, cnt] = j
-                                    cnt += 1
+            for off in ti.static(self.stencil):  # the 3^dim cells around (unrolled)
+                cc = c0 + ti.Vector(off)
+                inside = True
+                for a in ti.static(range(self.dim)):
+                    if cc[a] < 0 or cc[a] >= self.nc[a]:
+                        inside = False
+                if inside:
+                    c = self.cell_index(cc)
+                    for s in range(self.cell_start[c], self.cell_start[c + 1]):
+                        j = self.sorted[s]
+                        if j != i:
+                            d = xi_ - x[j]
+                            reach = ri + r[j] + self.skin
+                            if d.dot(d) < reach * reach:
+                                if cnt < self.capacity:
+                                    self.new_nbr[i, cnt] = j
+                                cnt += 1
             if cnt > self.capacity:
                 ti.atomic_max(self.overflow_need[None], cnt)
                 self.overflow[None] = i + 1
@@ -128,7 +154,7 @@ class NeighborList:
                     j = self.new_nbr[i, a]
                     while o < old_n and self.nbr[i, o] < j:
                         o += 1
-                    h = 0.0
+                    h = self._zero_spring()
                     if o < old_n and self.nbr[i, o] == j:
                         h = self.xi[i, o]
                     self.new_xi[i, a] = h

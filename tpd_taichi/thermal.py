@@ -71,7 +71,7 @@ class FrozenNetwork:
     Args:
         engine: the :class:`~tpd_taichi.engine.Engine` (its T, inv_C and wall fields are used).
         off, fj, fH: CSR rows (N+1), neighbour index, conductance H_ij (W/K) fields.
-        wH: (N, 4) wall conductance field (W/K).
+        wH: (N, 2 dim) wall conductance field (W/K).
         parallel: one parallel launch per pass (large beds, GPUs) instead of serial loops.
     """
 
@@ -84,7 +84,8 @@ class FrozenNetwork:
         self.T2 = ti.field(ti.f64, n)          # explicit ping-pong buffer (K)
         self.Hsum = ti.field(ti.f64, n)        # sum_j H_ij (W/K)
         self.wall_Hsum = ti.field(ti.f64, n)   # sum of the active walls' H_iw (W/K)
-        self.qw = ti.field(ti.f64, 4)          # scratch: wall heat flows (W)
+        self.nw = engine.nw                    # walls (2 dim)
+        self.qw = ti.field(ti.f64, self.nw)    # scratch: wall heat flows (W)
         # RKL2: ring of three stage vectors, Euler slope of Y_0, wall energies of the stages
         self._rk = None
         # CG: increment x, residual r, preconditioned residual z (A p within an iteration),
@@ -128,7 +129,7 @@ class FrozenNetwork:
     # -------------------------------------------------------------- shared pieces
     @ti.func
     def _clear_qw(self):
-        for w in ti.static(range(4)):
+        for w in ti.static(range(self.nw)):
             self.qw[w] = 0.0
 
     @ti.func
@@ -146,7 +147,7 @@ class FrozenNetwork:
         each wall's part to qw."""
         q = 0.0
         if self.wall_Hsum[i] > 0.0:  # few particles touch an active wall
-            for w in ti.static(range(4)):
+            for w in ti.static(range(self.nw)):
                 if self.e.wall_on[w] and self.wH[i, w] > 0.0:
                     qq = self.wH[i, w] * (self.e.wall_T[w] - Ti)
                     q += qq
@@ -166,7 +167,7 @@ class FrozenNetwork:
                     self.viol_at[0] = self.passes[None]
                     self.viol_at[1] = i
                     self.viol_T[None] = v
-        for w in ti.static(range(4)):
+        for w in ti.static(range(self.nw)):
             self.e.wall_energy[w] += dt * self.qw[w]
 
     @ti.kernel
@@ -223,7 +224,7 @@ class FrozenNetwork:
             F0[i] = f
             R0[i] = self.e.T[i]
             R1[i] = self.e.T[i] + mt1 * dt * f
-        for w in ti.static(range(4)):
+        for w in ti.static(range(self.nw)):
             E[4, w] = self.qw[w]          # wall flow at Y_0 (W)
             E[0, w] = 0.0                 # wall energy gained by Y_0 (J)
             E[1, w] = mt1 * dt * self.qw[w]
@@ -245,7 +246,7 @@ class FrozenNetwork:
             dst[i] = mu * y1[i] + nu * y2[i] + (1.0 - mu - nu) * self.e.T[i] + \
                 mt * dt * q * self.e.inv_C[i] + gt * dt * F0[i]
         a, b1, b2 = j % 3, (j - 1) % 3, (j - 2) % 3
-        for w in ti.static(range(4)):  # the same recurrence for the wall heat (J)
+        for w in ti.static(range(self.nw)):  # the same recurrence for the wall heat (J)
             E[a, w] = mu * E[b1, w] + nu * E[b2, w] + mt * dt * self.qw[w] + gt * dt * E[4, w]
 
     @ti.func
@@ -253,7 +254,7 @@ class FrozenNetwork:
         E = ti.static(self._rk[4])
         for i in range(self.n):
             self.e.T[i] = src[i]
-        for w in ti.static(range(4)):
+        for w in ti.static(range(self.nw)):
             self.e.wall_energy[w] += E[s % 3, w]
 
     @ti.kernel
@@ -292,7 +293,7 @@ class FrozenNetwork:
         """One RKL2 step of dt (s) with s >= 2 stages (stable when s >= rkl2_stages(dt, limit))."""
         if self._rk is None:
             self._rk = tuple(ti.field(ti.f64, self.n) for _ in range(4)) + \
-                (ti.field(ti.f64, (5, 4)),)
+                (ti.field(ti.f64, (5, self.nw)),)
         if not self.parallel:
             self._rkl2_serial(dt, s)
             return
@@ -361,7 +362,7 @@ class FrozenNetwork:
         for i in range(self.n):
             self._wall_q(i, self.e.T[i] + theta * x[i])
             self.e.T[i] += x[i]
-        for w in ti.static(range(4)):
+        for w in ti.static(range(self.nw)):
             self.e.wall_energy[w] += dt * self.qw[w]
 
     @ti.kernel

@@ -16,7 +16,7 @@ R_MAX = 1.3 * R_MEAN
 def nl():
     x = ti.Vector.field(2, ti.f64, N)
     r = ti.field(ti.f64, N)
-    lst = NeighborList(N, 48, W, H, 2 * R_MAX + SKIN, SKIN, friction=False)
+    lst = NeighborList(N, 48, (W, H), 2 * R_MAX + SKIN, SKIN, friction=False)
 
     def build(xa, ra):
         x.from_numpy(np.asarray(xa, np.float64))
@@ -94,7 +94,7 @@ def test_overflow_names_particle():
     n = 12
     x = ti.Vector.field(2, ti.f64, n)
     r = ti.field(ti.f64, n)
-    lst = NeighborList(n, 4, W, H, 2 * R_MAX + SKIN, SKIN, friction=False)
+    lst = NeighborList(n, 4, (W, H), 2 * R_MAX + SKIN, SKIN, friction=False)
     pos = np.zeros((n, 2)) + 0.02
     pos[:, 0] += np.arange(n) * 1e-4          # all within reach of each other
     x.from_numpy(pos)
