@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .scene import NEIGHBOR_KEYS, Scene, SceneError
+from .scene import NEIGHBOR_KEYS, Scene, SceneError, wall_names
 
 #: Random sequential addition of equal disks in 2-D jams at an area fraction of about 0.547
 #: (Feder, J. Theor. Biol. 87:237, 1980; Hinrichsen, Feder & Jossang, J. Stat. Phys. 44:793,
@@ -45,13 +45,35 @@ PAIRS_PER_PARTICLE = 3
 
 @dataclass
 class Bed:
-    """Initial particles. x: (N, 2) m; r: (N,) m; T: (N,) K; width, height: box size in m."""
+    """Initial particles. x: (N, dim) m; r: (N,) m; T: (N,) K; width, height: box size in m
+    (x in [0, width], the vertical in [0, height]); depth: the y extent of a 3-D box (m),
+    None in 2-D."""
 
     x: np.ndarray
     r: np.ndarray
     T: np.ndarray
     width: float
     height: float
+    depth: float | None = None
+
+    @property
+    def dim(self) -> int:
+        return 2 if self.depth is None else 3
+
+    @property
+    def extent(self) -> tuple:
+        """Box edges (m): (width, height) in 2-D, (width, depth, height) in 3-D."""
+        return (self.width, self.height) if self.depth is None else \
+            (self.width, self.depth, self.height)
+
+    @property
+    def walls(self) -> tuple:
+        """Wall coordinates (m), low and high along each axis: (0, W, 0, H) or
+        (0, W, 0, D, 0, H), the order of :data:`tpd_taichi.scene.wall_names`."""
+        out = []
+        for e in self.extent:
+            out += [0.0, float(e)]
+        return tuple(out)
 
 
 def build_bed(scene: Scene) -> Bed:
@@ -73,8 +95,10 @@ def build_bed(scene: Scene) -> Bed:
     where = f"{src}: particles"
     if g.kind == "hex":
         bed = _hex(scene, rng)
+    elif g.kind in ("fcc", "hcp"):
+        bed = _close_packed(scene, rng)
     elif g.kind == "random":
-        bed = _random_fill(scene, rng)
+        bed = _random_fill(scene, rng) if scene.dimension == 2 else _random_fill_3d(scene, rng)
     else:
         bed, is_run = _from_file(scene)
         check_memory(scene, len(bed.r), bed.width, bed.height, float(bed.r.max()),
@@ -92,7 +116,8 @@ def _friction(scene: Scene) -> bool:
 
 
 def estimate_memory(scene: Scene, n: int, width: float, height: float, r_max: float,
-                    r_mean: float, capacity: int | None = None) -> dict:
+                    r_mean: float, capacity: int | None = None,
+                    depth: float | None = None) -> dict:
     """Estimate the memory (bytes) a run of the scene with n particles allocates.
 
     Args:
@@ -127,6 +152,10 @@ def estimate_memory(scene: Scene, n: int, width: float, height: float, r_max: fl
     with np.errstate(all="ignore"):
         ncx = max(1.0, float(np.floor(np.float64(width) / cell)))
         ncy = max(1.0, float(np.floor(np.float64(height) / cell)))
+        if depth is not None:  # 3-D: the cells also stack along y, and springs are vectors
+            ncy *= max(1.0, float(np.floor(np.float64(depth) / cell)))
+    if depth is not None and fric:
+        cap = cap * 3
     parts = {
         "particles": n * (40 * 8 + (4 * 8 if fric else 0)),
         "neighbors": n * cap * (2 * 4 + (2 * 8 if fric else 0)),
@@ -172,7 +201,7 @@ def _bytes(b: float) -> str:
 
 
 def check_memory(scene: Scene, n: int, width: float, height: float, r_max: float,
-                 r_mean: float, key: str) -> dict:
+                 r_mean: float, key: str, depth: float | None = None) -> dict:
     """Refuse a run that cannot be allocated: the :func:`estimate_memory` total above
     :func:`memory_limit`, or a field beyond Taichi's 32-bit indices. ``key`` names what sets
     the particle count (e.g. particles.generate.count). Returns the estimate.
@@ -182,7 +211,7 @@ def check_memory(scene: Scene, n: int, width: float, height: float, r_max: float
             the estimate and the limit.
     """
     src = scene.source or "<dict>"
-    est = estimate_memory(scene, n, width, height, r_max, r_mean)
+    est = estimate_memory(scene, n, width, height, r_max, r_mean, depth=depth)
     cap = scene.neighbors["capacity"]
     limit, origin = memory_limit()
     if est["total"] > limit:
@@ -192,7 +221,7 @@ def check_memory(scene: Scene, n: int, width: float, height: float, r_max: float
         if est["total"] - est["cells"] <= limit:
             where = "box.width"
         elif cap > default_cap and estimate_memory(scene, n, width, height, r_max, r_mean,
-                                                   default_cap)["total"] <= limit:
+                                                   default_cap, depth)["total"] <= limit:
             where = "neighbors.capacity"
         else:
             where = key
@@ -359,6 +388,107 @@ def _hex(scene: Scene, rng) -> Bed:
     return Bed(x, r, T, float(width), float(height))
 
 
+def _close_packed(scene: Scene, rng) -> Bed:
+    """A 3-D close-packed lattice of spheres: nz layers of triangular (hexagonal) layers of
+    ny rows of nx spheres, stacked ABC (fcc) or ABAB (hcp); the centre spacing is s =
+    spacing * the largest diameter, rows sqrt(3)/2 s apart, layers sqrt(2/3) s apart. The
+    jitter moves each centre by at most jitter * (s - 2 r_max) / 2 (a uniform ball), so no two
+    spheres overlap and none touches a wall."""
+    p, g, box = scene.particles, scene.particles.generate, scene.box
+    nx, ny, nz = g.nx, g.ny, g.nz
+    n = nx * ny * nz
+    r_max = p.radius * (1.0 + p.radius_spread)
+    s = g.spacing * 2.0 * r_max
+    dy, dz = s * math.sqrt(3.0) / 2.0, s * math.sqrt(2.0 / 3.0)
+    need_w = (nx + 1.0) * s                                   # row and layer offsets
+    need_d = s + (ny - 1) * dy + s / math.sqrt(3.0)
+    top = s + (nz - 1) * dz
+    width = box["width"] if box["width"] is not None else need_w
+    depth = box["depth"] if box.get("depth") is not None else need_d
+    height = box["height"] if box["height"] is not None else top + 0.1 * top
+    if not all(math.isfinite(v) for v in (width, depth, height, top)):
+        raise SceneError([f"{scene.source}: particles.generate.spacing: an {g.kind} lattice of "
+                          f"{nx} x {ny} x {nz} at spacing {s:.4g} m is not a finite box"])
+    problems = []
+    for key, got, need, what in (("box.width", width, need_w, f"{nx} spheres per row"),
+                                 ("box.depth", depth, need_d, f"{ny} rows per layer"),
+                                 ("box.height", height, top, f"{nz} layers")):
+        if got < need * (1 - 1e-12):
+            problems.append(f"{scene.source}: {key}: got {got!r}; expected >= {need:.6g} m to "
+                            f"hold {what} of the {g.kind} lattice at spacing {g.spacing}")
+    if problems:
+        raise SceneError(problems)
+    check_memory(scene, n, width, height, r_max, p.radius, "particles.generate.nx",
+                 depth=depth)
+    r = _radii(scene, n, rng)
+    i = np.tile(np.arange(nx), ny * nz)
+    j = np.tile(np.repeat(np.arange(ny), nx), nz)
+    k = np.repeat(np.arange(nz), nx * ny)
+    layer = k % 3 if g.kind == "fcc" else k % 2           # A, B, C (fcc) or A, B (hcp)
+    # the hollow sites of a triangular layer: B at (s/2, dy/3), C at (s, 2 dy/3) = (0, 2 dy/3)
+    x = np.stack([s / 2 + i * s + (j % 2) * s / 2 + (layer == 1) * s / 2,
+                  s / 2 + j * dy + layer * dy / 3.0,
+                  s / 2 + k * dz], axis=1)
+    amp = g.jitter * max(s - 2.0 * r_max, 0.0) / 2.0
+    if amp > 0:
+        v = rng.normal(size=(n, 3))
+        v /= np.linalg.norm(v, axis=1)[:, None]
+        x += v * (amp * np.cbrt(rng.uniform(0, 1, n)))[:, None]
+    T = np.full(n, p.initial_temperature)
+    return Bed(x, r, T, float(width), float(height), float(depth))
+
+
+RSA_MAX_FRACTION_3D = 0.35  # random sequential addition of spheres jams near 0.38
+
+
+def _random_fill_3d(scene: Scene, rng) -> Bed:
+    """Random sequential addition of non-overlapping spheres into
+    [0, W] x [0, D] x [0, fill_height]."""
+    p, g, box = scene.particles, scene.particles.generate, scene.box
+    W, D, H = box["width"], box["depth"], box["height"]
+    fh = g.fill_height or H
+    n = g.count
+    check_memory(scene, n, W, H, p.radius * (1.0 + p.radius_spread), p.radius,
+                 "particles.generate.count", depth=D)
+    r = _radii(scene, n, rng)
+    with np.errstate(over="ignore"):
+        phi = float(4.0 / 3.0 * np.pi * np.sum(r ** 3)) / (W * D * fh)
+    if not phi <= RSA_MAX_FRACTION_3D:
+        raise SceneError([f"{scene.source}: particles.generate.count: {n} spheres of radius "
+                          f"{p.radius:.4g} m fill a volume fraction {phi:.3g} of the region "
+                          f"{W:.4g} x {D:.4g} x {fh:.4g} m; expected <= {RSA_MAX_FRACTION_3D}: "
+                          "random sequential addition jams near 0.38 in 3-D, so use fewer "
+                          "particles, a larger box or fill_height, or kind = 'fcc'"])
+    cs = 2.0 * float(r.max())
+    nc = (max(int(W / cs), 1), max(int(D / cs), 1), max(int(fh / cs), 1))
+    grid: dict[tuple, list[int]] = {}
+    x = np.zeros((n, 3))
+    placed, attempts, max_attempts = 0, 0, 200 * n + 1000
+    offs = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)]
+    while placed < n and attempts < max_attempts:
+        attempts += 1
+        ri = r[placed]
+        c = np.array([rng.uniform(ri, W - ri), rng.uniform(ri, D - ri),
+                      rng.uniform(ri, max(fh - ri, ri))])
+        cell = tuple(min(int(c[a] / cs), nc[a] - 1) for a in range(3))
+        ok = True
+        for o in offs:
+            for jj in grid.get((cell[0] + o[0], cell[1] + o[1], cell[2] + o[2]), ()):
+                if np.sum((x[jj] - c) ** 2) < (ri + r[jj]) ** 2:
+                    ok = False
+                    break
+            if not ok:
+                break
+        if ok:
+            x[placed] = c
+            grid.setdefault(cell, []).append(placed)
+            placed += 1
+    if placed < n:
+        raise SceneError([f"{scene.source}: particles.generate.count: could only place {placed} of "
+                          f"{n} spheres in {W:g} x {D:g} x {fh:g} m; enlarge the box or fill_height"])
+    return Bed(x, r, np.full(n, p.initial_temperature), float(W), float(H), float(D))
+
+
 def _random_fill(scene: Scene, rng) -> Bed:
     """Random sequential addition of non-overlapping disks into [0, W] x [0, fill_height]."""
     p, g, box = scene.particles, scene.particles.generate, scene.box
@@ -416,6 +546,8 @@ def _from_file(scene: Scene) -> Bed:
     path = g.file
     key = f"{scene.source}: particles.generate.file ({path})"
     W, H = float(box["width"]), float(box["height"])
+    dim = scene.dimension
+    D = float(box["depth"]) if dim == 3 else None
 
     def fits(n):  # before the arrays are read: the per-particle memory of n particles
         check_memory(scene, n, W, H, math.inf, math.inf, "particles.generate.file")
@@ -423,15 +555,16 @@ def _from_file(scene: Scene) -> Bed:
     try:
         is_run = False
         if path.lower().endswith((".h5", ".hdf5")):
-            x, r, T, is_run = _read_h5(path, fits)
+            x, r, T, is_run = _read_h5(path, fits, dim)
         else:
-            x, r, T = _read_csv(path)
+            x, r, T = _read_csv(path, dim)
     except (OSError, ValueError, KeyError) as e:
         raise SceneError([f"{key}: {e}"]) from None
     x, r = np.asarray(x, float), np.asarray(r, float).reshape(-1)
-    if x.ndim != 2 or x.shape[1] != 2 or len(x) != len(r) or len(r) == 0 or \
+    if x.ndim != 2 or x.shape[1] != dim or len(x) != len(r) or len(r) == 0 or \
             (T is not None and np.asarray(T).reshape(-1).shape != r.shape):
-        raise SceneError([f"{key}: expected x of shape (N, 2) (or x and y of length N), r and "
+        raise SceneError([f"{key}: expected x of shape (N, {dim}) (or x, y"
+                          f"{', z' if dim == 3 else ''} of length N) for dimension = {dim}, r and "
                           f"optional T of length N >= 1; got x {x.shape}, r {r.shape}"
                           + ("" if T is None else f", T {np.asarray(T).shape}")])
     if T is None:
@@ -442,16 +575,18 @@ def _from_file(scene: Scene) -> Bed:
         i = int(np.flatnonzero(bad)[0])
         raise SceneError([f"{key}: row {i}: non-finite or non-positive value (x={x[i].tolist()}, "
                           f"r={r[i]}, T={T[i]}); expected finite x, y and r > 0, T > 0 K"])
-    return Bed(x, r, T, W, H), is_run
+    return Bed(x, r, T, W, H, D), is_run
 
 
 CSV_HEADER = "x,y,r[,T]"
+CSV_HEADER_3D = "x,y,z,r[,T]"
 
 
-def _read_csv(path):
-    """(x (N, 2), r, T or None) of a CSV with the header x,y,r[,T] (any order and case; a
-    UTF-8 byte-order mark is skipped; blank lines are ignored). ValueError names the line and
-    the column of a bad value."""
+def _read_csv(path, dim: int = 2):
+    """(x (N, dim), r, T or None) of a CSV with the header x,y,r[,T] (3-D: x,y,z,r[,T]; any
+    order and case; a UTF-8 byte-order mark is skipped; blank lines are ignored). ValueError
+    names the line and the column of a bad value."""
+    CSV_HEADER = globals()["CSV_HEADER"] if dim == 2 else CSV_HEADER_3D  # noqa: N806
     try:
         with open(path, newline="", encoding="utf-8-sig") as fh:
             reader = csv.reader(fh)
@@ -469,10 +604,11 @@ def _read_csv(path):
     if not rows:
         raise ValueError(f"empty file; expected a header {CSV_HEADER} and one row per particle")
     head = [h.strip().lower() for h in rows[0]]
-    for need in ("x", "y", "r"):
+    for need in ("x", "y", "r") + (("z",) if dim == 3 else ()):
         if need not in head:
-            raise ValueError(f"header {rows[0]} lacks column {need!r}; expected {CSV_HEADER}")
-    cols = [c for c in ("x", "y", "r", "t") if c in head]
+            raise ValueError(f"header {rows[0]} lacks column {need!r}; expected {CSV_HEADER}"
+                             + (" (dimension = 3 needs z)" if need == "z" else ""))
+    cols = [c for c in ("x", "y", "z", "r", "t") if c in head and (c != "z" or dim == 3)]
     for c in cols:
         if head.count(c) > 1:
             raise ValueError(f"header {rows[0]} has column {c!r} {head.count(c)} times; "
@@ -499,7 +635,7 @@ def _read_csv(path):
         raise ValueError("no particle rows after the header")
     a = np.array(data, dtype=float)
     get = {c: a[:, k] for k, c in enumerate(cols)}
-    x = np.stack([get["x"], get["y"]], axis=1)
+    x = np.stack([get["x"], get["y"]] + ([get["z"]] if dim == 3 else []), axis=1)
     return x, get["r"], get.get("t")
 
 
@@ -521,7 +657,7 @@ def _dataset(group, name: str, prefix: str = ""):
     return obj
 
 
-def _read_h5(path, fits=None):
+def _read_h5(path, fits=None, dim: int = 2):
     """(x (N, 2), r, T or None, is_run) of an HDF5 file: datasets x, y, r[, T] (or x of shape
     (N, 2)), or a tpd run file's last frame. Shapes and types are checked before reading;
     ``fits(N)`` is called before the arrays are read (e.g. :func:`check_memory`)."""
@@ -545,29 +681,33 @@ def _read_h5(path, fits=None):
             ds = {"x": _dataset(fr, "x", pre), "r": _dataset(f, "particles/r"),
                   "T": _dataset(fr, "T", pre)}
             n = ds["r"].shape[0] if ds["r"].ndim == 1 else -1
-            want = {"x": (n, 2), "r": (n,), "T": (n,)}
+            want = {"x": (n, dim), "r": (n,), "T": (n,)}
             full = {"x": pre + "x", "r": "particles/r", "T": pre + "T"}
             is_run = True
         else:
             ds = {k: _dataset(f, k) for k in ("x", "r")}
             if ds["x"].ndim == 1:
                 ds["y"] = _dataset(f, "y")
+                if dim == 3:
+                    ds["z"] = _dataset(f, "z")
             if "T" in f:
                 ds["T"] = _dataset(f, "T")
             n = ds["r"].shape[0] if ds["r"].ndim == 1 else -1
-            want = {"x": (n,) if "y" in ds else (n, 2), "y": (n,), "r": (n,), "T": (n,)}
+            want = {"x": (n,) if "y" in ds else (n, dim), "y": (n,), "z": (n,), "r": (n,),
+                    "T": (n,)}
             full = {k: k for k in ds}
             is_run = False
         for k, d in ds.items():
             if d.shape != want[k] or n < 1:
                 shapes = ", ".join(f"{full[j]} {e.shape}" for j, e in ds.items())
                 raise ValueError(f"dataset {full[k]!r} has shape {d.shape}; expected "
-                                 f"{'(N, 2)' if want[k][1:] else '(N,)'} with N >= 1 "
+                                 f"{f'(N, {dim})' if want[k][1:] else '(N,)'} with N >= 1 "
                                  f"particles, the length of r (got {shapes})")
         if fits is not None:
             fits(n)
         arr = {k: np.asarray(d[()], dtype=float) for k, d in ds.items()}
-    x = arr["x"] if arr["x"].ndim == 2 else np.stack([arr["x"], arr["y"]], axis=1)
+    x = arr["x"] if arr["x"].ndim == 2 else \
+        np.stack([arr["x"], arr["y"]] + ([arr["z"]] if dim == 3 else []), axis=1)
     return x, arr["r"], arr.get("T"), is_run
 
 
@@ -605,15 +745,18 @@ def find_pairs(x: np.ndarray, r: np.ndarray, margin: float = 0.0):
 
 
 def wall_overlaps(x: np.ndarray, r: np.ndarray, walls) -> np.ndarray:
-    """(N, 4) overlap (m) of each particle with the left, right, bottom and top wall at
-    walls = (x_left, x_right, y_bottom, y_top) (m); negative values are gaps."""
-    return r[:, None] - np.stack([x[:, 0] - walls[0], walls[1] - x[:, 0], x[:, 1] - walls[2],
-                                  walls[3] - x[:, 1]], axis=1)
+    """(N, 2 dim) overlap (m) of each particle with each wall at walls = (low_0, high_0,
+    low_1, high_1, ...) (m), e.g. (x_left, x_right, y_bottom, y_top) in 2-D; negative values
+    are gaps."""
+    cols = []
+    for a in range(x.shape[1]):
+        cols += [x[:, a] - walls[2 * a], walls[2 * a + 1] - x[:, a]]
+    return r[:, None] - np.stack(cols, axis=1)
 
 
 def pair_overlaps(x: np.ndarray, r: np.ndarray, i, j) -> np.ndarray:
     """Overlap r_i + r_j - |x_i - x_j| (m) of the pairs (i, j); negative values are gaps."""
-    return r[i] + r[j] - np.hypot(*(x[i] - x[j]).T)
+    return r[i] + r[j] - np.linalg.norm(x[i] - x[j], axis=1)
 
 
 def check_packing(bed: Bed, source: str, tol: float = 1e-9,
@@ -628,16 +771,18 @@ def check_packing(bed: Bed, source: str, tol: float = 1e-9,
     x, r = bed.x, bed.r
     problems = []
     lim = (keep_up_to if keep_up_to is not None else 0.0) * r + tol * r
-    depth = wall_overlaps(x, r, (0.0, bed.width, 0.0, bed.height))  # left, right, bottom, top
+    depth = wall_overlaps(x, r, bed.walls)                       # one column per wall
     into = depth - lim[:, None]                                  # > 0: too far into a wall
     out = (into > 0).any(axis=1)
     how = "beyond the allowed overlap" if keep_up_to is not None else "outside the box"
     for i in np.flatnonzero(out)[:5]:
         w = int(np.argmax(into[i]))
-        problems.append(f"{source}: particle {i} at ({x[i, 0]:.9g}, {x[i, 1]:.9g}) m with "
+        names = wall_names(bed.dim)
+        at = ", ".join(f"{v:.9g}" for v in x[i])
+        box = " x ".join(f"0..{e:.6g}" for e in bed.extent)
+        problems.append(f"{source}: particle {i} at ({at}) m with "
                         f"r = {r[i]:.6g} m reaches {depth[i, w]:.3g} m into the "
-                        f"{('left', 'right', 'bottom', 'top')[w]} wall ({how}; box 0..{bed.width:.6g}"
-                        f" x 0..{bed.height:.6g} m)")
+                        f"{names[w]} wall ({how}; box {box} m)")
     if out.sum() > 5:
         problems.append(f"{source}: {int(out.sum()) - 5} more particles {how}")
     i, j = find_pairs(x, r, margin=-tol * float(r.min()) if len(r) else 0.0)
@@ -648,7 +793,7 @@ def check_packing(bed: Bed, source: str, tol: float = 1e-9,
               if keep_up_to is not None else "expected no overlap (a compressed state such as a "
               "restart needs particles.generate.overlaps = 'keep')")
     for a, b in list(zip(i, j))[:5]:
-        d = float(np.hypot(*(x[a] - x[b])))
+        d = float(np.linalg.norm(x[a] - x[b]))
         problems.append(f"{source}: particles {a} and {b} overlap by "
                         f"{r[a] + r[b] - d:.3g} m in the initial packing (distance {d:.6g} m, "
                         f"radii {r[a]:.6g} and {r[b]:.6g} m); {expect}")

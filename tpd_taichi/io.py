@@ -54,6 +54,12 @@ SERIES_FIELDS = {"time": (), "stage": (), "step": (), "ke": (), "heat_stored": (
                  "wall_energy": (4,)}
 
 
+def series_fields(dim: int = 2) -> dict:
+    """The /series datasets and their row shapes for a box in dim dimensions (2 dim walls)."""
+    nw = 2 * dim
+    return dict(SERIES_FIELDS, wall_force=(nw, dim), wall_q=(nw,), wall_energy=(nw,))
+
+
 class RunWriteError(OSError):
     """The run file could not be written (disk full, quota, I/O error). The message names the
     file and the error; what was flushed before stays readable."""
@@ -125,8 +131,10 @@ class RunWriter:
     MARGIN_BYTES = 256 << 10  # free space a write must leave (HDF5 metadata, object headers)
 
     def __init__(self, path: str | Path, force: bool = False,
-                 resume_from: str | Path | None = None):
+                 resume_from: str | Path | None = None, dim: int = 2):
         self.path = Path(path)
+        self.dim = dim
+        self.fields = series_fields(dim)
         self.part = part_path(self.path)
         self._reserve_path = self.path.with_name(self.path.name + ".reserve")
         self._lock: Path | None = None
@@ -248,12 +256,14 @@ class RunWriter:
             self.f.attrs["format"] = FORMAT
             self.f.attrs["status"] = "running"
             self.f.attrs["created"] = _dt.datetime.now().isoformat(timespec="seconds")
-            self.f.attrs["wall_names"] = "left right bottom top"
+            from .scene import wall_names
+
+            self.f.attrs["wall_names"] = " ".join(wall_names(self.dim))
             self.frames = self.f.create_group("frames")
             self.stages = self.f.create_group("stages")
             self.checks = self.f.create_group("checks")
             self.series = self.f.create_group("series")
-            for name, shape in SERIES_FIELDS.items():
+            for name, shape in self.fields.items():
                 self.series.create_dataset(name, shape=(0, *shape), maxshape=(None, *shape),
                                            dtype=np.int64 if name in ("stage", "step")
                                            else np.float64, chunks=(1024, *shape))
@@ -296,7 +306,7 @@ class RunWriter:
             return
         with self._writing("the time series", 200 * len(self._rows)):
             n = len(self._rows)
-            for name in SERIES_FIELDS:
+            for name in self.fields:
                 ds = self.series[name]
                 old = ds.shape[0]
                 ds.resize(old + n, axis=0)
@@ -371,7 +381,7 @@ class RunWriter:
             for name in list(self.frames):
                 if int(name) >= nframes:
                     del self.frames[name]
-            for name in SERIES_FIELDS:
+            for name in self.fields:
                 self.series[name].resize(series_length, axis=0)
             for name in list(self.stages):
                 if name not in stages:

@@ -27,7 +27,14 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
 
 G_STANDARD = 9.80665  # m/s^2, converts a load in kg to N
 
-WALL_NAMES = ("left", "right", "bottom", "top")
+WALL_NAMES = ("left", "right", "bottom", "top")            # a 2-D box
+WALL_NAMES_3D = ("left", "right", "front", "back", "bottom", "top")
+
+
+def wall_names(dim: int) -> tuple:
+    """The walls of a box in dim dimensions, in engine order: low and high along each axis
+    (x: left, right; y in 3-D: front, back; the vertical: bottom, top)."""
+    return WALL_NAMES if dim == 2 else WALL_NAMES_3D
 
 #: Handbook 304 stainless steel at room temperature (see shared physics notes, section 6).
 #: friction and restitution are typical values for steel on steel, not measured for the paper.
@@ -84,7 +91,8 @@ MATERIAL_KEYS = {
 
 PARTICLE_KEYS = {
     "material": Key("str", "name of a [materials] entry"),
-    "length": _f("cylinder length L (dimension 2: mass rho pi r^2 L)", _REQUIRED, "m", gt=0),
+    "length": _f("cylinder length L (dimension 2: mass rho pi r^2 L; required there); not used "
+                 "in 3-D (spheres: mass rho 4/3 pi r^3)", None, "m", gt=0),
     "radius": _f("mean particle radius (ignored for generate.kind = 'file')", None, "m", gt=0),
     "radius_spread": _f("relative half-width of a uniform radius distribution: r in "
                         "radius*(1 +- spread)", 0.0, "-", ge=0, le=0.9),
@@ -93,9 +101,13 @@ PARTICLE_KEYS = {
 }
 
 GENERATE_KEYS = {
-    "kind": Key("str", "how particles are placed", "hex", choices=("hex", "random", "file")),
-    "nx": Key("int", "hex: particles per row", None, ge=1),
-    "ny": Key("int", "hex: number of rows", None, ge=1),
+    "kind": Key("str", "how particles are placed: hex = a hexagonal lattice of disks (2-D); "
+                "fcc / hcp = close-packed layers of spheres stacked ABC / ABAB (3-D); random = "
+                "random sequential addition; file = read them", "hex",
+                choices=("hex", "fcc", "hcp", "random", "file")),
+    "nx": Key("int", "hex, fcc, hcp: particles per row (along x)", None, ge=1),
+    "ny": Key("int", "hex: number of rows; fcc, hcp: rows per layer (along y)", None, ge=1),
+    "nz": Key("int", "fcc, hcp: number of layers (along the vertical z)", None, ge=1),
     "spacing": _f("hex: centre spacing in units of the largest diameter", 1.01, "-", ge=1.0),
     "jitter": _f("hex: random position jitter, fraction of the free gap", 0.5, "-", ge=0, le=1),
     "count": Key("int", "random: number of particles", None, ge=1),
@@ -111,9 +123,11 @@ GENERATE_KEYS = {
 }
 
 BOX_KEYS = {
-    "width": _f("inner width (x from 0 to width); default: fits a hex lattice", None, "m", gt=0),
-    "height": _f("inner height (y from 0 to height); default: fits a hex lattice with room "
-                 "above", None, "m", gt=0),
+    "width": _f("inner width (x from 0 to width); default: fits the lattice", None, "m", gt=0),
+    "depth": _f("3-D only: inner depth (y from 0 to depth); default: fits the lattice", None, "m",
+                gt=0),
+    "height": _f("inner height along the vertical (y in 2-D, z in 3-D, from 0 to height); "
+                 "default: fits the lattice with room above", None, "m", gt=0),
 }
 
 WALL_KEYS = {
@@ -234,10 +248,13 @@ OUTPUT_KEYS = {
 
 TOP_KEYS = {
     "name": Key("str", "scene name (default: the file stem)", None),
-    "dimension": Key("int", "2 = a monolayer of cylinders (only 2 is implemented)", 2,
-                     choices=(2,)),
+    "dimension": Key("int", "2 = a monolayer of cylinders (x, y; walls left, right, bottom, "
+                     "top); 3 = spheres (x, y, z; walls left, right, front, back, bottom, top)",
+                     2,
+                     choices=(2, 3)),
     "seed": Key("int", "random seed for generation", 0, ge=0),
-    "gravity": Key("float", "gravitational acceleration, acting along -y", G_STANDARD,
+    "gravity": Key("float", "gravitational acceleration, acting down the vertical (the last "
+                   "axis: -y in 2-D, -z in 3-D)", G_STANDARD,
                    "m/s^2", ge=0),
 }
 
@@ -280,6 +297,7 @@ class Generate:
     kind: str
     nx: int | None
     ny: int | None
+    nz: int | None
     spacing: float
     jitter: float
     count: int | None
@@ -291,7 +309,7 @@ class Generate:
 @dataclass(frozen=True)
 class Particles:
     material: str
-    length: float
+    length: float | None  # m; 2-D only
     radius: float | None
     radius_spread: float
     initial_temperature: float
@@ -376,7 +394,7 @@ class Scene:
         d = _strip_none(copy.deepcopy(self.resolved))
         for dotted, value in changes.items():
             set_dotted(d, dotted, value)
-        for w in WALL_NAMES:  # a new load in one unit replaces the other
+        for w in WALL_NAMES_3D:  # a new load in one unit replaces the other
             for new, old in (("load_kg", "load_N"), ("load_N", "load_kg")):
                 if f"walls.{w}.{new}" in changes and old in d.get("walls", {}).get(w, {}):
                     d["walls"][w].pop(old)
@@ -647,15 +665,30 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
     if pm is not None and pm not in raw_mats:
         ck.err("particles.material", f"got {_show(pm)}; expected one of the [materials] names "
                f"({mat_list})")
+    dim = top["dimension"] if top["dimension"] in (2, 3) else 2
+    if dim == 2 and _absent(praw, "length"):
+        ck.err("particles.length", "missing; expected a number in m > 0: the cylinder length "
+               "(dimension = 2 is a monolayer of cylinders)")
+    if dim == 3 and not _absent(praw, "length"):
+        ck.err("particles.length", "not used for dimension = 3 (spheres have no length); "
+               "remove it")
     kind = gvals.get("kind")
-    if kind == "hex":
-        for k in ("nx", "ny"):
+    if kind == "hex" and dim == 3:
+        ck.err("particles.generate.kind", "got 'hex', the 2-D lattice; expected 'fcc' or 'hcp' "
+               "(close-packed layers of spheres), 'random' or 'file' for dimension = 3")
+    if kind in ("fcc", "hcp") and dim == 2:
+        ck.err("particles.generate.kind", f"got {kind!r}, a 3-D lattice of spheres; expected "
+               "'hex', 'random' or 'file' for dimension = 2 (or set dimension = 3)")
+    if kind in ("hex", "fcc", "hcp"):
+        for k in ("nx", "ny") + (("nz",) if kind != "hex" else ()):
             if _absent(graw, k):
                 ck.err(f"particles.generate.{k}", "missing; expected an integer >= 1 for "
-                       "kind = 'hex'")
+                       f"kind = {kind!r}")
+    if not _absent(graw, "nz") and kind not in ("fcc", "hcp"):
+        ck.err("particles.generate.nz", "only used with kind = 'fcc' or 'hcp' (3-D layers)")
     if kind == "random" and _absent(graw, "count"):
         ck.err("particles.generate.count", "missing; expected an integer >= 1 for kind = 'random'")
-    if kind in ("hex", "random") and _absent(praw, "radius"):
+    if kind in ("hex", "fcc", "hcp", "random") and _absent(praw, "radius"):
         ck.err("particles.radius", f"missing; expected a number in m > 0 for generate.kind = "
                f"{kind!r}")
     if kind == "file":
@@ -676,23 +709,29 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
     if kind == "random" and fh is not None and bh is not None and fh > bh:
         ck.err("particles.generate.fill_height", f"got {fh!r}; expected <= box.height = {bh!r} "
                "m (the fill region lies inside the box)")
+    if dim == 2 and not _absent(d.get("box"), "depth"):
+        ck.err("box.depth", "only used for dimension = 3 (a 2-D box is width x height)")
     if kind in ("random", "file"):
-        for k in ("width", "height"):
+        for k in ("width", "height") + (("depth",) if dim == 3 else ()):
             if _absent(d.get("box"), k):
                 ck.err(f"box.{k}", f"missing; expected a number in m > 0 (required for "
                        f"generate.kind = {kind!r})")
 
     # walls
+    names = wall_names(dim)
     wraw = d.get("walls", {})
     if not isinstance(wraw, dict):
-        ck.err("walls", f"expected a table with {', '.join(WALL_NAMES)}, got {_show(wraw)}")
+        ck.err("walls", f"expected a table with {', '.join(names)}, got {_show(wraw)}")
         wraw = {}
     for wn in wraw:
-        if wn not in WALL_NAMES:
-            ck.unknown("walls", wn, WALL_NAMES)
+        if dim == 2 and wn in ("front", "back"):
+            ck.err(f"walls.{wn}", "the front and back walls exist only in a 3-D box "
+                   "(dimension = 3); a 2-D box has left, right, bottom and top")
+        elif wn not in names:
+            ck.unknown("walls", wn, names)
     walls: dict[str, Wall] = {}
     resolved_walls = {}
-    for wn in WALL_NAMES:
+    for wn in names:
         wp = f"walls.{wn}"
         wv = ck.table(wp, wraw.get(wn), WALL_KEYS)
         if wv["material"] is None:
@@ -722,6 +761,13 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
                          material=wv["material"])
 
     cvals = ck.table("contact", d.get("contact"), CONTACT_KEYS)
+    if dim == 3:
+        for k in ("normal", "conductance"):
+            if cvals.get(k) == "line":
+                ck.err(f"contact.{k}", "got 'line': the line contact is the law of parallel "
+                       "cylinders (a 2-D monolayer); spheres touch at a point: expected "
+                       + ("'hertz'" if k == "normal" else "'radius' or 'power'")
+                       + " for dimension = 3")
     if cvals["conductance"] == "power":
         for k in ("power_C", "power_N"):
             if _absent(d.get("contact"), k):

@@ -35,7 +35,7 @@ from .builder import build_bed, pair_overlaps, wall_overlaps
 from .contact import (damping_coefficient, effective_modulus, effective_shear_modulus,
                       linear_damping)
 from .conduction import pair_conductivity
-from .scene import WALL_NAMES, Scene, SceneError
+from .scene import Scene, SceneError, wall_names
 from .timescales import rayleigh_time
 
 
@@ -133,10 +133,17 @@ class Simulation:
         mats = [sc.materials[n] for n in names]
         pm = names.index(sc.particles.material)
         n = len(bed.r)
-        L = sc.particles.length
         mat_p = sc.materials[sc.particles.material]
-        self.mass = mat_p.density * math.pi * bed.r ** 2 * L          # kg, rho pi r^2 L
-        self.inertia = 0.5 * self.mass * bed.r ** 2                     # kg m^2, solid cylinder
+        self.dim = sc.dimension
+        self.wall_names = wall_names(self.dim)
+        self.top = 2 * self.dim - 1     # the top wall's index (the piston)
+        if self.dim == 2:
+            L = sc.particles.length
+            self.mass = mat_p.density * math.pi * bed.r ** 2 * L        # kg, rho pi r^2 L
+            self.inertia = 0.5 * self.mass * bed.r ** 2                 # kg m^2, solid cylinder
+        else:
+            self.mass = mat_p.density * 4.0 / 3.0 * math.pi * bed.r ** 3  # kg, sphere
+            self.inertia = 0.4 * self.mass * bed.r ** 2                 # kg m^2, solid sphere
         self.heat_capacity = self.mass * mat_p.heat_capacity            # J/K
         self.mat = np.full(n, pm, np.int32)
         M = len(mats)
@@ -144,8 +151,8 @@ class Simulation:
         for a, ma in enumerate(mats):
             for b, mb in enumerate(mats):
                 self._fill(pair, (a, b), ma, mb)
-        wall = {k: np.zeros((4, M)) for k in ("E", "Er", "As", "G", "mu", "c", "kh")}
-        for w, wn in enumerate(WALL_NAMES):
+        wall = {k: np.zeros((2 * self.dim, M)) for k in ("E", "Er", "As", "G", "mu", "c", "kh")}
+        for w, wn in enumerate(self.wall_names):
             mw = sc.materials[sc.walls[wn].material]
             for a, ma in enumerate(mats):
                 self._fill(wall, (w, a), ma, mw)
@@ -164,7 +171,7 @@ class Simulation:
         self.n = n
         self._set_bounds(bed.T if n else np.array([sc.particles.initial_temperature]))
         self.weight = float(self.mass.sum() * sc.gravity)
-        wt = np.array([sc.walls[w].temperature or 0.0 for w in WALL_NAMES])
+        wt = np.array([sc.walls[w].temperature or 0.0 for w in self.wall_names])
         self.engine.wall_T.from_numpy(wt)
         if threads == 1:
             self.engine.parallel = self.engine.frozen_parallel = False
@@ -177,9 +184,10 @@ class Simulation:
         sc, c = self.scene, self.scene.contact
         return Engine(x=bed.x, r=bed.r, T=bed.T, mass=self.mass, inertia=self.inertia,
                       heat_cap=self.heat_capacity, mat=self.mat, pair=pair, wall=wall,
-                      width=bed.width, height=bed.height, gravity=sc.gravity,
+                      width=bed.width, height=bed.height, depth=bed.depth, dim=self.dim,
+                      gravity=sc.gravity,
                       friction=self.friction, normal=c["normal"],
-                      conductance=c["conductance"], length=sc.particles.length,
+                      conductance=c["conductance"], length=sc.particles.length or 1.0,
                       power_C=c["power_C"] or 0.0, power_N=c["power_N"] or 1.0,
                       skin=skin, capacity=sc.neighbors["capacity"],
                       max_overlap=c["max_overlap"],
@@ -189,7 +197,7 @@ class Simulation:
         """Bounds of the maximum principle: no temperature may leave [min, max] of the initial
         and fixed wall temperatures (conduction creates no extremes)."""
         sc = self.scene
-        fixed = [sc.walls[w].temperature for w in WALL_NAMES if sc.walls[w].thermal == "fixed"]
+        fixed = [sc.walls[w].temperature for w in self.wall_names if sc.walls[w].thermal == "fixed"]
         self.T_bounds = (min([float(T0.min()), *fixed]), max([float(T0.max()), *fixed]))
 
     def _fill(self, tab, idx, ma, mb) -> None:
@@ -212,7 +220,7 @@ class Simulation:
         from .io import RunWriter
 
         check_disk(self.scene, self.bed, path.parent)  # the whole run file must fit
-        w = RunWriter(path, force=force)
+        w = RunWriter(path, force=force, dim=self.dim)
         try:
             self._write_header(w)
         except BaseException:
@@ -250,17 +258,21 @@ class Simulation:
         self.callbacks.append(callback)
 
     def particles(self) -> dict:
-        """Particle state: x (N,2) m, v (N,2) m/s, omega (N,) rad/s, r (N,) m, m (N,) kg, T (N,) K."""
+        """Particle state: x (N, dim) m, v (N, dim) m/s, omega (N,) rad/s in 2-D or (N, 3) in
+        3-D, r (N,) m, m (N,) kg, T (N,) K."""
         e = self.engine
         return dict(x=e.x.to_numpy(), v=e.v.to_numpy(), omega=e.omega.to_numpy(),
                     r=self.bed.r.copy(), m=self.mass.copy(), T=e.T.to_numpy())
 
     def set_state(self, x=None, v=None, omega=None, T=None) -> None:
-        """Overwrite particle state (scripted experiments, tests): x (N,2) m, v (N,2) m/s,
-        omega (N,) rad/s, T (N,) K. Forces are recomputed before the next step."""
+        """Overwrite particle state (scripted experiments, tests): x (N, dim) m, v (N, dim) m/s,
+        omega (N,) rad/s in 2-D or (N, 3) in 3-D, T (N,) K. Forces are recomputed before the
+        next step."""
         e = self.engine
-        for arr, fld, shape in ((x, e.x, (self.n, 2)), (v, e.v, (self.n, 2)),
-                                (omega, e.omega, (self.n,)), (T, e.T, (self.n,))):
+        D = self.dim
+        for arr, fld, shape in ((x, e.x, (self.n, D)), (v, e.v, (self.n, D)),
+                                (omega, e.omega, (self.n,) if D == 2 else (self.n, 3)),
+                                (T, e.T, (self.n,))):
             if arr is not None:
                 a = np.asarray(arr, np.float64)
                 if a.shape != shape:
@@ -279,23 +291,26 @@ class Simulation:
         self._mode = None
 
     def contacts(self) -> dict:
-        """Touching pairs, each once: i, j, fn (N), ft (N), a (m), H (W/K), q (W, j into i)."""
+        """Touching pairs, each once (i < j): i, j, fn (N, elastic), fd (N, dashpot), ft (N,
+        tangential: along t in 2-D, a vector in 3-D), xi (m, spring), a (m), H (W/K), q (W, j into
+        i); see :meth:`tpd_taichi.engine.Engine.contacts` for the definitions."""
         return self.engine.contacts()
 
     def wall_contacts(self) -> dict:
-        """Particle-wall contacts: i, wall (0 left .. 3 top), fn (N), a (m), H (W/K), q (W)."""
+        """Particle-wall contacts: i, wall (index into :attr:`wall_names`), fn, fd, ft (N), xi
+        (m), a (m), H (W/K), q (W, from the wall into the particle)."""
         return self.engine.wall_contacts(self.engine.wall_T.to_numpy(),
                                          self.engine.wall_on.to_numpy().astype(bool))
 
     def walls(self) -> dict:
-        """Walls: names, position (x of left/right, y of bottom/top, m), force on the bed (4,2)
-        N, temperature (K, NaN when insulated), active (bool), heat_flow (W into the bed),
+        """Walls: names (2-D: left, right, bottom, top; 3-D: left, right, front, back, bottom,
+        top), position (m, along each wall's axis), force on the bed (2 dim, dim) N, temperature (K, NaN when insulated), active (bool), heat_flow (W into the bed),
         heat_energy (J since the start)."""
         e = self.engine
         T = e.wall_T.to_numpy().copy()
-        insulated = np.array([self.scene.walls[w].thermal == "insulated" for w in WALL_NAMES])
+        insulated = np.array([self.scene.walls[w].thermal == "insulated" for w in self.wall_names])
         T[insulated] = np.nan
-        return dict(names=WALL_NAMES, position=e.wall_pos.to_numpy(),
+        return dict(names=self.wall_names, position=e.wall_pos.to_numpy(),
                     force=e.wall_force.to_numpy(), temperature=T,
                     active=e.wall_on.to_numpy().astype(bool),
                     heat_flow=e.frozen_wall_flow() if self._mode == ("frozen",) else e.wall_q.to_numpy(),
@@ -470,7 +485,7 @@ class Simulation:
                   progress=progress)
         sim._restore(state, meta)
         target = Path(output) if output is not None else final
-        sim._writer = RunWriter(target, force=force, resume_from=src)
+        sim._writer = RunWriter(target, force=force, resume_from=src, dim=scene.dimension)
         sim._writer.truncate(meta["nframes"], meta["series_length"], list(meta["stage_log"]))
         sim.output = target
         sim._resume = meta
@@ -504,10 +519,10 @@ class Simulation:
             e.piston_on[None] = 0
             e.v_top[None] = 0.0
             if top.mechanics == "piston":  # park the piston at the top of the box
-                e.wall_pos[3] = self.bed.height
+                e.wall_pos[self.top] = self.bed.height
         else:
             x, r = e.x.to_numpy(), self.bed.r
-            e.wall_pos[3] = float(np.max(x[:, 1] + r))
+            e.wall_pos[self.top] = float(np.max(x[:, -1] + r))
             e.v_top[None] = 0.0
             e.piston_target[None] = top.load
             e.piston_vmax[None] = top.max_speed
@@ -534,7 +549,7 @@ class Simulation:
             ke_mean = row["ke"] / self.n
             wf = row["wall_force"]
             carried = self.weight + (top.load or 0.0) * (st.kind == "load")
-            balance = abs(wf[:, 1].sum() - self.weight) / max(carried, 1e-300)
+            balance = abs(wf[:, -1].sum() - self.weight) / max(carried, 1e-300)
             ok = ke_mean < thr and (carried == 0 or balance < st.tolerance)
             if st.kind == "load":
                 err = abs(row["piston_force"] - top.load) / top.load
@@ -605,7 +620,7 @@ class Simulation:
         clock) of each fixed-temperature wall (negative: already due)."""
         h0 = self._base.get("heat_time0", self.heat_time)
         return [(w, self.scene.walls[wn].on_at - h0)
-                for w, wn in enumerate(WALL_NAMES) if self.scene.walls[wn].thermal == "fixed"]
+                for w, wn in enumerate(self.wall_names) if self.scene.walls[wn].thermal == "fixed"]
 
     def _heat_plan(self, st, dt):
         """(nsteps, dt, frame steps, {step: walls switching on}) for a heat stage of step dt."""
@@ -672,7 +687,7 @@ class Simulation:
         if resume is not None and getattr(self, "_frozen_passes", None) is not None:
             e.network.passes[None] = self._frozen_passes
         sumH = np.bincount(owner, weights=net["H"], minlength=self.n)
-        fixed = np.array([self.scene.walls[w].thermal == "fixed" for w in WALL_NAMES])
+        fixed = np.array([self.scene.walls[w].thermal == "fixed" for w in self.wall_names])
         wH_fixed = net["wall_H"][:, fixed]
         sumH = sumH + wH_fixed.sum(axis=1)
         C = self.heat_capacity
@@ -733,7 +748,7 @@ class Simulation:
             i, what = int(owner[k]), f"particles {owner[k]} and {j[k]} overlap by {d[k]:.3g} m"
         else:
             i, w = map(int, wbad[0])
-            what = f"particle {i} reaches {wd[i, w]:.3g} m into the {WALL_NAMES[w]} wall"
+            what = f"particle {i} reaches {wd[i, w]:.3g} m into the {self.wall_names[w]} wall"
         raise SimulationError(f"{what}, beyond contact.max_overlap = {lim:g} of the radius "
                               f"({len(bad)} pairs, {len(wbad)} wall contacts): the frozen "
                               "network would conduct through a blown-up contact", self.steps,
@@ -909,7 +924,7 @@ class Simulation:
         wf = e.wall_force.to_numpy()
         row = dict(time=self.time, stage=self.stage_index, step=self.steps,
                    ke=self.kinetic_energy(), heat_stored=math.fsum(self.heat_capacity * T),
-                   piston_y=float(e.wall_pos[3]), piston_force=float(-wf[3, 1]),
+                   piston_y=float(e.wall_pos[self.top]), piston_force=float(-wf[self.top, -1]),
                    wall_force=wf,
                    wall_q=e.frozen_wall_flow() if self._mode == ("frozen",) else e.wall_q.to_numpy(),
                    wall_energy=e.wall_energy.to_numpy())
