@@ -67,28 +67,32 @@ def make_scene(overrides: dict | None = None, **kw) -> dict:
 
 
 def write_particles(path: Path, x, r, T=None) -> Path:
-    """Write a particle CSV (header x,y,r[,T])."""
+    """Write a particle CSV (header x,y,r[,T], or x,y,z,r[,T] for (N, 3) positions)."""
     x = np.asarray(x, float)
     r = np.asarray(r, float)
+    cols = "x,y,z" if x.shape[1] == 3 else "x,y"
     with open(path, "w") as fh:
-        fh.write("x,y,r,T\n" if T is not None else "x,y,r\n")
+        fh.write(f"{cols},r,T\n" if T is not None else f"{cols},r\n")
         for k in range(len(r)):
-            row = [x[k, 0], x[k, 1], r[k]] + ([T[k]] if T is not None else [])
+            row = list(x[k]) + [r[k]] + ([T[k]] if T is not None else [])
             fh.write(",".join(repr(float(v)) for v in row) + "\n")
     return path
 
 
 def particle_scene(tmp_path: Path, x, r, T=None, width=0.05, height=0.05, material=None,
-                   walls=None, stages=None, gravity=0.0, **overrides) -> dict:
-    """A scene dict with explicit particles (CSV in tmp_path), insulated walls by default."""
+                   walls=None, stages=None, gravity=0.0, depth=0.05, **overrides) -> dict:
+    """A scene dict with explicit particles (CSV in tmp_path), insulated walls by default.
+    Positions of shape (N, 3) make a 3-D scene of spheres (box width x depth x height)."""
     f = write_particles(Path(tmp_path) / "particles.csv", x, r, T)
+    dim = np.asarray(x).shape[1]
     d = {
         "name": "explicit",
+        "dimension": dim,
         "gravity": gravity,
         "materials": {"steel": dict(material or SS304)},
-        "particles": {"material": "steel", "length": L0,
+        "particles": {"material": "steel", **({"length": L0} if dim == 2 else {}),
                       "generate": {"kind": "file", "file": str(f)}},
-        "box": {"width": width, "height": height},
+        "box": {"width": width, "height": height, **({"depth": depth} if dim == 3 else {})},
         "walls": copy.deepcopy(walls or {}),
         "stages": copy.deepcopy(stages or [{"kind": "heat", "mechanics": "frozen",
                                             "duration": 1.0}]),
