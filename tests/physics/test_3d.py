@@ -299,3 +299,59 @@ def test_front_wall_in_2d_and_file_without_z(tmp_path):
     d["box"]["depth"] = BOX
     with pytest.raises(SceneError, match="lacks column 'z'"):
         simulation(d)
+
+
+# ------------------------------------------------------------------ frozen integrators
+NX3, NY3, NZ3 = 4, 4, 3
+T0_3, TW_3, DUR_3 = 300.0, 350.0, 1500.0
+
+
+def _cubic(scale):
+    """A simple-cubic lattice of spheres with 1 % radius scatter, centre spacing 2 R0 scale."""
+    rng = np.random.default_rng(3)
+    n = NX3 * NY3 * NZ3
+    r = R0 * (1 + 0.01 * rng.uniform(-1, 1, n))
+    q = np.arange(n)
+    s = 2 * R0 * scale
+    x = np.stack([2 * R0 + (q % NX3) * s, 2 * R0 + (q // NX3 % NY3) * s,
+                  R0 * scale + (q // (NX3 * NY3)) * s], axis=1)
+    return x, r
+
+
+def _frozen(tmp_path, stage):
+    x_free, r = _cubic(1.05)
+    d = particle_scene(tmp_path, x_free, r, np.full(len(r), T0_3), width=0.02, depth=0.02,
+                       height=0.02, walls={"bottom": {"thermal": "fixed", "temperature": TW_3}},
+                       stages=[{"kind": "heat", "mechanics": "frozen", "duration": DUR_3,
+                                "frames": 6, **stage}])
+    sim = simulation(d)
+    x, _ = _cubic(0.99)   # compressed: every neighbour pair and the bottom layer overlap
+    sim.set_state(x=x)
+    frames = []
+    sim.on_frame(lambda s, f: frames.append((s.heat_time, f["T"].copy())))
+    sim.run_stage("heat")
+    return sim, frames
+
+
+@pytest.mark.parametrize("stage, bound", [
+    ({"integrator": "euler"}, 2e-3),
+    ({"integrator": "rkl2", "dt_growth": 1.05}, 2e-3),
+    ({"integrator": "implicit_euler", "dt_growth": 1.02}, 2e-2),
+    ({"integrator": "crank_nicolson", "dt_growth": 1.05}, 2e-3),
+])
+def test_frozen_integrators_against_the_exact_solution_in_3d(tmp_path, stage, bound):
+    """Errors in units of the wall step against the eigen-decomposition oracle
+    (tpd_taichi.thermal.reference_solution, SciPy; no code shared with the integrators);
+    the bounds are those of the 2-D suite, which these 3-D errors stay within."""
+    from tpd_taichi.thermal import reference_solution
+
+    sim, frames = _frozen(tmp_path, stage)
+    net = sim.frozen_network
+    assert len(net["H"]) // 2 == 3 * NX3 * NY3 * NZ3 - NX3 * NY3 - NX3 * NZ3 - NY3 * NZ3
+    on = [False] * 4 + [True, False]
+    wall_T = [0.0] * 4 + [TW_3, 0.0]
+    ts = [t for t, _ in frames]
+    ref = reference_solution(net, sim.heat_capacity, np.full(sim.n, T0_3), on, wall_T, ts)
+    err = max(float(np.abs(T - R).max()) for (_, T), R in zip(frames, ref)) / (TW_3 - T0_3)
+    assert err < bound
+    assert float(np.max(ref[-1] - T0_3)) > 5.0   # the heat front got in

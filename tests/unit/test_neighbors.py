@@ -126,3 +126,65 @@ def test_brute_force_oracle_by_hand():
     r = np.ones(4)
     i, j = brute_force_pairs(x, r, 0.6)
     assert list(zip(i.tolist(), j.tolist())) == [(0, 1), (0, 2)]
+
+
+# ------------------------------------------------------------------ 3-D (spheres)
+W3, D3, H3 = 0.03, 0.025, 0.02
+
+
+def _configs_3d():
+    rng = np.random.default_rng(11)
+    out = {}
+    r = R_MEAN * (1 + 0.3 * rng.uniform(-1, 1, N))
+    out["uniform"] = (np.stack([rng.uniform(0, W3, N), rng.uniform(0, D3, N),
+                                rng.uniform(0, H3, N)], 1), r)
+    out["cluster"] = (np.stack([rng.uniform(0, W3 / 4, N), rng.uniform(0, D3 / 4, N),
+                                rng.uniform(0, H3 / 3, N)], 1), r)
+    # exactly on cell faces, edges and corners (cell edges are k * L / n per axis)
+    ext = (W3, D3, H3)
+    nc = [int(e // (2 * R_MAX + SKIN)) for e in ext]
+    planes = [np.arange(c + 1) * (e / c) for c, e in zip(nc, ext)]
+    pts = []
+    for q in range(N):
+        kind = q % 3   # 0: a corner, 1: on an edge (two coordinates on planes), 2: on a face
+        p = [rng.uniform(0, e) for e in ext]
+        axes = rng.permutation(3)[:3 - kind]
+        for a in axes:
+            p[a] = rng.choice(planes[a])
+        pts.append(p)
+    out["cell_faces"] = (np.array(pts), r)
+    return out
+
+
+CONFIGS_3D = _configs_3d()
+
+
+@pytest.fixture(scope="module")
+def nl3():
+    x = ti.Vector.field(3, ti.f64, N)
+    r = ti.field(ti.f64, N)
+    lst = NeighborList(N, 64, (W3, D3, H3), 2 * R_MAX + SKIN, SKIN, friction=True)
+
+    def build(xa, ra):
+        x.from_numpy(np.asarray(xa, np.float64))
+        r.from_numpy(np.asarray(ra, np.float64))
+        lst.build(x, r)
+        return lst.pairs()
+
+    return build
+
+
+@pytest.mark.parametrize("name", list(CONFIGS_3D))
+def test_cell_list_equals_brute_force_3d(nl3, name):
+    x, r = CONFIGS_3D[name]
+    i, j = nl3(x, r)
+    bi, bj = brute_force_pairs(x, r, SKIN)
+    assert len(bi) > 20
+    assert np.array_equal(i, bi) and np.array_equal(j, bj), name
+
+
+def test_find_pairs_equals_brute_force_3d():
+    x, r = CONFIGS_3D["cluster"]
+    i, j = find_pairs(x, r, SKIN)
+    bi, bj = brute_force_pairs(x, r, SKIN)
+    assert len(bi) > 20 and np.array_equal(i, bi) and np.array_equal(j, bj)
