@@ -32,35 +32,60 @@ def _segment_below(h, yc, r):
     return r * r * (np.pi - np.arccos(d) + d * np.sqrt(1.0 - d * d))
 
 
+def _cap_below(h, zc, r):
+    """Volume (m^3) of the spheres (centre height zc, radius r) below the plane z = h: the cap
+    of height c = r + (h - zc) clipped to [0, 2r] has pi c^2 (3 r - c) / 3 (physics notes,
+    sec. 9)."""
+    c = np.clip(h - zc + r, 0.0, 2.0 * r)
+    return np.pi * c * c * (3.0 * r - c) / 3.0
+
+
+def cross_section(box, dim: int) -> float:
+    """The horizontal measure a profile averages over: the width W (m) of a 2-D box
+    (W, H), the area W D (m^2) of a 3-D box (W, D, H)."""
+    return float(box[0]) if dim == 2 else float(box[0]) * float(box[1])
+
+
 def profile(frame: dict, bin_height: float | None = None, width: float | None = None,
             height: float | None = None) -> dict:
-    """Width-averaged temperature against height.
+    """Horizontally averaged temperature against height (the vertical is the last axis: y in
+    2-D, z in 3-D).
 
     Args:
-        frame: x (N,2) m, r (N,) m, T (N,) K (a run-file frame or :func:`~tpd_taichi.render.frame_of`).
+        frame: x (N, dim) m, r (N,) m, T (N,) K (a run-file frame or
+            :func:`~tpd_taichi.render.frame_of`); optionally ``box``.
         bin_height: bin size (m); default one mean particle diameter.
-        width: box width (m) for the solid fraction; default the frame's box or extent.
+        width: the cross-section for the solid fraction: the box width (m) in 2-D, its area
+            W D (m^2) in 3-D (:func:`cross_section`); default from the frame's box, else the
+            particles' extent.
         height: top of the binned region (m); default the top of the highest particle.
 
     Returns: dict with ``y`` (bin centres, m), ``T`` (mean of the particle centres in each
-    bin, K; NaN for empty bins), ``count``, ``phi`` (solid area fraction per bin), ``edges``.
+    bin, K; NaN for empty bins), ``count``, ``phi`` (solid fraction per bin: exact disk
+    segment areas in 2-D, exact sphere cap volumes in 3-D), ``edges``.
     """
     x, r, T = np.asarray(frame["x"]), np.asarray(frame["r"]), np.asarray(frame["T"])
+    dim = x.shape[1]
+    z = x[:, -1]
     dy = bin_height or 2.0 * float(r.mean())
-    top = height if height is not None else float((x[:, 1] + r).max())
-    W = width or (frame.get("box") or (float((x[:, 0] + r).max()),))[0]
+    top = height if height is not None else float((z + r).max())
+    W = width
+    if not W:
+        box = frame.get("box") or tuple(float((x[:, a] + r).max()) for a in range(dim))
+        W = cross_section(box, dim)
     edges = np.arange(0.0, top + dy * 1e-9, dy)
     if edges[-1] < top - 1e-12:
         edges = np.append(edges, top)
-    k = np.clip(np.digitize(x[:, 1], edges) - 1, 0, len(edges) - 2)
+    k = np.clip(np.digitize(z, edges) - 1, 0, len(edges) - 2)
     nb = len(edges) - 1
     cnt = np.bincount(k, minlength=nb)
     s = np.bincount(k, weights=T, minlength=nb)
     with np.errstate(invalid="ignore", divide="ignore"):
         Tm = np.where(cnt > 0, s / np.maximum(cnt, 1), np.nan)
-    area = _segment_below(edges[None, 1:], x[:, 1:2], r[:, None]) - \
-        _segment_below(edges[None, :-1], x[:, 1:2], r[:, None])
-    phi = area.sum(axis=0) / (W * np.diff(edges))
+    below = _segment_below if dim == 2 else _cap_below
+    solid = below(edges[None, 1:], z[:, None], r[:, None]) - \
+        below(edges[None, :-1], z[:, None], r[:, None])
+    phi = solid.sum(axis=0) / (W * np.diff(edges))
     return dict(y=0.5 * (edges[1:] + edges[:-1]), T=Tm, count=cnt, phi=phi, edges=edges)
 
 
@@ -205,7 +230,8 @@ def fit_ema(y, t, theta, H: float, robin: bool = False, alpha0: float | None = N
 
 def fit_frames(frames, width: float, T0: float, T_h: float, rho_c: float, t0: float = 0.0,
                robin: bool = False, bin_height: float | None = None):
-    """Fit the EMA slab to frames (dicts with x (N,2) m, r (N,) m, T (N,) K and heat_time s).
+    """Fit the EMA slab to frames (dicts with x (N, dim) m, r (N,) m, T (N,) K and heat_time
+    s); width is the cross-section (:func:`cross_section`: W in m in 2-D, W D in m^2 in 3-D).
 
     t0 is the bottom wall's switch-on on the heat clock (frames at or before it are skipped);
     theta uses the initial temperature T0 and the wall temperature T_h (K); H is the bed height
@@ -221,7 +247,10 @@ def fit_frames(frames, width: float, T0: float, T_h: float, rho_c: float, t0: fl
         pr = profile(fr, bin_height, width=width)
         if H is None:
             H = float(pr["edges"][-1])
-            phi = float(np.pi * np.sum(fr["r"] ** 2) / (width * H))
+            r = np.asarray(fr["r"])
+            solid = np.pi * np.sum(r ** 2) if np.asarray(fr["x"]).shape[1] == 2 else \
+                4.0 / 3.0 * np.pi * np.sum(r ** 3)
+            phi = float(solid / (width * H))
         ok = pr["count"] > 0
         ys.append(pr["y"][ok])
         ts.append(np.full(ok.sum(), t))
@@ -248,7 +277,9 @@ def fit_run(path, frames: str = "1:", robin: bool = False, bin_height: float | N
     mat = sc["materials"][sc["particles"]["material"]]
     sel = [read_frame(path, k) for k in parse_frames(frames, frame_count(path))]
     try:
-        return fit_frames([f for f in sel if f.get("stage") is not None], ctx["box"][0],
+        dim = int(sc.get("dimension", 2))
+        return fit_frames([f for f in sel if f.get("stage") is not None],
+                          cross_section(ctx["box"], dim),
                           float(sc["particles"].get("initial_temperature", 300.0)),
                           float(bottom["temperature"]),
                           float(mat["density"]) * float(mat["heat_capacity"]),
@@ -276,7 +307,8 @@ def fit_simulation(sim, frames: list, robin: bool = False, bin_height: float | N
     if bottom.thermal != "fixed":
         raise ValueError("the bottom wall is not a fixed-temperature wall; nothing to fit")
     mat = sc.materials[sc.particles.material]
-    return fit_frames(frames, sim.bed.width, sc.particles.initial_temperature,
+    return fit_frames(frames, cross_section(sim.bed.extent, sim.dim),
+                      sc.particles.initial_temperature,
                       bottom.temperature, mat.density * mat.heat_capacity, t0=bottom.on_at,
                       robin=robin, bin_height=bin_height)
 

@@ -487,7 +487,8 @@ def frame_count(path: str | Path) -> int:
 
 
 def run_context(path: str | Path) -> dict:
-    """What a renderer needs beyond a frame: ``box`` (W, H) m (from the first frame's walls) and
+    """What a renderer needs beyond a frame: ``box`` (W, H) m, or (W, D, H) in 3-D (from the
+    first frame's walls), and
     ``T_range``, the scene's temperature range (coldest and hottest of the initial and the
     fixed-wall temperatures, K)."""
     try:
@@ -508,7 +509,7 @@ def run_context(path: str | Path) -> dict:
              if w.get("thermal") == "fixed" and "temperature" in w]
     if len(T0):
         temps += [float(T0.min()), float(T0.max())]
-    return {"box": (float(walls[1]), float(walls[3])),
+    return {"box": tuple(float(w) for w in walls[1::2]),  # (W, H) or (W, D, H)
             "T_range": (min(temps), max(temps)) if temps else None, "scene": d}
 
 

@@ -355,3 +355,42 @@ def test_frozen_integrators_against_the_exact_solution_in_3d(tmp_path, stage, bo
     err = max(float(np.abs(T - R).max()) for (_, T), R in zip(frames, ref)) / (TW_3 - T0_3)
     assert err < bound
     assert float(np.max(ref[-1] - T0_3)) > 5.0   # the heat front got in
+
+
+# ------------------------------------------------------------------ k_eff ~ F^(1/3)
+def test_simple_cubic_lattice_exponent_is_one_third(tmp_path):
+    """A touching simple-cubic lattice compressed uniformly by (1 - eps) towards the
+    left/front/bottom corner: every pair overlap is 2 r eps and every wall overlap r eps, so
+    every contact has a = r sqrt(eps) and H = 2 k a ~ F^(1/3) (physics notes, sec. 9). The
+    whole pipeline (network, frozen heat, profiles with sphere caps, EMA fit) must give
+    alpha ~ F^(1/3) within 0.01."""
+    from tpd_taichi.analysis import fit_simulation, record_frames
+
+    nx, ny, nz = 5, 5, 8
+    q = np.arange(nx * ny * nz)
+    x0 = R0 * (1.0 + 2.0 * np.stack([q % nx, q // nx % ny, q // (nx * ny)], axis=1))
+    r = np.full(len(q), R0)
+    res = []
+    for eps in (1e-5, 1e-4, 1e-3):
+        dur = 6e4 * math.sqrt(1e-5 / eps)            # the same H t for every load
+        d = particle_scene(tmp_path, x0 * (1 + 1e-6), r, width=2 * R0 * nx * 1.01,
+                           depth=2 * R0 * ny * 1.01, height=2 * R0 * nz * 1.5,
+                           walls={"bottom": {"thermal": "fixed", "temperature": 400.0}},
+                           stages=[{"kind": "heat", "mechanics": "frozen", "duration": dur,
+                                    "frames": 6, "integrator": "crank_nicolson",
+                                    "dt_growth": 1.05}],
+                           **{"contact.tangential": "none"})
+        sim = simulation(d)
+        sim.set_state(x=x0 * (1.0 - eps))
+        fn = sim.contacts()["fn"]
+        assert len(fn) == 3 * nx * ny * nz - nx * ny - nx * nz - ny * nz
+        assert np.ptp(fn) <= 1e-6 * fn.mean()
+        rec = record_frames(sim)
+        sim.run_stage("heat")
+        fit, data = fit_simulation(sim, rec, robin=True)
+        assert 0.2 < data["phi"] < 0.6                  # simple cubic: pi / 6 of the bed
+        res.append((fit.alpha, float(np.mean(fn))))
+    alpha, F = np.array(res).T
+    assert F[1] / F[0] == pytest.approx(10 ** 1.5, rel=1e-3)        # Hertz: F ~ eps^1.5
+    slope = np.polyfit(np.log(F), np.log(alpha), 1)[0]
+    assert slope == pytest.approx(1.0 / 3.0, abs=0.01)
