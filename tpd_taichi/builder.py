@@ -395,6 +395,8 @@ def _close_packed(scene: Scene, rng) -> Bed:
     jitter moves each centre by at most jitter * (s - 2 r_max) / 2 (a uniform ball), so no two
     spheres overlap and none touches a wall."""
     p, g, box = scene.particles, scene.particles.generate, scene.box
+    if g.kind == "fcc" and g.layers == "square":
+        return _fcc_square(scene, rng)
     nx, ny, nz = g.nx, g.ny, g.nz
     n = nx * ny * nz
     r_max = p.radius * (1.0 + p.radius_spread)
@@ -436,6 +438,49 @@ def _close_packed(scene: Scene, rng) -> Bed:
         x += v * (amp * np.cbrt(rng.uniform(0, 1, n)))[:, None]
     T = np.full(n, p.initial_temperature)
     return Bed(x, r, T, float(width), float(height), float(depth))
+
+
+def _fcc_square(scene: Scene, rng) -> Bed:
+    """fcc with its (100) planes horizontal: square layers of nx x ny spheres at spacing s and
+    (nx - 1) x (ny - 1) spheres offset by (s/2, s/2), in turn, s / sqrt(2) apart; every sphere
+    of an offset layer sits in the hollow of four below, and the box of nx s x ny s fits the
+    full layers exactly, so the crystal cannot slide sideways (12 neighbours at s)."""
+    p, g, box = scene.particles, scene.particles.generate, scene.box
+    nx, ny, nz = g.nx, g.ny, g.nz
+    r_max = p.radius * (1.0 + p.radius_spread)
+    s = g.spacing * 2.0 * r_max
+    dz = s / math.sqrt(2.0)
+    need_w, need_d, top = nx * s, ny * s, s + (nz - 1) * dz
+    width = box["width"] if box["width"] is not None else need_w
+    depth = box["depth"] if box.get("depth") is not None else need_d
+    height = box["height"] if box["height"] is not None else top + 0.1 * top
+    problems = []
+    for key, got, need, what in (("box.width", width, need_w, f"{nx} spheres per row"),
+                                 ("box.depth", depth, need_d, f"{ny} rows per layer"),
+                                 ("box.height", height, top, f"{nz} layers")):
+        if not got >= need * (1 - 1e-12):
+            problems.append(f"{scene.source}: {key}: got {got!r}; expected >= {need:.6g} m to "
+                            f"hold {what} of the square-layer fcc lattice at spacing {g.spacing}")
+    if problems:
+        raise SceneError(problems)
+    full, offset = nx * ny, max(nx - 1, 0) * max(ny - 1, 0)
+    n = sum(full if k % 2 == 0 else offset for k in range(nz))
+    check_memory(scene, n, width, height, r_max, p.radius, "particles.generate.nx", depth=depth)
+    pts = []
+    for k in range(nz):
+        cx, cy, off = (nx, ny, 0.0) if k % 2 == 0 else (nx - 1, ny - 1, s / 2)
+        i, j = np.meshgrid(np.arange(cx), np.arange(cy), indexing="xy")
+        pts.append(np.stack([s / 2 + off + i.ravel() * s, s / 2 + off + j.ravel() * s,
+                             np.full(i.size, s / 2 + k * dz)], axis=1))
+    x = np.concatenate(pts)
+    r = _radii(scene, n, rng)
+    amp = g.jitter * max(s - 2.0 * r_max, 0.0) / 2.0
+    if amp > 0:
+        v = rng.normal(size=(n, 3))
+        v /= np.linalg.norm(v, axis=1)[:, None]
+        x += v * (amp * np.cbrt(rng.uniform(0, 1, n)))[:, None]
+    return Bed(x, r, np.full(n, p.initial_temperature), float(width), float(height),
+               float(depth))
 
 
 RSA_MAX_FRACTION_3D = 0.35  # random sequential addition of spheres jams near 0.38

@@ -108,6 +108,12 @@ GENERATE_KEYS = {
     "nx": Key("int", "hex, fcc, hcp: particles per row (along x)", None, ge=1),
     "ny": Key("int", "hex: number of rows; fcc, hcp: rows per layer (along y)", None, ge=1),
     "nz": Key("int", "fcc, hcp: number of layers (along the vertical z)", None, ge=1),
+    "layers": Key("str", "fcc: close = close-packed triangular layers stacked ABC (the box has "
+                  "gaps at its sides, so the edges of the crystal can slide and flow); square = "
+                  "the (100) planes horizontal: square layers of nx x ny and (nx-1) x (ny-1) "
+                  "spheres in turn, each sphere in the hollow of four below, fitting a box of "
+                  "nx x ny diameters exactly (stable from the start)", "close",
+                  choices=("close", "square")),
     "spacing": _f("hex: centre spacing in units of the largest diameter", 1.01, "-", ge=1.0),
     "jitter": _f("hex: random position jitter, fraction of the free gap", 0.5, "-", ge=0, le=1),
     "count": Key("int", "random: number of particles", None, ge=1),
@@ -298,6 +304,7 @@ class Generate:
     nx: int | None
     ny: int | None
     nz: int | None
+    layers: str
     spacing: float
     jitter: float
     count: int | None
@@ -686,6 +693,8 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
                        f"kind = {kind!r}")
     if not _absent(graw, "nz") and kind not in ("fcc", "hcp"):
         ck.err("particles.generate.nz", "only used with kind = 'fcc' or 'hcp' (3-D layers)")
+    if not _absent(graw, "layers") and kind != "fcc":
+        ck.err("particles.generate.layers", "only used with kind = 'fcc'")
     if kind == "random" and _absent(graw, "count"):
         ck.err("particles.generate.count", "missing; expected an integer >= 1 for kind = 'random'")
     if kind in ("hex", "fcc", "hcp", "random") and _absent(praw, "radius"):
