@@ -64,7 +64,7 @@ def test_run_exit_zero_and_file(small_run, capsys):
 def test_run_file_layout_and_status(small_run):
     with h5py.File(small_run["h5"], "r") as f:
         assert f.attrs["status"] == "complete"
-        assert f.attrs["format"] == "tpd-run 1"
+        assert f.attrs["format"] == "tpd-run 2"
         assert int(f.attrs["n_particles"]) == 12
         assert {"frames", "scene", "series", "particles", "stages", "checks"} <= set(f)
         # the stored scene is the resolved scene, valid and equal

@@ -1,17 +1,19 @@
 """HDF5 run files: one per run, written as the run goes and flushed at every frame, to
-``<run>.part`` and moved onto the run file when closed (see :class:`RunWriter`).
+``<run>.part`` and moved onto the run file when closed (see :class:`RunWriter`); read back with
+:func:`open_run` (a :class:`RunFile`), :func:`read_frame`, :func:`run_context` and :func:`info`.
 
-Layout (all SI units; documented in the README section "Run file layout"):
+The layout ("tpd-run 2", SI units, every dataset with a ``units`` attribute) is documented in
+docs/run-file.md; in short:
 
 ``/`` attributes
-    ``format`` ("tpd-run 1"), ``tpd_version``, ``taichi_version``, ``arch``, ``scene_name``,
+    ``format`` ("tpd-run 2"), ``tpd_version``, ``taichi_version``, ``arch``, ``scene_name``,
     ``n_particles``, ``dimension``, ``status`` ("running", "complete", "failed: ..."),
-    ``created`` (ISO time), ``wall_names`` ("left right bottom top").
+    ``created`` (ISO time), ``wall_names`` (array of strings: left right bottom top).
 ``/scene``
     the resolved scene (TOML text, defaults filled in).
 ``/particles``
-    ``r`` (N,) m, ``m`` (N,) kg, ``C`` (N,) J/K heat capacity, ``material`` (N,) index, and
-    the attribute ``materials`` (names).
+    ``id`` (N,) int32 0..N-1, ``r`` (N,) m, ``m`` (N,) kg, ``C`` (N,) J/K heat capacity,
+    ``material`` (N,) int32 index, and the attribute ``materials`` (array of names).
 ``/checks``
     attributes: time steps and stability figures (dt_mech, dt_rayleigh, dt_heat, heat limit,
     Eq. 7 ratio, max Biot number, ...), written when known.
@@ -20,19 +22,24 @@ Layout (all SI units; documented in the README section "Run file layout"):
 ``/frames/<00000>``
     attributes time (s), heat_time (s), stage, step; datasets ``x`` (N,2) m, ``T`` (N,) K,
     optionally ``v`` (N,2) m/s and ``omega`` (N,) rad/s; ``walls`` (4,) wall positions (x of
-    left/right, y of bottom/top, m); groups ``contacts`` (``i, j, fn, fd, ft, xi, a, H, q``:
-    pairs i < j, fn the elastic normal force, fd the dashpot, ft the tangential force N, xi the
-    spring m, q from j into i) and ``wall_contacts`` (``i, wall, fn, fd, ft, xi, a, H, q``: q
-    from the wall into the particle).
+    left/right, y of bottom/top, m); groups ``contacts`` (``i, j`` int32, ``fn, fd, ft, xi, a,
+    H, q``: pairs i < j, fn the elastic normal force, fd the dashpot, ft the tangential force
+    N, xi the spring m, q from j into i W; ``pairs`` (M,2) a virtual dataset over i and j, the
+    connectivity that XDMF readers need) and ``wall_contacts`` (``i, wall`` int32, ``fn, fd,
+    ft, xi, a, H, q``: q from the wall into the particle).
 ``/checkpoint/slot0``, ``slot1``
     the two newest full-state checkpoints, written in turn (attributes ``seq``, ``valid``,
     ``meta`` as JSON); see :meth:`RunWriter.checkpoint` and ``Simulation.resume``.
 ``/series``
-    one row per sample: ``time`` s, ``stage`` (index into the attribute ``stages``), ``step``,
-    ``ke`` J (kinetic energy), ``heat_stored`` J (sum C_i T_i), ``piston_y`` m,
-    ``piston_force`` N (force of the bed on the top wall), ``wall_force`` (4,2) N (force of each
-    wall on the bed), ``wall_q`` (4,) W and ``wall_energy`` (4,) J (heat from each wall into
-    the bed, instantaneous and integrated).
+    one row per sample: ``time`` s, ``stage`` (index into the attribute ``stages``, an array
+    of names), ``step``, ``ke`` J (kinetic energy), ``heat_stored`` J (sum C_i T_i),
+    ``piston_y`` m, ``piston_force`` N (force of the bed on the top wall), ``wall_force`` (4,2)
+    N (force of each wall on the bed), ``wall_q`` (4,) W and ``wall_energy`` (4,) J (heat from
+    each wall into the bed, instantaneous and integrated).
+
+Frame datasets of at least :data:`COMPRESS_MIN_BYTES` are chunked and gzip-compressed (level
+1, with the shuffle filter), readable by any HDF5 reader. Files of the first layout ("tpd-run
+1": space-joined name lists, no units, int64 wall-contact indices) stay readable everywhere.
 """
 
 from __future__ import annotations
@@ -48,7 +55,22 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-FORMAT = "tpd-run 1"
+FORMAT = "tpd-run 2"
+READABLE_FORMATS = ("tpd-run 1", "tpd-run 2")   # every layout the readers understand
+INDEX_DTYPE = np.int32   # particle, material and wall indices (contacts i, j; wall_contacts i, wall)
+COMPRESS_MIN_BYTES = 16384   # frame datasets this large or larger are chunked and compressed
+COMPRESSION = dict(compression="gzip", compression_opts=1, shuffle=True)
+WALL_NAMES = ("left", "right", "bottom", "top")
+# SI unit of every dataset, by group kind and name ("1": a count, an index or a pure number)
+UNITS = {
+    "particles": dict(id="1", r="m", m="kg", C="J/K", material="1"),
+    "frame": dict(x="m", T="K", v="m/s", omega="rad/s", walls="m"),
+    "contacts": dict(i="1", j="1", pairs="1", wall="1", fn="N", fd="N", ft="N", xi="m", a="m",
+                     H="W/K", q="W"),
+    "series": dict(time="s", stage="1", step="1", ke="J", heat_stored="J", piston_y="m",
+                   piston_force="N", wall_force="N", wall_q="W", wall_energy="J"),
+}
+INDEX_FIELDS = ("i", "j", "wall", "material", "id")
 SERIES_FIELDS = {"time": (), "stage": (), "step": (), "ke": (), "heat_stored": (),
                  "piston_y": (), "piston_force": (), "wall_force": (4, 2), "wall_q": (4,),
                  "wall_energy": (4,)}
@@ -95,6 +117,45 @@ def _alive(info: dict) -> bool:
     except (PermissionError, KeyError, ValueError, TypeError):
         return True
     return True
+
+
+def _strings(names) -> np.ndarray:
+    """A list of names as an HDF5 array of variable-length UTF-8 strings."""
+    return np.array([str(n) for n in names], dtype=h5py.string_dtype())
+
+
+def names_of(value) -> list[str]:
+    """A list of names stored as an attribute: an array of strings ("tpd-run 2") or one
+    space-joined string ("tpd-run 1")."""
+    if value is None:
+        return []
+    if isinstance(value, bytes):
+        value = value.decode()
+    if isinstance(value, str):
+        return value.split()
+    return [v.decode() if isinstance(v, bytes) else str(v) for v in np.asarray(value).ravel()]
+
+
+def _put(group, name: str, data, units: str | None):
+    """Create a dataset with its ``units`` attribute; indices as INDEX_DTYPE; arrays of at
+    least COMPRESS_MIN_BYTES chunked and compressed."""
+    a = np.asarray(data)
+    if name in INDEX_FIELDS:
+        a = a.astype(INDEX_DTYPE, copy=False)
+    kw = dict(COMPRESSION, chunks=True) if a.size and a.nbytes >= COMPRESS_MIN_BYTES else {}
+    ds = group.create_dataset(name, data=a, **kw)
+    if units is not None:
+        ds.attrs["units"] = units
+    return ds
+
+
+def _pairs(group, m: int) -> None:
+    """The (m, 2) connectivity of the contacts in ``group`` as a virtual dataset over its i
+    and j (no copy: HDF5 maps the two columns onto them)."""
+    lay = h5py.VirtualLayout(shape=(m, 2), dtype=INDEX_DTYPE)
+    lay[:, 0] = h5py.VirtualSource(".", group["i"].name, shape=(m,), dtype=INDEX_DTYPE)
+    lay[:, 1] = h5py.VirtualSource(".", group["j"].name, shape=(m,), dtype=INDEX_DTYPE)
+    group.create_virtual_dataset("pairs", lay).attrs["units"] = "1"
 
 
 class RunWriter:
@@ -248,15 +309,17 @@ class RunWriter:
             self.f.attrs["format"] = FORMAT
             self.f.attrs["status"] = "running"
             self.f.attrs["created"] = _dt.datetime.now().isoformat(timespec="seconds")
-            self.f.attrs["wall_names"] = "left right bottom top"
+            self.f.attrs["wall_names"] = _strings(WALL_NAMES)
             self.frames = self.f.create_group("frames")
             self.stages = self.f.create_group("stages")
             self.checks = self.f.create_group("checks")
             self.series = self.f.create_group("series")
             for name, shape in SERIES_FIELDS.items():
-                self.series.create_dataset(name, shape=(0, *shape), maxshape=(None, *shape),
-                                           dtype=np.int64 if name in ("stage", "step")
-                                           else np.float64, chunks=(1024, *shape))
+                ds = self.series.create_dataset(
+                    name, shape=(0, *shape), maxshape=(None, *shape),
+                    dtype=np.int64 if name in ("stage", "step") else np.float64,
+                    chunks=(1024, *shape), **COMPRESSION)
+                ds.attrs["units"] = UNITS["series"][name]
 
     def write_header(self, meta: dict, scene_toml: str, particles: dict, stage_names) -> None:
         with self._writing("the header"):
@@ -264,12 +327,14 @@ class RunWriter:
                 self.f.attrs[k] = v
             self.f.create_dataset("scene", data=scene_toml)
             g = self.f.create_group("particles")
+            n = len(particles["r"])
+            _put(g, "id", np.arange(n), "1")
             for k, v in particles.items():
                 if k == "materials":
-                    g.attrs["materials"] = " ".join(v)
+                    g.attrs["materials"] = _strings(v)
                 else:
-                    g.create_dataset(k, data=v)
-            self.series.attrs["stages"] = " ".join(stage_names)
+                    _put(g, k, v, UNITS["particles"].get(k))
+            self.series.attrs["stages"] = _strings(stage_names)
             self.f.flush()
 
     def set_checks(self, values: dict) -> None:
@@ -318,12 +383,14 @@ class RunWriter:
                 for k, v in attrs.items():
                     g.attrs[k] = v
                 for k, v in data.items():
-                    g.create_dataset(k, data=v)
+                    _put(g, k, v, UNITS["frame"].get(k))
                 for gname, d in (("contacts", contacts), ("wall_contacts", wall_contacts)):
                     if d is not None:
                         sub = g.create_group(gname)
                         for k, v in d.items():
-                            sub.create_dataset(k, data=v)
+                            _put(sub, k, v, UNITS["contacts"].get(k))
+                        if gname == "contacts" and len(d["i"]):
+                            _pairs(sub, len(d["i"]))
                 self.f.flush()
         except RunWriteError:
             with contextlib.suppress(Exception):  # no half-written frame left for readers
@@ -424,8 +491,7 @@ def read_checkpoint(path: str | Path) -> tuple[dict, dict]:
         ValueError: the file holds no complete checkpoint.
     """
     with h5py.File(path, "r") as f:
-        if f.attrs.get("format") != FORMAT:
-            raise ValueError(f"{path}: not a tpd run file")
+        check_format(f, path)
         root = f.get("checkpoint")
         slots = [g for g in (root.values() if root is not None else [])
                  if g.attrs.get("valid", False)]
@@ -454,20 +520,47 @@ def resume_source(path: str | Path) -> Path:
     raise FileNotFoundError(f"{p}: no run file (nor {part_path(p).name}) to resume")
 
 
+def check_format(f, path) -> str:
+    """The ``format`` attribute of an open run file; ValueError naming the file unless it is
+    one of READABLE_FORMATS."""
+    fmt = f.attrs.get("format")
+    if isinstance(fmt, bytes):
+        fmt = fmt.decode(errors="replace")
+    if fmt not in READABLE_FORMATS:
+        raise ValueError(f"{path}: not a tpd run file (format attribute {fmt!r}, expected "
+                         f"{' or '.join(map(repr, READABLE_FORMATS[::-1]))})")
+    return fmt
+
+
+def _plain(v):
+    """An attribute value as plain Python (numbers, str, lists of names)."""
+    if isinstance(v, bytes):
+        return v.decode()
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return names_of(v) if v.dtype.kind in "OSU" else v.tolist()
+    return v
+
+
+def _frame_dict(f, name: str) -> dict:
+    g = f["frames"][name]
+    out = {k: np.asarray(v) for k, v in g.items() if isinstance(v, h5py.Dataset)}
+    out.update({k: _plain(g.attrs[k]) for k in g.attrs})
+    out["r"] = np.asarray(f["particles/r"])
+    for sub in ("contacts", "wall_contacts"):
+        if sub in g:  # "pairs" is a view of i and j, for XDMF readers
+            out[sub] = {k: np.asarray(v) for k, v in g[sub].items() if k != "pairs"}
+    return out
+
+
 def read_frame(path: str | Path, index: int = -1) -> dict:
     """One frame of a run file as a dict of NumPy arrays (x, T, r, contacts, ...)."""
     with h5py.File(path, "r") as f:
         names = sorted(f["frames"].keys())
         if not names:
             raise ValueError(f"{path}: no frames")
-        g = f["frames"][names[index]]
-        out = {k: np.asarray(v) for k, v in g.items() if isinstance(v, h5py.Dataset)}
-        out.update({k: g.attrs[k] for k in g.attrs})
-        out["r"] = np.asarray(f["particles/r"])
-        for sub in ("contacts", "wall_contacts"):
-            if sub in g:
-                out[sub] = {k: np.asarray(v) for k, v in g[sub].items()}
-        return out
+        return _frame_dict(f, names[index])
 
 
 def frame_count(path: str | Path) -> int:
@@ -476,24 +569,215 @@ def frame_count(path: str | Path) -> int:
         return len(f["frames"])
 
 
-def run_context(path: str | Path) -> dict:
-    """What a renderer needs beyond a frame: ``box`` (W, H) m (from the first frame's walls) and
-    ``T_range``, the scene's temperature range (coldest and hottest of the initial and the
-    fixed-wall temperatures, K)."""
+def _toml(text) -> dict:
     try:
         import tomllib
     except ModuleNotFoundError:  # pragma: no cover
         import tomli as tomllib
-    with h5py.File(path, "r") as f:
-        if f.attrs.get("format") != FORMAT:
-            raise ValueError(f"{path}: not a tpd run file (format {f.attrs.get('format')!r})")
-        text = f["scene"][()]
-        names = sorted(f["frames"].keys())
-        if not names:
+    return tomllib.loads(text.decode() if isinstance(text, bytes) else str(text))
+
+
+class RunFile:
+    """A run file opened for reading (any of READABLE_FORMATS); a context manager that closes
+    its HDF5 file. Open it with :func:`open_run`.
+
+    Attributes and methods: ``path``, ``format``, ``status``, ``attrs`` (root attributes),
+    ``scene`` (the stored scene as a dict), ``checks`` (dict), ``stages`` (dict of stage logs
+    in run order), ``wall_names``, ``materials``, ``particles()`` (id, r m, m kg, C J/K,
+    material), ``len(run)`` frames, ``run.frame(k)`` (a dict as :func:`read_frame`: x m, T K,
+    r m, walls m, optional v m/s and omega rad/s, attributes time s, heat_time s, stage, step,
+    and the contacts and wall_contacts dicts), ``run.frame_at(time=...)``, ``times`` (frame
+    times, s), iteration over the frames, ``series()`` (dict of arrays) and
+    ``series_dataset()`` (an xarray.Dataset).
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"{self.path}: run file not found")
+        self._f = h5py.File(self.path, "r")
+        try:
+            self.format = check_format(self._f, self.path)
+            self._names = sorted(self._f["frames"].keys())
+        except BaseException:
+            self._f.close()
+            raise
+        self._times = None
+        self._scene = None
+
+    # ------------------------------------------------------------ file
+    def close(self) -> None:
+        self._f.close()
+
+    def __enter__(self) -> "RunFile":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"<RunFile {self.path} ({self.format}, {self.status}, {len(self)} frames)>"
+
+    @property
+    def h5(self) -> h5py.File:
+        """The open h5py file (read only)."""
+        return self._f
+
+    # ------------------------------------------------------------ metadata
+    @property
+    def attrs(self) -> dict:
+        """The root attributes as plain Python values (name lists as lists)."""
+        return {k: _plain(v) for k, v in self._f.attrs.items()}
+
+    @property
+    def status(self) -> str:
+        return str(_plain(self._f.attrs.get("status", "")))
+
+    @property
+    def scene_text(self) -> str:
+        t = self._f["scene"][()]
+        return t.decode() if isinstance(t, bytes) else str(t)
+
+    @property
+    def scene(self) -> dict:
+        """The resolved scene the run was made from (TOML parsed to a dict)."""
+        if self._scene is None:
+            self._scene = _toml(self.scene_text)
+        return self._scene
+
+    @property
+    def checks(self) -> dict:
+        return {k: _plain(v) for k, v in self._f["checks"].attrs.items()}
+
+    @property
+    def stages(self) -> dict:
+        """Stage logs (kind, t_start, t_end s, steps, converged, reason, wall_time s), in the
+        order they ran."""
+        items = sorted(self._f["stages"].items(), key=lambda kv: kv[1].attrs.get("t_start", 0))
+        return {name: {k: _plain(v) for k, v in g.attrs.items()} for name, g in items}
+
+    @property
+    def wall_names(self) -> list[str]:
+        return names_of(self._f.attrs.get("wall_names")) or list(WALL_NAMES)
+
+    @property
+    def materials(self) -> list[str]:
+        return names_of(self._f["particles"].attrs.get("materials"))
+
+    @property
+    def series_stages(self) -> list[str]:
+        """The stage names that /series/stage indexes."""
+        return names_of(self._f["series"].attrs.get("stages"))
+
+    def particles(self) -> dict:
+        """id, r (m), m (kg), C (J/K), material (index into ``materials``)."""
+        g = self._f["particles"]
+        out = {k: np.asarray(v) for k, v in g.items()}
+        out.setdefault("id", np.arange(len(out["r"]), dtype=INDEX_DTYPE))
+        return out
+
+    # ------------------------------------------------------------ frames
+    def __len__(self) -> int:
+        return len(self._names)
+
+    @property
+    def frame_names(self) -> list[str]:
+        """The frame groups under /frames, in order."""
+        return list(self._names)
+
+    def frame(self, k: int) -> dict:
+        """Frame k (negative counts from the end); IndexError outside the run's frames."""
+        n = len(self._names)
+        if not -n <= k < n:
+            raise IndexError(f"{self.path}: frame {k} out of range (the run has {n} frames)")
+        return _frame_dict(self._f, self._names[k])
+
+    def __getitem__(self, k: int) -> dict:
+        return self.frame(k)
+
+    def __iter__(self):
+        for k in range(len(self._names)):
+            yield self.frame(k)
+
+    @property
+    def times(self) -> np.ndarray:
+        """The time (s) of every frame."""
+        if self._times is None:
+            self._times = np.array([float(self._f["frames"][n].attrs["time"])
+                                    for n in self._names])
+        return self._times
+
+    def frame_index_at(self, time: float) -> int:
+        """The index of the frame nearest to ``time`` (s; the earlier one on a tie)."""
+        if not self._names:
+            raise ValueError(f"{self.path}: the run file has no frames")
+        return int(np.argmin(np.abs(self.times - float(time))))
+
+    def frame_at(self, time: float) -> dict:
+        """The frame nearest to ``time`` (s)."""
+        return self.frame(self.frame_index_at(time))
+
+    # ------------------------------------------------------------ series
+    def series(self) -> dict:
+        """The time series as NumPy arrays, one row per sample (see SERIES_FIELDS; time s,
+        ke J, heat_stored J, piston_y m, piston_force N, wall_force (n,4,2) N, wall_q (n,4)
+        W, wall_energy (n,4) J, stage an index into ``series_stages``, step)."""
+        return {k: np.asarray(v) for k, v in self._f["series"].items()}
+
+    def series_dataset(self):
+        """The time series as an ``xarray.Dataset`` over the dimension ``time`` (s), with
+        the coordinates ``stage`` (names), ``step``, ``wall`` (names) and ``axis`` (x, y),
+        and the unit of each variable in its ``units`` attribute.
+
+        Raises:
+            ImportError: xarray is not installed (``pip install 'tpd-taichi[analysis]'``).
+        """
+        try:
+            import xarray as xr
+        except ImportError:
+            raise ImportError("RunFile.series_dataset needs xarray, an optional dependency: "
+                              "pip install 'tpd-taichi[analysis]' (or pip install xarray); "
+                              "RunFile.series() gives the same data as NumPy arrays") from None
+        s = self.series()
+        names = self.series_stages
+        stage = [names[i] if 0 <= i < len(names) else str(i) for i in s["stage"].tolist()]
+        dims = {(): ("time",), (4,): ("time", "wall"), (4, 2): ("time", "wall", "axis")}
+        data = {}
+        for k, v in s.items():
+            if k in ("time", "stage", "step"):
+                continue
+            data[k] = xr.Variable(dims[v.shape[1:]], v,
+                                  attrs={"units": UNITS["series"].get(k, "")})
+        coords = {"time": ("time", s["time"], {"units": "s"}),
+                  "stage": ("time", np.array(stage, dtype=object)),
+                  "step": ("time", s["step"], {"units": "1"}),
+                  "wall": ("wall", self.wall_names), "axis": ("axis", ["x", "y"])}
+        return xr.Dataset(data, coords=coords,
+                          attrs={"run_file": str(self.path), "format": self.format,
+                                 "scene_name": str(self.attrs.get("scene_name", ""))})
+
+
+def open_run(path: str | Path) -> RunFile:
+    """Open a run file for reading (a :class:`RunFile`; use it in a ``with`` block).
+
+    Raises:
+        FileNotFoundError: no such file; OSError: not HDF5, truncated or damaged;
+        ValueError: HDF5 but not a tpd run file; KeyError: a required group is missing.
+    """
+    return RunFile(path)
+
+
+def run_context(path: str | Path) -> dict:
+    """What a renderer needs beyond a frame: ``box`` (W, H) m (from the first frame's walls) and
+    ``T_range``, the scene's temperature range (coldest and hottest of the initial and the
+    fixed-wall temperatures, K)."""
+    with open_run(path) as run:
+        if not len(run):
             raise ValueError(f"{path}: the run file has no frames")
-        T0 = np.asarray(f["frames"][names[0]]["T"])
-        walls = np.asarray(f["frames"][names[0]]["walls"])
-    d = tomllib.loads(text.decode() if isinstance(text, bytes) else str(text))
+        g = run.h5["frames"][run.frame_names[0]]
+        T0 = np.asarray(g["T"])
+        walls = np.asarray(g["walls"])
+        d = run.scene
     temps = [w["temperature"] for w in d.get("walls", {}).values()
              if w.get("thermal") == "fixed" and "temperature" in w]
     if len(T0):
@@ -504,26 +788,24 @@ def run_context(path: str | Path) -> dict:
 
 def info(path: str | Path) -> str:
     """A human summary of a run file."""
-    with h5py.File(path, "r") as f:
-        if f.attrs.get("format") != FORMAT:
-            raise ValueError(f"{path}: not a tpd run file (format attribute "
-                             f"{f.attrs.get('format')!r}, expected {FORMAT!r})")
-        a = f.attrs
+    with open_run(path) as run:
+        a = run.attrs
         lines = [f"{path}", f"  scene      {a.get('scene_name')}  ({a.get('n_particles')} "
                  f"particles, dimension {a.get('dimension')})",
                  f"  status     {a.get('status')}",
+                 f"  format     {run.format}",
                  f"  versions   tpd {a.get('tpd_version')}, taichi {a.get('taichi_version')}, "
                  f"arch {a.get('arch')}",
-                 f"  frames     {len(f['frames'])}",
-                 f"  series     {f['series/time'].shape[0]} samples"]
-        for name, g in sorted(f["stages"].items(), key=lambda kv: kv[1].attrs.get("t_start", 0)):
-            s = g.attrs
+                 f"  frames     {len(run)}",
+                 f"  series     {run.h5['series/time'].shape[0]} samples"]
+        for name, s in run.stages.items():
             lines.append(f"  stage {name:<10s} {s.get('kind')}: t = {s.get('t_start', 0):.6g} .. "
                          f"{s.get('t_end', float('nan')):.6g} s, {s.get('steps')} steps, "
                          f"{s.get('reason', '')}")
-        if len(f["checks"].attrs):
+        checks = run.checks
+        if checks:
             lines.append("  checks")
-            for k, v in f["checks"].attrs.items():
-                lines.append(f"    {k:<22s} {v:.6g}" if isinstance(v, (float, np.floating))
+            for k, v in checks.items():
+                lines.append(f"    {k:<22s} {v:.6g}" if isinstance(v, float)
                              else f"    {k:<22s} {v}")
         return "\n".join(lines)

@@ -443,7 +443,7 @@ class Simulation:
             FileNotFoundError: no such run; ValueError: not a run file, already complete,
             or no checkpoint; SceneError: its scene no longer validates.
         """
-        from .io import FORMAT, RunWriter, read_checkpoint, resume_source
+        from .io import READABLE_FORMATS, RunWriter, read_checkpoint, resume_source
         import h5py
 
         try:
@@ -455,7 +455,7 @@ class Simulation:
         src = resume_source(path)
         try:
             with h5py.File(src, "r") as f:
-                if f.attrs.get("format") != FORMAT:
+                if f.attrs.get("format") not in READABLE_FORMATS:
                     raise ValueError(f"{src}: not a tpd run file")
                 status = str(f.attrs.get("status"))
                 text = f["scene"][()]
