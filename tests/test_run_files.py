@@ -91,7 +91,7 @@ def test_force_over_a_file_held_open_elsewhere(tmp_path, capsys):
     assert _status(run) == "complete"
     with h5py.File(run, "r") as f:
         assert f.attrs["created"] != old_created and len(f["frames"]) == nframes
-    assert sorted(p.name for p in out.iterdir()) == ["run.h5"]   # no .part, .lock, .reserve
+    assert sorted(p.name for p in out.iterdir()) == ["run.h5", "run.xdmf"]  # no .part, .lock, .reserve
 
 
 def test_second_run_into_the_same_file_is_refused_and_sigterm_interrupts(tmp_path, capsys):

@@ -1,5 +1,8 @@
 """Command line: ``tpd run``, ``tpd resume``, ``tpd validate``, ``tpd info`` and the rest.
 
+``tpd export RUN.h5 --format xdmf|vtk|lammps-dump|csv`` writes a run file for ParaView, VisIt,
+OVITO or a spreadsheet (see :mod:`tpd_taichi.export`).
+
 Exit codes: 0 done, 2 bad input (scene, arguments, files), 3 simulation failure (or a run file
 that cannot be written), 130 interrupted (Ctrl-C), 143 terminated (SIGTERM), 141 stdout closed by its reader (a pipe into ``head``; nothing is printed about it).
 """
@@ -287,6 +290,25 @@ def cmd_info(a) -> int:
     return EXIT_OK
 
 
+def cmd_export(a) -> int:
+    from .export import ExportError, export_run
+
+    try:
+        res = export_run(a.run, a.format, frames=a.frames, out_dir=a.output, force=a.force)
+    except ExportError as e:
+        _err(str(e))
+        return EXIT_INPUT
+    except OSError as e:  # the output folder cannot be made or written
+        where = e.filename or a.output or Path(a.run).parent / "export"
+        _err(f"cannot write {where}: {e.strerror or e}")
+        return EXIT_INPUT
+    files = res["files"]
+    print(f"exported {len(res['frames'])} frame(s) as {a.format}: " +
+          (f"{files[0]}" if len(files) == 1 else
+           f"{len(files)} files in {res['out_dir']} ({files[0].name} ...)"))
+    return EXIT_OK
+
+
 def _positive(kind, what: str, minimum=None):
     """An argparse type: a finite number of ``kind`` (int or float) > 0 (or >= minimum)."""
     def parse(text: str):
@@ -527,6 +549,22 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--force", action="store_true", help="overwrite existing images")
     rd.add_argument("--quiet", action="store_true")
     rd.set_defaults(func=cmd_render)
+    ex = sub.add_parser("export", help="write a run file for other tools: XDMF (ParaView, "
+                        "VisIt), VTK, a LAMMPS dump (OVITO) or CSV",
+                        description="Export the saved frames of a run file. xdmf: one .xdmf "
+                        "that reads the run file's datasets in place; vtk: a .vtu per frame "
+                        "(particles, contacts) and .pvd collections; lammps-dump: one LAMMPS "
+                        "text dump; csv: CSV tables per frame with units in the header. "
+                        "Example: tpd export outputs/quickstart/run.h5 --format vtk")
+    ex.add_argument("run", help="run file (run.h5)")
+    ex.add_argument("--format", required=True, metavar="FORMAT",
+                    help="xdmf, vtk, lammps-dump or csv")
+    ex.add_argument("--frames", default=":", metavar="START:STOP:STEP",
+                    help="frame selection (Python slice over the saved frames; default all)")
+    ex.add_argument("-o", "--output", metavar="DIR", help="output folder (default: export/ "
+                    "next to the run file)")
+    ex.add_argument("--force", action="store_true", help="overwrite existing output files")
+    ex.set_defaults(func=cmd_export)
     an = sub.add_parser("analyze", help="width-averaged profiles and the 1-D EMA fit (Fig. 4)")
     an.add_argument("run", help="run file (run.h5)")
     an.add_argument("--frames", default=":", metavar="START:STOP:STEP",

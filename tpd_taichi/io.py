@@ -176,6 +176,9 @@ class RunWriter:
         resume_from: continue the run stored in this file (its ``.part`` or a closed run file):
             the file is reopened (copied first when it is not ``path``'s own ``.part``) and
             truncated to its last checkpoint by :meth:`truncate`.
+        xdmf: write the XDMF sidecar ``<run>.xdmf`` when the file is closed (see
+            :func:`tpd_taichi.export.write_xdmf`); None (the default) follows the stored
+            scene's ``output.xdmf`` (true unless the scene says otherwise).
 
     Raises:
         FileExistsError: the file exists and force is False; RunLockedError: another process
@@ -186,8 +189,9 @@ class RunWriter:
     MARGIN_BYTES = 256 << 10  # free space a write must leave (HDF5 metadata, object headers)
 
     def __init__(self, path: str | Path, force: bool = False,
-                 resume_from: str | Path | None = None):
+                 resume_from: str | Path | None = None, xdmf: bool | None = None):
         self.path = Path(path)
+        self.xdmf = xdmf
         self.part = part_path(self.path)
         self._reserve_path = self.path.with_name(self.path.name + ".reserve")
         self._lock: Path | None = None
@@ -448,19 +452,31 @@ class RunWriter:
             self.f.flush()
 
     # -------------------------------------------------------------- closing
+    def _wants_xdmf(self) -> bool:
+        if self.xdmf is not None:
+            return bool(self.xdmf)
+        try:
+            return bool(_toml(self.f["scene"][()]).get("output", {}).get("xdmf", True))
+        except Exception:  # noqa: BLE001 - no scene (a header that failed): no sidecar
+            return False
+
     def close(self, status: str) -> str | None:
-        """Write the status, close the file and move it onto the run file's path.
+        """Write the status, close the file and move it onto the run file's path; then write
+        the XDMF sidecar ``<run>.xdmf`` beside it (unless ``xdmf`` is off). A sidecar that
+        cannot be written is a RuntimeWarning, never a lost run file.
 
         Returns None when done, or a message when the file could not be finished (it then stays
         as ``<path>.part`` and the old run file, if any, is untouched)."""
         if self.f is None:
             return None
         problem = None
+        sidecar = False
         try:
             self._free_reserve()  # room for the last metadata, even on a full disk
             if not self.failed:
                 self._flush_series()
             self.f.attrs["status"] = status
+            sidecar = self._wants_xdmf()
             self.f.close()
         except Exception as e:  # noqa: BLE001 - reported to the caller
             problem = f"could not close {self.part}: {e}"
@@ -481,7 +497,22 @@ class RunWriter:
                 problem = f"could not finish {self.path} from {self.part}: {e}"
         self._free_reserve()
         self._release()
+        if problem is None and sidecar:
+            self._write_sidecar()
         return problem
+
+    def _write_sidecar(self) -> None:
+        import warnings
+
+        try:
+            from .export import write_xdmf
+
+            write_xdmf(self.path)
+        except Exception as e:  # noqa: BLE001 - the run file is whole; the sidecar can wait
+            warnings.warn(f"{self.path}: could not write the XDMF sidecar "
+                          f"{self.path.with_suffix('.xdmf')} ({e}); the run file is complete "
+                          f"and intact: `tpd export {self.path} --format xdmf` writes one later",
+                          RuntimeWarning, stacklevel=3)
 
 
 def read_checkpoint(path: str | Path) -> tuple[dict, dict]:

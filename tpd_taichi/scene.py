@@ -230,6 +230,9 @@ OUTPUT_KEYS = {
                        "stages = at the start and the end of every stage, frames = also at "
                        "every frame inside a stage (a resume then loses at most one frame "
                        "interval), none = never", "stages", choices=("stages", "frames", "none")),
+    "xdmf": Key("bool", "write the XDMF sidecar run.xdmf beside run.h5 when the run file is "
+                "closed (ParaView and VisIt open it: particles as points, contacts as lines, "
+                "reading the run file's own datasets; see docs/run-file.md)", True),
 }
 
 TOP_KEYS = {
