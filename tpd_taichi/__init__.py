@@ -5,7 +5,8 @@ doi:10.1002/aic.690470511. Importing the package does not initialise Taichi or a
 :class:`Simulation` does (through :mod:`tpd_taichi.runtime`).
 
 Public API: :func:`load_scene`, :class:`Scene`, :class:`Simulation`, :func:`run`,
-:class:`SceneError`, :class:`SimulationError`.
+:class:`SceneError`, :class:`SimulationError`, :func:`open_run` (read a run file: a
+:class:`~tpd_taichi.io.RunFile`) and :func:`export_run` (``tpd export``).
 """
 
 __version__ = "0.1.0"
@@ -22,6 +23,14 @@ def __getattr__(name):  # lazy: Simulation imports taichi
         from . import simulation
 
         return getattr(simulation, name)
+    if name in ("open_run", "RunFile"):
+        from . import io
+
+        return getattr(io, name)
+    if name == "export_run":
+        from .export import export_run
+
+        return export_run
     raise AttributeError(name)
 
 
@@ -37,4 +46,4 @@ def run(scene, output=None, **kwargs):
 
 
 __all__ = ["Scene", "SceneError", "Simulation", "SimulationError", "load_scene", "run",
-           "__version__"]
+           "open_run", "RunFile", "export_run", "__version__"]
