@@ -9,7 +9,7 @@
   data), written by meshio, and a ParaView collection (``run.pvd``, ``run_contacts.pvd``) that
   lists them with their times.
 * ``lammps-dump``: one LAMMPS text dump (``run.lammpstrj``, the layout of LAMMPS's ``dump
-  custom`` with ``dump_modify units yes time yes``): OVITO reads it with radius, temperature,
+  custom`` with ``dump_modify units yes time yes``, which OVITO reads) with radius, temperature,
   velocity and spin per particle.
 * ``csv``: per frame ``run_particles_00000.csv``, ``run_contacts_00000.csv`` and
   ``run_wall_contacts_00000.csv``, each with one header row naming the column and its unit,
