@@ -323,7 +323,7 @@ def cmd_render(a) -> int:
     try:
         res = render_run(a.run, frames=a.frames, what=a.what, movie=a.movie, fps=a.fps,
                          size=a.size, out_dir=a.output, force=a.force, cmap=a.cmap,
-                         flux_cell=a.flux_cell, progress=not a.quiet)
+                         flux_cell=a.flux_cell, progress=not a.quiet, format=a.format)
     except RenderError as e:
         _err(str(e))
         return EXIT_INPUT
@@ -518,10 +518,15 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--what", default="thermal", choices=("thermal", "chains", "flux", "panel"))
     rd.add_argument("--movie", metavar="OUT.mp4|OUT.gif", help="write one movie instead of PNGs")
     rd.add_argument("--fps", type=_positive(int, "frames per second"), default=10)
-    rd.add_argument("--size", type=_size, default=(1280, 720), metavar="WxH")
+    rd.add_argument("--size", type=_size, default=(1280, 720), metavar="WxH",
+                    help="image size in px (fonts grow with it; a panel is trimmed to its "
+                    "content; default 1280x720)")
     rd.add_argument("--cmap", default="inferno", help="matplotlib colormap (default inferno)")
     rd.add_argument("--flux-cell", type=_positive(float, "cell size in m"), metavar="M",
                     help="average the heat-flow arrows over square cells of this size (m)")
+    rd.add_argument("--format", default="png", choices=("png", "svg", "pdf"),
+                    help="image format of single images and panels (svg/pdf: vector; movies "
+                    "are always raster; default png)")
     rd.add_argument("-o", "--output", metavar="DIR", help="folder for PNGs (default: "
                     "frames/ next to the run file)")
     rd.add_argument("--force", action="store_true", help="overwrite existing images")

@@ -1,35 +1,63 @@
 """Headless pictures: thermal maps (the paper's Figure 3), stress chains and heat flow (Figure 5),
-panels and movies. No display is needed.
+panels and movies, as PNG / MP4 (raster) or SVG / PDF (vector). No display is needed.
 
-Particles are rasterised in NumPy (filled disks coloured through a perceptual colormap from
-matplotlib); annotations (colour bar, time stamp, scale bar, chain lines, arrows) are drawn with
-Pillow. Every function takes a *frame*: a dict with ``x`` (N,2) m, ``r`` (N,) m, ``T`` (N,) K,
+Every picture is a figure: each bed is drawn in axes in mm with ticks, beside a colour bar with
+round ticks in K, a time stamp above each bed and, with an overlay, a legend under the colour
+bar. The layout (:class:`FigureLayout`, from :func:`figure_layout`) is plain arithmetic on the
+image size and the box; fonts grow with the image (:func:`font_px`).
+
+Two back ends draw the same layout:
+
+* raster (PNG, movies): the static decorations (axes, ticks, labels, colour bar) are drawn once
+  by matplotlib (Agg) into a template image and cached; per frame only the particles are
+  rasterised in NumPy (anti-aliased: each disk's pixel coverage is computed at the disk edge,
+  with the centre placed to 1/4 px) into the plot boxes, overlays are drawn anti-aliased
+  (Pillow on a 3x supersampled mask), and the text that changes per frame (time stamp, legend
+  values) is drawn with Pillow in matplotlib's DejaVu Sans;
+* vector (SVG, PDF): one matplotlib figure with the same axes, disks as circles in data units,
+  chains as lines, arrows as polygons (:func:`write_figure`).
+
+Every function takes a *frame*: a dict with ``x`` (N,2) m, ``r`` (N,) m, ``T`` (N,) K,
 ``time`` s and optionally ``contacts`` / ``wall_contacts`` (as written by ``tpd run`` and read by
 :func:`tpd_taichi.io.read_frame`) or is built from a live Simulation by :func:`frame_of`.
 
 Overlays (Vargas & McCarthy 2001, Fig. 5):
 
-* chains: every contact whose normal force exceeds the mean contact force, drawn as a line
-  between the centres, 1 px wide at the mean and up to ``max_width`` px at the largest force;
-* flux: the net conductive heat flux through each particle, J_i = 1/2 sum_c q_c u_c over its
-  contacts c (u_c the unit vector along which q_c flows, walls included), as an arrow of length
-  and colour growing with |J|; per particle or averaged over coarse cells. Particles whose heat
-  throughput 1/2 sum_c |q_c| is below ``isolated_fraction`` of the mean are drawn as open circles
-  (thermally isolated regions).
+* chains: every contact whose normal force exceeds the mean contact force, drawn as a white line
+  with a thin dark outline between the centres (visible at both ends of any colormap); the
+  width grows linearly from 1 px at the low end of the force scale to ``max_width`` px at the
+  high end (by default the frame's mean and largest force; ``chain_scale`` fixes it). The
+  legend gives round forces in N and the width each is drawn with;
+* flux: the net conductive heat flow through each particle, J_i = 1/2 sum_c q_c u_c over its
+  contacts c (u_c the unit vector along which q_c flows, walls included), in W, as a cyan arrow
+  of length proportional to |J| (the longest three diameters long, or one cell with
+  ``flux_cell``, where the arrow is the mean J of the particles in the cell). The legend's key
+  arrow says how many W its length means. Particles whose heat throughput 1/2 sum_c |q_c| is
+  below ``isolated_fraction`` of the mean are drawn as open white circles (thermally isolated).
 """
 
 from __future__ import annotations
 
+import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-BACKGROUND = (255, 255, 255)
-INK = (20, 20, 20)
-WALL = (120, 120, 120)
-CHAIN = (30, 30, 30)
+BACKGROUND = (255, 255, 255)   # the figure
+PLOT_FACE = (238, 238, 238)    # inside the axes, between the particles
+INK = (20, 20, 20)             # text, ticks, axes
+WALL = (110, 110, 110)         # the piston
+CHAIN = (255, 255, 255)        # stress chains: white ...
+OUTLINE = (0, 0, 0)            # ... with a thin dark outline (also around arrows and rings)
+FLUX = (0, 229, 255)           # heat-flow arrows: cyan
+ISOLATED = (255, 255, 255)     # open circles on thermally isolated particles
+OUTLINE_ALPHA = 0.85
+DPI = 100                      # px per inch of the matplotlib figures (vector files: page size)
+FORMATS = ("png", "svg", "pdf")
+_SUB = 4                       # disk centres are placed to 1/_SUB px
+_SS = 3                        # supersampling of the overlay masks
 
 
 class RenderError(ValueError):
@@ -51,6 +79,13 @@ def colormap_lut(name: str) -> np.ndarray:
     return (cmap(np.linspace(0.0, 1.0, 256))[:, :3] * 255.0 + 0.5).astype(np.uint8)
 
 
+def lut_index(T, lo: float, hi: float) -> np.ndarray:
+    """Colormap entry (0..255) of each temperature, as matplotlib maps a value through a
+    256-entry colormap and Normalize(lo, hi) (so the colour bar and the vector files agree)."""
+    u = (np.asarray(T, float) - lo) / (hi - lo)
+    return np.clip(np.floor(u * 256.0), 0, 255).astype(np.int64)
+
+
 def frame_of(sim) -> dict:
     """A frame dict from a live Simulation (positions, temperatures, contacts, walls)."""
     p = sim.particles()
@@ -60,77 +95,525 @@ def frame_of(sim) -> dict:
                 T_range=sim.T_bounds)
 
 
+# ---------------------------------------------------------------------------------------------
+# layout
+
+def font_px(size) -> int:
+    """Font size (px, the em of DejaVu Sans) for an image of size (width, height): grows with
+    the smaller side; 18 px at 1280x720, 15 px at 1920x540, 26 px at 1920x1080."""
+    return int(min(48, max(10, round(0.02 * min(int(size[0]), int(size[1])) + 4))))
+
+
+@functools.lru_cache(maxsize=16)
+def _font(px: int):
+    from matplotlib import font_manager
+    from PIL import ImageFont
+
+    return ImageFont.truetype(font_manager.findfont("DejaVu Sans"), int(px))
+
+
+def _text_w(px: int, s: str) -> float:
+    return float(_font(px).getlength(s))
+
+
+@dataclass(frozen=True)
+class Box:
+    """A pixel rectangle, top-left origin: columns x0..x1-1, rows y0..y1-1."""
+
+    x0: int
+    y0: int
+    x1: int
+    y1: int
+
+    @property
+    def w(self) -> int:
+        return self.x1 - self.x0
+
+    @property
+    def h(self) -> int:
+        return self.y1 - self.y0
+
+    def within(self, other: "Box") -> bool:
+        return (self.x0 >= other.x0 and self.y0 >= other.y0 and self.x1 <= other.x1
+                and self.y1 <= other.y1)
+
+    def overlaps(self, other: "Box") -> bool:
+        return (self.x0 < other.x1 and other.x0 < self.x1 and self.y0 < other.y1
+                and other.y0 < self.y1)
+
+
+def nice_ticks(lo: float, hi: float, nbins: int = 5) -> tuple[tuple, tuple]:
+    """Round tick values within [lo, hi] (steps 1, 2 or 5 times a power of ten, at most nbins
+    intervals: matplotlib's MaxNLocator) and their labels, with as few decimals as they need."""
+    from matplotlib.ticker import MaxNLocator
+
+    v = MaxNLocator(nbins=max(1, int(nbins)), steps=[1, 2, 5, 10]).tick_values(lo, hi)
+    eps = 1e-9 * max(abs(hi - lo), abs(hi), 1e-300)
+    v = v[(v >= lo - eps) & (v <= hi + eps)]
+    if len(v) == 0:
+        v = np.array([lo])
+    scale = max(float(np.abs(v).max()), 1e-300)
+    dec = next((d for d in range(12) if np.allclose(np.round(v, d), v, rtol=0,
+                                                     atol=1e-9 * scale)), 12)
+    v = np.round(v, dec) + 0.0          # + 0.0: no "-0"
+    return tuple(float(x) for x in v), tuple(f"{x:.{dec}f}" for x in v)
+
+
+def _round_sig(x: float, sig: int = 2) -> float:
+    if x == 0 or not math.isfinite(x):
+        return 0.0
+    return float(f"{x:.{sig}g}")
+
+
+def _fmt_value(x: float) -> str:
+    return f"{x:g}" if abs(x) >= 1e-3 or x == 0 else f"{x:.1e}"
+
+
+LEGEND_KINDS = ("chains", "flux")
+
+
 @dataclass
-class Layout:
-    """Pixel mapping of the box [0, W] x [0, H] (m) into an image of size (width, height) px."""
+class FigureLayout:
+    """Where everything goes in an image of ``size`` (width, height) px: one plot box per frame
+    (``plots``, row-major), the strip above each for its time stamp (``bands``), the colour
+    bar and the legend (``legend``: under the colour bar, for the overlays). Tick values are
+    round numbers in mm (axes) and K (colour bar), with their labels."""
 
-    width: int
-    height: int
-    box: tuple
-    margin: int = 10
-    bar: int = 90          # room on the right for the colour bar
-    top: int = 28          # room above for the time stamp
+    size: tuple
+    box: tuple                  # (W, H) m shown in each plot
+    font_px: int
+    rows: int
+    cols: int
+    plots: list
+    bands: list
+    colorbar: Box | None
+    legend: Box | None
+    legend_kinds: tuple
+    x_ticks: tuple
+    x_labels: tuple
+    y_ticks: tuple
+    y_labels: tuple
+    T_range: tuple
+    cbar_ticks: tuple
+    cbar_labels: tuple
+    x_labelled: tuple           # per plot: tick labels and "x (mm)" under it
+    y_labelled: tuple           # per plot: tick labels and "y (mm)" left of it
+    metrics: dict = field(default_factory=dict)
 
-    def __post_init__(self):
-        W, H = self.box
-        aw = self.width - 2 * self.margin - self.bar
-        ah = self.height - 2 * self.margin - self.top - 22
-        if aw < 10 or ah < 10:
-            raise RenderError(f"image {self.width}x{self.height} px is too small")
-        self.scale = min(aw / W, ah / H)  # px per m
-        self.x0 = self.margin + (aw - W * self.scale) / 2
-        self.y0 = self.margin + self.top + (ah - H * self.scale) / 2 + H * self.scale  # y = 0
+    @property
+    def scale(self) -> float:
+        """px per m (the plots' mean of the x and y scales: they differ by under 1 px)."""
+        b = self.plots[0]
+        return 0.5 * (b.w / self.box[0] + b.h / self.box[1])
 
-    def px(self, x: np.ndarray) -> np.ndarray:
-        """(N, 2) m -> (N, 2) pixel coordinates (float; y downwards)."""
+    @property
+    def image(self) -> Box:
+        return Box(0, 0, int(self.size[0]), int(self.size[1]))
+
+    def px(self, x, k: int = 0) -> np.ndarray:
+        """(..., 2) m -> (..., 2) image pixel coordinates in plot k (float; y downwards; pixel
+        (i, j) spans [i, i+1) x [j, j+1))."""
         x = np.asarray(x, float)
-        return np.stack([self.x0 + x[..., 0] * self.scale, self.y0 - x[..., 1] * self.scale],
-                        axis=-1)
+        b = self.plots[k]
+        return np.stack([b.x0 + x[..., 0] * (b.w / self.box[0]),
+                         b.y1 - x[..., 1] * (b.h / self.box[1])], axis=-1)
 
+
+def _legend_size(kinds, f: int):
+    """(lines, width px) of the legend for the overlay kinds."""
+    lines, width = 0, 0.0
+    sample = round(2.4 * f) + round(0.4 * f)
+    if "chains" in kinds:
+        lines += 4
+        width = max(width, _text_w(f, "contact force"), sample + _text_w(f, "0000 N"))
+    if "flux" in kinds:
+        lines += 3
+        width = max(width, _text_w(f, "heat flow"), sample + _text_w(f, "0.005 W"),
+                    sample + _text_w(f, "isolated"))
+    return lines, int(math.ceil(width))
+
+
+def figure_layout(box, size=(1280, 720), n: int = 1, T_range=(0.0, 1.0),
+                  colorbar: bool = True, legend=(), trim: bool = False) -> FigureLayout:
+    """Lay out n plots of the box (W, H) m in an image of size (width, height) px.
+
+    The plots keep the box's aspect ratio; the grid (rows x columns) is the one that draws them
+    largest. Only the left column carries y tick labels and only the plot at the bottom of each
+    column x tick labels. The colour bar (for T_range) is right of the plots, the legend of the
+    overlays in ``legend`` (``chains``, ``flux``) under it. trim: shrink the image to its content
+    (panels: no dead bands); otherwise the content is centred in the requested size. The result
+    is cached: treat it as read-only.
+    """
+    return _figure_layout((float(box[0]), float(box[1])), (int(size[0]), int(size[1])), int(n),
+                          (float(T_range[0]), float(T_range[1])), bool(colorbar),
+                          tuple(k for k in LEGEND_KINDS if k in tuple(legend)), bool(trim))
+
+
+@functools.lru_cache(maxsize=32)
+def _figure_layout(box, size, n, T_range, colorbar, legend, trim) -> FigureLayout:
+    Wpx, Hpx = int(size[0]), int(size[1])
+    Wm, Hm = float(box[0]), float(box[1])
+    if not (Wm > 0 and Hm > 0 and math.isfinite(Wm) and math.isfinite(Hm)):
+        raise RenderError(f"box {box!r}: expected a positive width and height (m)")
+    lo, hi = T_range
+    f = font_px((Wpx, Hpx))
+    pad = max(2, round(0.45 * f))
+    tick = max(2, round(0.3 * f))
+    tpad = max(1, round(0.2 * f))
+    line = round(1.15 * f)             # one line of text
+    band = round(1.4 * f)              # the time-stamp strip above each plot
+    gx = max(2, round(0.6 * f))        # between columns
+    gy = tick + 1                      # between a plot and the next row's strip
+    top = 1
+    cgap = round(0.7 * f)
+    cbw = max(6, round(0.9 * f))
+    lh = round(1.35 * f)               # legend line height
+    leg_lines, leg_w = _legend_size(legend, f)
+    ylab_w = _text_w(f, f"{Hm * 1e3:.0f}")
+    cbl_w = _text_w(f, f"{hi:.0f}")
+    for _ in range(3):                 # tick labels decide the margins, the margins the ticks
+        L = pad + line + pad + math.ceil(ylab_w) + tpad + tick
+        B = tick + tpad + line + max(1, round(0.25 * f)) + line + max(1, round(0.2 * f))
+        R = pad
+        if colorbar:
+            R = max(R, cgap + cbw + tick + tpad + math.ceil(cbl_w) + pad + line + pad)
+        if leg_lines:
+            R = max(R, cgap + leg_w + pad)
+        grids = []
+        for rows in range(1, n + 1):
+            cols = -(-n // rows)
+            if (rows - 1) * cols >= n:
+                continue               # an empty row
+            aw = Wpx - L - R - (cols - 1) * gx
+            ah = Hpx - top - B - rows * band - (rows - 1) * gy
+            s = min(aw / (cols * Wm), ah / (rows * Hm))
+            grids.append((s * math.sqrt(n / (rows * cols)), s, rows, cols))   # empty slots cost
+        top_q = max(g[0] for g in grids)
+        # the fewest rows that draw the beds within 10 % of the largest (side by side, Fig. 3)
+        _, s, rows, cols = next(g for g in grids if g[0] >= 0.9 * top_q)
+        pw, ph = int(Wm * s), int(Hm * s)
+        if pw < 16 or ph < 16:
+            raise RenderError(f"image {Wpx}x{Hpx} px is too small for {n} plot(s) with their "
+                              f"labels (font {f} px)")
+        xt, xl = nice_ticks(0.0, Wm * 1e3, max(1, int(pw / (_text_w(f, f"{Wm * 1e3:.0f}") +
+                                                               3.0 * f))))
+        yt, yl = nice_ticks(0.0, Hm * 1e3, max(1, min(10, int(ph / (2.2 * f)))))
+        span = rows * ph + (rows - 1) * (gy + band)
+        leg_h = leg_lines * lh
+        cb_h = span - (leg_h + round(1.0 * f) if leg_lines else 0)
+        ct, cl = nice_ticks(lo, hi, max(1, min(8, int(cb_h / (2.2 * f)))))
+        new_y, new_c = max(_text_w(f, t) for t in yl), max(_text_w(f, t) for t in cl)
+        if math.ceil(new_y) == math.ceil(ylab_w) and math.ceil(new_c) == math.ceil(cbl_w):
+            break
+        ylab_w, cbl_w = new_y, new_c
+    cw = L + cols * pw + (cols - 1) * gx + R
+    ch = top + rows * (band + ph) + (rows - 1) * gy + B
+    if trim:
+        Wpx, Hpx = min(Wpx, cw), min(Hpx, ch)
+    ox, oy = max(0, (Wpx - cw) // 2), max(0, (Hpx - ch) // 2)
+    plots, bands, xl_on, yl_on = [], [], [], []
+    for k in range(n):
+        i, j = divmod(k, cols)
+        x0 = ox + L + j * (pw + gx)
+        y0 = oy + top + band + i * (band + ph + gy)
+        plots.append(Box(x0, y0, x0 + pw, y0 + ph))
+        bands.append(Box(x0, y0 - band, x0 + pw, y0))
+        xl_on.append(k + cols >= n)    # nothing below it
+        yl_on.append(j == 0)
+    right = ox + L + cols * pw + (cols - 1) * gx + cgap
+    first = plots[0]
+    bottom = max(b.y1 for b in plots)
+    cbar = leg = None
+    if leg_lines:
+        leg = Box(right, bottom - leg_lines * lh, right + leg_w, bottom)
+    if colorbar:
+        cbar = Box(right, first.y0, right + cbw,
+                   (leg.y0 - round(1.0 * f)) if leg is not None else bottom)
+        if cbar.h < 2 * f:
+            raise RenderError(f"image {Wpx}x{Hpx} px is too small for the colour bar and legend")
+    return FigureLayout(size=(Wpx, Hpx), box=(Wm, Hm), font_px=f, rows=rows, cols=cols,
+                        plots=plots, bands=bands, colorbar=cbar, legend=leg, legend_kinds=legend,
+                        x_ticks=xt, x_labels=xl, y_ticks=yt, y_labels=yl, T_range=(lo, hi),
+                        cbar_ticks=ct, cbar_labels=cl, x_labelled=tuple(xl_on),
+                        y_labelled=tuple(yl_on),
+                        metrics=dict(pad=pad, tick=tick, tpad=tpad, line=line, lh=lh,
+                                     band=band, sample=round(2.4 * f)))
+
+
+# ---------------------------------------------------------------------------------------------
+# matplotlib: the decorations (raster template) and whole figures (vector files)
+
+def _rgb01(c):
+    return tuple(v / 255.0 for v in c)
+
+
+def _mpl_figure(lay: FigureLayout, cmap: str):
+    """A matplotlib Figure of the layout's size with its axes (mm), ticks, labels and colour
+    bar; returns (fig, axes list, overlay axes in image px with y downwards)."""
+    import matplotlib
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+    from matplotlib.figure import Figure
+
+    W, H = lay.size
+    pt = 72.0 / DPI
+    fs = lay.font_px * pt
+    m = lay.metrics
+    ink = _rgb01(INK)
+    fig = Figure(figsize=(W / DPI, H / DPI), dpi=DPI, facecolor=_rgb01(BACKGROUND))
+    ticks = dict(direction="out", length=m["tick"] * pt, width=pt, pad=m["tpad"] * pt,
+                 labelsize=fs, color=ink, labelcolor=ink)
+    axes = []
+    for k, b in enumerate(lay.plots):
+        ax = fig.add_axes((b.x0 / W, 1 - b.y1 / H, b.w / W, b.h / H))
+        ax.set_facecolor(_rgb01(PLOT_FACE))
+        ax.set_xlim(0.0, lay.box[0] * 1e3)
+        ax.set_ylim(0.0, lay.box[1] * 1e3)
+        ax.set_autoscale_on(False)
+        ax.set_xticks(lay.x_ticks, lay.x_labels if lay.x_labelled[k] else [""] * len(lay.x_ticks))
+        ax.set_yticks(lay.y_ticks, lay.y_labels if lay.y_labelled[k] else [""] * len(lay.y_ticks))
+        ax.tick_params(**ticks)
+        if lay.x_labelled[k]:
+            ax.set_xlabel("x (mm)", fontsize=fs, color=ink, labelpad=0.25 * lay.font_px * pt)
+        if lay.y_labelled[k]:
+            ax.set_ylabel("y (mm)", fontsize=fs, color=ink, labelpad=m["pad"] * pt)
+        for s in ax.spines.values():
+            s.set_linewidth(pt)
+            s.set_color(ink)
+        axes.append(ax)
+    if lay.colorbar is not None:
+        b = lay.colorbar
+        cax = fig.add_axes((b.x0 / W, 1 - b.y1 / H, b.w / W, b.h / H))
+        sm = ScalarMappable(Normalize(*lay.T_range), matplotlib.colormaps[cmap])
+        cb = fig.colorbar(sm, cax=cax, ticks=list(lay.cbar_ticks))
+        cb.set_ticklabels(list(lay.cbar_labels))
+        cb.set_label("T (K)", fontsize=fs, color=ink, labelpad=m["pad"] * pt)
+        cb.outline.set_linewidth(pt)
+        cb.outline.set_edgecolor(ink)
+        cax.tick_params(**ticks)
+        cax.minorticks_off()
+    ov = fig.add_axes((0, 0, 1, 1), zorder=10)
+    ov.set_xlim(0, W)
+    ov.set_ylim(H, 0)
+    ov.axis("off")
+    ov.patch.set_alpha(0.0)
+    return fig, axes, ov
+
+
+@functools.lru_cache(maxsize=8)
+def _template_cached(key):
+    lay, cmap = key[0], key[1]
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig, _, _ = _mpl_figure(lay, cmap)
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    img = np.asarray(canvas.buffer_rgba())[..., :3].copy()
+    img.setflags(write=False)
+    return img
+
+
+def _layout_key(lay: FigureLayout):
+    return (lay.size, lay.box, lay.T_range, lay.rows, lay.cols, len(lay.plots),
+            lay.legend_kinds, lay.colorbar, tuple(lay.plots))
+
+
+class _Key(tuple):
+    """Hashable key carrying the layout (compared by its geometry)."""
+
+    def __new__(cls, lay, cmap):
+        t = super().__new__(cls, (lay, cmap))
+        t._h = (_layout_key(lay), cmap)
+        return t
+
+    def __hash__(self):
+        return hash(self._h)
+
+    def __eq__(self, other):
+        return isinstance(other, _Key) and self._h == other._h
+
+
+def template(lay: FigureLayout, cmap: str = "inferno") -> np.ndarray:
+    """The figure without data (axes, ticks, labels, colour bar) as an (H, W, 3) uint8 image,
+    drawn once by matplotlib (Agg) and cached; read-only."""
+    return _template_cached(_Key(lay, cmap))
+
+
+# ---------------------------------------------------------------------------------------------
+# raster: disks, overlay strokes, text
 
 def pack_rgb(rgb) -> np.ndarray:
-    """(..., 3) uint8 colours -> uint32 RGBA words (alpha 255) for a :func:`rasterize` canvas."""
+    """(..., 3) uint8 colours -> uint32 words (R | G << 8 | B << 16 | 255 << 24)."""
     rgb = np.asarray(rgb, np.uint32)
     return rgb[..., 0] | (rgb[..., 1] << 8) | (rgb[..., 2] << 16) | np.uint32(255 << 24)
 
 
-def rasterize(canvas: np.ndarray, centers_px: np.ndarray, radii_px: np.ndarray,
-              colors: np.ndarray) -> None:
-    """Fill disks into canvas (H, W) uint32 (RGBA words, see :func:`pack_rgb`) in place.
+_MASKS: dict = {}
 
-    Each disk is stamped at its nearest pixel with a mask for its radius (plus 0.35 px, so that
-    touching disks leave no seams) rounded to 1/4 px
-    (one mask per distinct rounded radius, so a bed costs a few flat fancy-indexed writes); a
-    pixel is inside when its centre lies within the radius, and every disk keeps at least its
-    centre pixel.
-    """
-    h, w = canvas.shape
-    if len(radii_px) == 0:
-        return
-    flat = canvas.reshape(-1)
-    cx = np.floor(centers_px[:, 0]).astype(np.int64)
-    cy = np.floor(centers_px[:, 1]).astype(np.int64)
-    # +0.35 px: touching disks a few pixels wide would otherwise leave background seams
-    rq = np.maximum(np.round((np.asarray(radii_px) + 0.35) * 4.0) / 4.0, 0.5)
-    for rad in np.unique(rq):
-        sel = np.flatnonzero(rq == rad)
-        R = int(math.ceil(rad))
+
+def _disk_masks(rad: float):
+    """Pixel offsets of a disk of radius rad px and their coverage for each of _SUB x _SUB
+    sub-pixel centre positions: (ox, oy, coverage (_SUB**2, K) float32, core (K,) bool: covered
+    fully at every sub-position)."""
+    m = _MASKS.get(rad)
+    if m is None:
+        R = int(math.ceil(rad + 0.5))
         oy, ox = np.mgrid[-R:R + 1, -R:R + 1]
-        m = ox ** 2 + oy ** 2 <= rad * rad
-        ox, oy = ox[m], oy[m]
-        inside = (cx[sel] - R >= 0) & (cx[sel] + R < w) & (cy[sel] - R >= 0) & (cy[sel] + R < h)
-        full, part = sel[inside], sel[~inside]
-        chunk = max(1, 4_000_000 // len(ox))
-        off = oy * w + ox
-        for a in range(0, len(full), chunk):
-            s_ = full[a:a + chunk]
-            flat[(cy[s_] * w + cx[s_])[:, None] + off[None, :]] = colors[s_][:, None]
-        if len(part):  # disks cut by the image border
-            px = cx[part, None] + ox[None, :]
-            py = cy[part, None] + oy[None, :]
-            k, j = np.nonzero((px >= 0) & (px < w) & (py >= 0) & (py < h))
-            flat[py[k, j] * w + px[k, j]] = colors[part][k]
+        ox, oy = ox.ravel(), oy.ravel()
+        sub = (np.arange(_SUB) + 0.5) / _SUB
+        sy, sx = np.meshgrid(sub, sub, indexing="ij")
+        dx = ox[None, :] + 0.5 - sx.ravel()[:, None]
+        dy = oy[None, :] + 0.5 - sy.ravel()[:, None]
+        # coverage of a pixel by a disk edge: 1/2 + (r - d), clipped (exact for a straight edge)
+        cov = np.clip(rad - np.hypot(dx, dy) + 0.5, 0.0, 1.0).astype(np.float32)
+        keep = cov.max(axis=0) > 0
+        m = (ox[keep], oy[keep], np.ascontiguousarray(cov[:, keep]), cov.min(axis=0)[keep] >= 1)
+        if len(_MASKS) > 512:
+            _MASKS.clear()
+        _MASKS[rad] = m
+    return m
 
+
+def rasterize(height: int, width: int, centers_px, radii_px, colors,
+              background=PLOT_FACE) -> tuple[np.ndarray, np.ndarray]:
+    """Anti-aliased filled disks: returns ((height, width, 3) uint8 image, (height, width)
+    coverage).
+
+    centers_px (N, 2) float pixel coordinates ((0, 0) is the top-left corner of the top-left
+    pixel), radii_px (N,), colors (N, 3) uint8. Each disk's coverage of the pixels at its edge
+    is computed (centre placed to 1/4 px, radius to 1/8 px); a pixel takes the colour of a disk
+    covering it (disk interiors win over neighbours' edges) blended with the background by the
+    summed coverage, so touching disks leave no seam and edges against the background are
+    smooth.
+    """
+    h, w = int(height), int(width)
+    n = h * w
+    canvas = np.full(n + 1, pack_rgb(background), np.uint32)
+    A = np.zeros(n + 1)
+    idxs, covs, cores = [], [], []
+    c = np.asarray(centers_px, float).reshape(-1, 2)
+    if len(c):
+        col = pack_rgb(np.asarray(colors, np.uint8).reshape(-1, 3))
+        cx = np.floor(c[:, 0]).astype(np.int64)
+        cy = np.floor(c[:, 1]).astype(np.int64)
+        q = (np.minimum(((c[:, 1] - cy) * _SUB).astype(np.int64), _SUB - 1) * _SUB +
+             np.minimum(((c[:, 0] - cx) * _SUB).astype(np.int64), _SUB - 1))
+        rq = np.maximum(np.round(np.asarray(radii_px, float).reshape(-1) * 8.0) / 8.0, 0.125)
+        for rad in np.unique(rq):
+            sel = np.flatnonzero(rq == rad)
+            ox, oy, cov, core = _disk_masks(float(rad))
+            R = int(max(np.abs(ox).max(), np.abs(oy).max()))
+            inside = ((cx[sel] - R >= 0) & (cx[sel] + R < w) & (cy[sel] - R >= 0) &
+                      (cy[sel] + R < h))
+            for part, cut in ((sel[inside], False), (sel[~inside], True)):
+                if not len(part):
+                    continue
+                if cut:        # disks cut by the border: their outside pixels go to a dump slot
+                    px = cx[part, None] + ox[None, :]
+                    py = cy[part, None] + oy[None, :]
+                    idx = np.where((px >= 0) & (px < w) & (py >= 0) & (py < h), py * w + px, n)
+                else:
+                    idx = (cy[part] * w + cx[part])[:, None] + (oy * w + ox)[None, :]
+                cq = cov[q[part]]
+                canvas[np.where(cq > 0, idx, n)] = col[part, None]   # where the disk reaches
+                cores.append((idx[:, core], col[part, None]))
+                idxs.append(idx.ravel())
+                covs.append(cq.ravel())
+        for idx, cc in cores:          # after every edge: interiors win over neighbours' edges
+            canvas[idx] = cc
+        if idxs:
+            A = np.bincount(np.concatenate(idxs) if len(idxs) > 1 else idxs[0],
+                            np.concatenate(covs) if len(covs) > 1 else covs[0], minlength=n + 1)
+    A = A[:n]
+    img = canvas[:n]
+    e = np.flatnonzero((A > 0) & (A < 1.0 - 1e-6))
+    if len(e):                          # partly covered pixels: blend with the background
+        a = (A[e] * 256.0).astype(np.uint32)
+        p = img[e]
+        out = np.full(len(e), np.uint32(255 << 24))
+        for sh, bgc in zip((0, 8, 16), background):
+            ch = (p >> np.uint32(sh)) & np.uint32(255)
+            out |= (((ch * a + np.uint32(bgc) * (np.uint32(256) - a)) >> np.uint32(8)) &
+                    np.uint32(255)) << np.uint32(sh)
+        img[e] = out
+    rgb = img.view(np.uint8).reshape(h, w, 4)[..., :3]
+    return rgb, np.minimum(A, 1.0).reshape(h, w)
+
+
+class _Strokes:
+    """Shapes of one colour, anti-aliased: drawn by Pillow on a _SS-times supersampled
+    greyscale mask, box-reduced; composited with a 1 px dark outline (the mask dilated)."""
+
+    def __init__(self, width: int, height: int, origin=(0.0, 0.0)):
+        from PIL import Image, ImageDraw
+
+        self.size = (int(width), int(height))
+        self.img = Image.new("L", (self.size[0] * _SS, self.size[1] * _SS), 0)
+        self.draw = ImageDraw.Draw(self.img)
+        self.origin = np.asarray(origin, float)
+        self.empty = True
+
+    def _p(self, p):
+        q = (np.asarray(p, float) - self.origin) * _SS - 0.5
+        return [tuple(v) for v in q.reshape(-1, 2)]
+
+    def line(self, p, q, width: float):
+        self.draw.line(self._p([p, q]), fill=255, width=max(1, int(round(width * _SS))))
+        self.empty = False
+
+    def polygon(self, pts):
+        self.draw.polygon(self._p(pts), fill=255)
+        self.empty = False
+
+    def ring(self, c, r: float, width: float):
+        (x, y), = self._p([c])
+        R = r * _SS
+        self.draw.ellipse([x - R, y - R, x + R, y + R], outline=255,
+                          width=max(1, int(round(width * _SS))))
+        self.empty = False
+
+    def composite(self, rgb: np.ndarray, color) -> None:
+        """Paint the shapes into rgb (height, width, 3) uint8 in place, outline first."""
+        if self.empty:
+            return
+        from PIL import ImageFilter
+
+        m = self.img.reduce(_SS)
+        mo = m.filter(ImageFilter.MaxFilter(3))
+        bb = mo.getbbox()
+        if bb is None:
+            return
+        x0, y0, x1, y1 = bb
+        a = np.asarray(m, np.float32)[y0:y1, x0:x1, None] / 255.0
+        ao = np.asarray(mo, np.float32)[y0:y1, x0:x1, None] * (OUTLINE_ALPHA / 255.0)
+        sub = rgb[y0:y1, x0:x1].astype(np.float32)
+        sub += (np.asarray(OUTLINE, np.float32) - sub) * ao
+        sub += (np.asarray(color, np.float32) - sub) * a
+        rgb[y0:y1, x0:x1] = (sub + 0.5).astype(np.uint8)
+
+
+def _text(img: np.ndarray, items, f: int) -> None:
+    """Draw text items (x, y baseline, string) in image px with Pillow, in place."""
+    if not items:
+        return
+    from PIL import Image, ImageDraw
+
+    font = _font(f)
+    x0 = max(0, int(min(x for x, _, _ in items)) - 2)
+    x1 = min(img.shape[1], int(max(x + font.getlength(s) for x, _, s in items)) + 3)
+    y0 = max(0, int(min(y for _, y, _ in items) - 1.1 * f))
+    y1 = min(img.shape[0], int(max(y for _, y, _ in items) + 0.4 * f) + 2)
+    if x1 <= x0 or y1 <= y0:
+        return
+    sub = Image.fromarray(np.ascontiguousarray(img[y0:y1, x0:x1]))
+    d = ImageDraw.Draw(sub)
+    for x, y, s in items:
+        d.text((x - x0, y - y0), s, font=font, fill=INK, anchor="ls")
+    img[y0:y1, x0:x1] = np.asarray(sub)
+
+
+# ---------------------------------------------------------------------------------------------
+# what a frame shows: chains, flux, stamps, legends (shared by both back ends)
 
 def chain_contacts(frame: dict) -> np.ndarray:
     """Indices of the contacts drawn as stress chains: normal force above the mean."""
@@ -146,7 +629,8 @@ def heat_flux(frame: dict, cell: float | None = None):
 
     Returns (positions (M,2) m, flux vectors (M,2) W, throughput (N,) W per particle).
     J_i = 1/2 sum_c q_c u_c; throughput_i = 1/2 sum_c |q_c| (c: the particle's contacts and
-    wall contacts; u_c: the unit vector of the flow, from j to i for q_c > 0).
+    wall contacts; u_c: the unit vector of the flow, from j to i for q_c > 0). With a cell size,
+    the vectors are the mean J of the particles in each cell, at their mean position.
     """
     x = np.asarray(frame["x"])
     n = len(x)
@@ -179,66 +663,94 @@ def heat_flux(frame: dict, cell: float | None = None):
     return pos, Jc, thr
 
 
-def thermal_map(frame: dict, size=(1280, 720), cmap: str = "inferno", T_range=None,
-                chains: bool = False, flux: bool = False, flux_cell: float | None = None,
-                isolated_fraction: float = 0.1, max_width: int = 6, label: str | None = None,
-                box=None, colorbar: bool = True) -> np.ndarray:
-    """Render one frame as an (H, W, 3) uint8 image.
+def chain_scale_of(frame: dict):
+    """(low, high) N of the chain width scale of a frame: its mean and largest normal force."""
+    c = frame.get("contacts")
+    if c is None or len(c["fn"]) == 0:
+        return None
+    fn = np.asarray(c["fn"], float)
+    return float(fn.mean()), float(fn.max())
 
-    Args:
-        frame: a frame dict (x, r, T, time; contacts / wall_contacts for the overlays, walls
-            for the piston position) or a live Simulation.
-        size: (width, height) px. cmap: matplotlib colormap name.
-        T_range: (T_min, T_max) K of the colour bar; default: the frame's ``T_range`` (the
-            scene's cold and hot temperatures) or the frame's own range.
-        chains / flux: draw the stress-chain or heat-flow overlay.
-        flux_cell: average the flux over square cells of this size (m); None: per particle.
-        label: text above the map (default: the time stamp).
-        box: (W, H) m; default from the frame (``box``, or the wall positions / extent).
-    """
-    from PIL import Image, ImageDraw
 
-    if not isinstance(frame, dict):  # a live Simulation
-        frame = frame_of(frame)
-    lut = colormap_lut(cmap)
-    x, r, T = np.asarray(frame["x"]), np.asarray(frame["r"]), np.asarray(frame["T"])
-    W_box, H_box = _box_of(frame, box)
-    lo, hi = _range_of(frame, T_range)
-    lay = Layout(int(size[0]), int(size[1]), (W_box, H_box), bar=90 if colorbar else 0)
-    canvas = np.full((lay.height, lay.width), pack_rgb(BACKGROUND), np.uint32)
-    if colorbar:
-        _colorbar_pixels(canvas, lay, lut)
-    k = np.clip(((T - lo) / (hi - lo) * 255.0 + 0.5), 0, 255).astype(np.int64)
-    cpx = lay.px(x)
-    rasterize(canvas, cpx, r * lay.scale, pack_rgb(lut)[k])
-    pil = Image.fromarray(canvas.view(np.uint8).reshape(lay.height, lay.width, 4), "RGBA")
-    draw = ImageDraw.Draw(pil)
-    walls = frame.get("walls")
-    top_y = float(walls[3]) if walls is not None else H_box
-    a = lay.px(np.array([0.0, 0.0]))
-    b = lay.px(np.array([W_box, H_box]))
-    draw.rectangle([a[0] - 1, b[1] - 1, b[0] + 1, a[1] + 1], outline=WALL)
-    if top_y < H_box:
-        t = lay.px(np.array([[0.0, top_y], [W_box, top_y]]))
-        draw.line([tuple(t[0]), tuple(t[1])], fill=WALL, width=3)
-    if chains:
-        c = frame.get("contacts")
-        idx = chain_contacts(frame)
-        if len(idx):
-            fn = np.asarray(c["fn"])
-            mean, top = fn.mean(), fn.max()
-            wid = 1 + np.round((max_width - 1) * (fn[idx] - mean) / max(top - mean, 1e-300))
-            pi, pj = cpx[np.asarray(c["i"])[idx]], cpx[np.asarray(c["j"])[idx]]
-            for p, q, w in zip(pi, pj, wid.astype(int)):
-                draw.line([tuple(p), tuple(q)], fill=CHAIN, width=int(w))
-    if flux:
-        _draw_flux(draw, frame, lay, flux_cell, isolated_fraction, cpx, r)
-    stamp = label if label is not None else _stamp(frame)
-    draw.text((lay.margin, lay.margin), stamp, fill=INK)
-    _scale_bar(draw, lay, W_box)
-    if colorbar:
-        _colorbar(draw, lay, lut, lo, hi)
-    return np.asarray(pil)[..., :3]
+def chain_widths(fn, scale, max_width: float) -> np.ndarray:
+    """Line width (px) of chains of normal force fn (N): 1 px at scale[0], max_width at
+    scale[1], linear between and clipped."""
+    lo, hi = scale
+    u = (np.asarray(fn, float) - lo) / max(hi - lo, 1e-300)
+    return 1.0 + (max_width - 1.0) * np.clip(u, 0.0, 1.0)
+
+
+def _arrow(tail, tip, shaft: float):
+    """Polygon (7 points, px) of an arrow from tail to tip with a shaft this wide (px)."""
+    tail, tip = np.asarray(tail, float), np.asarray(tip, float)
+    d = tip - tail
+    L = float(np.hypot(*d))
+    if L <= 0:
+        return None
+    u = d / L
+    nrm = np.array([-u[1], u[0]])
+    hl = min(3.0 * shaft, 0.5 * L)
+    hw = 1.6 * shaft
+    neck = tip - u * hl
+    s = 0.5 * shaft
+    return np.array([tail + nrm * s, neck + nrm * s, neck + nrm * hw, tip, neck - nrm * hw,
+                     neck - nrm * s, tail - nrm * s])
+
+
+@dataclass
+class _Drawing:
+    """Everything a frame adds to the layout, in image px: disks, the piston, overlay shapes
+    and text. Built once, drawn by either back end."""
+
+    rects: list = field(default_factory=list)      # ((x0, y0, x1, y1), colour): swatches
+    lines: list = field(default_factory=list)      # (p, q, width, colour)
+    polys: list = field(default_factory=list)      # (points, colour)
+    rings: list = field(default_factory=list)      # (centre, r, width, colour)
+    text: list = field(default_factory=list)       # (x, y baseline, string)
+
+
+@dataclass
+class Picture:
+    """A rendered figure: ``image`` (H, W, 3) uint8, its ``layout`` and the legend's meaning:
+    ``chain_legend`` [(force N, width px)], ``flux_key`` (W, arrow length px) or None,
+    ``chain_scale`` (N at 1 px, N at max_width), ``flux_scale`` (px of arrow per W)."""
+
+    image: np.ndarray | None
+    layout: FigureLayout
+    chain_legend: list
+    flux_key: tuple | None
+    chain_scale: tuple | None
+    flux_scale: float | None
+    stamps: list
+
+
+def _stamp(frame) -> str:
+    t = float(frame.get("time", 0.0))
+    ht = frame.get("heat_time")
+    s = f"t = {fmt_time(t)}"
+    if ht is not None and float(ht) > 0:
+        s += f"   heating {fmt_time(float(ht))}"
+    st = frame.get("stage")
+    return s + (f"   [{st}]" if st else "")
+
+
+def fmt_time(t: float) -> str:
+    """A duration for a label, 3 significant digits: 86.5 ms, 12 s, 43.7 min, 5.56 h."""
+    if t >= 3600:
+        return f"{t / 3600:.3g} h"
+    if t >= 60:
+        return f"{t / 60:.3g} min"
+    if t >= 1 or t == 0:
+        return f"{t:.3g} s"
+    return f"{t * 1e3:.3g} ms"
+
+
+def _fit_text(s: str, width: float, f: int) -> str:
+    """Drop trailing parts (separated by 3 spaces) of a stamp until it fits the width."""
+    parts = s.split("   ")
+    while len(parts) > 1 and _text_w(f, "   ".join(parts)) > width:
+        parts.pop()
+    return "   ".join(parts)
 
 
 def _box_of(frame, box):
@@ -268,135 +780,359 @@ def _range_of(frame, T_range):
     return lo, hi
 
 
-def _stamp(frame) -> str:
-    t = float(frame.get("time", 0.0))
-    ht = frame.get("heat_time")
-    s = f"t = {_fmt_time(t)}"
-    if ht is not None and float(ht) > 0:
-        s += f"   heating {_fmt_time(float(ht))}"
-    st = frame.get("stage")
-    return s + (f"   [{st}]" if st else "")
+def _overlays(frames, lay: FigureLayout, chains, flux, flux_cell, isolated_fraction,
+              max_width, chain_scale, flux_scale, labels, swatch):
+    """The per-frame drawing (in image px) of every plot, and the legend's values."""
+    f = lay.font_px
+    m = lay.metrics
+    draws = []
+    d_px = [2.0 * float(np.mean(fr["r"])) * lay.scale if len(fr["r"]) else 1.0 for fr in frames]
+    mw = None
+    if chains:
+        if chain_scale is None:
+            chain_scale = next((chain_scale_of(fr) for fr in reversed(frames)
+                                if chain_scale_of(fr) is not None), None)
+        mw = max(1.0, min(float(max_width), 0.8 * min(d_px)))
+    fluxes = []
+    if flux:
+        for fr in frames:
+            fluxes.append(heat_flux(fr, flux_cell))
+        if flux_scale is None:
+            top = max((float(np.linalg.norm(J, axis=1).max()) if len(J) else 0.0)
+                      for _, J, _ in fluxes)
+            longest = 3.0 * min(d_px) if flux_cell is None else flux_cell * lay.scale
+            flux_scale = longest / top if top > 0 else None
+    shaft = None
+    if flux:
+        longest = 3.0 * min(d_px) if flux_cell is None else flux_cell * lay.scale
+        shaft = max(1.0, min(0.05 * longest, 0.18 * f))
+    stamps = []
+    for k, fr in enumerate(frames):
+        dr = _Drawing()
+        stamp = labels[k] if labels is not None and labels[k] is not None else _stamp(fr)
+        stamp = _fit_text(stamp, lay.bands[k].w, f)
+        stamps.append(stamp)
+        dr.text.append((lay.bands[k].x0, lay.bands[k].y1 - round(0.45 * f), stamp))
+        x = np.asarray(fr["x"], float)
+        r = np.asarray(fr["r"], float)
+        cpx = lay.px(x, k) if len(x) else np.zeros((0, 2))
+        if chains and chain_scale is not None:
+            c = fr.get("contacts")
+            idx = chain_contacts(fr)
+            if len(idx):
+                wid = chain_widths(np.asarray(c["fn"])[idx], chain_scale, mw)
+                pi = cpx[np.asarray(c["i"])[idx]]
+                pj = cpx[np.asarray(c["j"])[idx]]
+                dr.lines += [(p, q, w, CHAIN) for p, q, w in zip(pi, pj, wid)]
+        if flux:
+            pos, J, thr = fluxes[k]
+            if flux_scale is not None and len(J):
+                ppx = lay.px(pos, k)
+                for p, v in zip(ppx, J):
+                    dv = np.array([v[0], -v[1]]) * flux_scale
+                    if np.hypot(*dv) < 1.5:
+                        continue
+                    dr.polys.append((_arrow(p - dv / 2, p + dv / 2, shaft), FLUX))
+            if len(thr) and thr.mean() > 0:
+                for i in np.flatnonzero(thr < isolated_fraction * thr.mean()):
+                    rp = max(r[i] * lay.scale * 0.75, 1.5)
+                    dr.rings.append((cpx[i], rp, max(1.0, 0.12 * rp), ISOLATED))
+        draws.append(dr)
+    # the legend, under the colour bar
+    legend = _Drawing()
+    chain_legend, flux_key = [], None
+    if lay.legend is not None:
+        b = lay.legend
+        lh, sw = m["lh"], m["sample"]
+        row = [0]
+
+        def baseline():
+            row[0] += 1
+            return b.y0 + row[0] * lh - round(0.35 * f)
+
+        tx = b.x0 + sw + round(0.4 * f)
+
+        def sample_row(half):  # a swatch of the coldest colour behind each sample
+            y = baseline() - 0.36 * f
+            half = min(half + 3, 0.5 * lh - 1)
+            legend.rects.append(((b.x0, y - half, b.x0 + sw, y + half), swatch))
+            return y
+        if "chains" in lay.legend_kinds:
+            legend.text.append((b.x0, baseline(), "contact force"))
+            if chain_scale is not None:
+                lo, hi = chain_scale
+                vals, _ = nice_ticks(lo, hi, 3) if hi > lo else ((lo,), None)
+                vals = [v for v in vals if v > 0] or [_round_sig(hi)]
+                if len(vals) < 2 and hi > lo:
+                    vals = sorted({_round_sig(lo), _round_sig(hi)})
+                vals = list(vals)
+                if len(vals) > 3:
+                    vals = [vals[0], vals[len(vals) // 2], vals[-1]]
+                for v in vals:
+                    w = float(chain_widths(v, chain_scale, mw))
+                    y = sample_row(0.5 * mw)
+                    legend.lines.append(((b.x0 + 3, y), (b.x0 + sw - 3, y), w, CHAIN))
+                    legend.text.append((tx, y + 0.36 * f, f"{_fmt_value(v)} N"))
+                    chain_legend.append((v, w))
+        if "flux" in lay.legend_kinds:
+            legend.text.append((b.x0, baseline(), "heat flow"))
+            y = sample_row(1.6 * shaft)
+            if flux_scale is not None:
+                vmax = (sw - 6) / flux_scale
+                e = 10 ** math.floor(math.log10(vmax))
+                v = max(mult * e for mult in (1, 2, 5) if mult * e <= vmax * (1 + 1e-9))
+                L = v * flux_scale
+                legend.polys.append((_arrow((b.x0 + 3, y), (b.x0 + 3 + L, y), shaft), FLUX))
+                legend.text.append((tx, y + 0.36 * f, f"{_fmt_value(v)} W"))
+                flux_key = (v, L)
+            else:
+                legend.text.append((b.x0, y + 0.36 * f, "no flow"))
+            rr = min(0.35 * f, 0.5 * sw)
+            y = sample_row(rr + 0.5)
+            legend.rings.append(((b.x0 + sw / 2, y), rr, max(1.0, 0.12 * rr), ISOLATED))
+            legend.text.append((tx, y + 0.36 * f, "isolated"))
+    return draws, legend, chain_legend, flux_key, chain_scale, flux_scale, stamps
 
 
-def _fmt_time(t: float) -> str:
-    if t >= 3600:
-        return f"{t / 3600:.3g} h"
-    if t >= 1 or t == 0:
-        return f"{t:.4g} s"
-    return f"{t * 1e3:.4g} ms"
+# ---------------------------------------------------------------------------------------------
+# the public drawing functions
+
+def _prepare(frames, size, cmap, T_range, chains, flux, box, colorbar, trim):
+    frames = [frame_of(f) if not isinstance(f, dict) else f for f in frames]
+    if not frames:
+        raise RenderError("nothing to draw: no frames")
+    colormap_lut(cmap)
+    Wb, Hb = _box_of(frames[-1], box)
+    lo, hi = _range_of(frames[-1], T_range)
+    legend = tuple(k for k, on in (("chains", chains), ("flux", flux)) if on)
+    lay = figure_layout((Wb, Hb), size, n=len(frames), T_range=(lo, hi), colorbar=colorbar,
+                        legend=legend, trim=trim)
+    return frames, lay
 
 
-def _scale_bar(draw, lay, W_box) -> None:
-    target = 0.2 * W_box
-    e = 10 ** math.floor(math.log10(target))
-    length = max(m * e for m in (1, 2, 5) if m * e <= target)
-    y = lay.height - lay.margin - 14
-    x0 = lay.margin + 4
-    x1 = x0 + length * lay.scale
-    draw.line([(x0, y), (x1, y)], fill=INK, width=3)
-    txt = f"{length * 1e3:g} mm" if length < 1 else f"{length:g} m"
-    draw.text((x1 + 6, y - 6), txt, fill=INK)
+def render_figure(frames, size=(1280, 720), cmap: str = "inferno", T_range=None,
+                  chains: bool = False, flux: bool = False, flux_cell: float | None = None,
+                  isolated_fraction: float = 0.1, max_width: float = 6.0, labels=None,
+                  box=None, colorbar: bool = True, trim: bool = False, chain_scale=None,
+                  flux_scale=None) -> Picture:
+    """Render one or several frames (a panel) as a raster figure; returns a :class:`Picture`.
+
+    Args:
+        frames: a list of frame dicts (x, r, T, time; contacts / wall_contacts for the
+            overlays, walls for the piston position) or live Simulations.
+        size: (width, height) px. cmap: matplotlib colormap name.
+        T_range: (T_min, T_max) K of the colour bar; default: the last frame's ``T_range`` (the
+            scene's cold and hot temperatures) or its own range.
+        chains / flux: draw the stress-chain or heat-flow overlay (and its legend).
+        flux_cell: average the flux over square cells of this size (m); None: per particle.
+        max_width: chain width (px) at the top of the force scale (at most 0.8 diameters).
+        labels: text above each plot (default: the time stamps).
+        box: (W, H) m; default from the last frame (``box``, or the wall positions / extent).
+        trim: shrink the image to its content. chain_scale: (N at 1 px, N at max_width);
+            default the mean and largest force of the last frame. flux_scale: arrow px per W;
+            default: the longest arrow three diameters (or one cell) long.
+    """
+    frames, lay = _prepare(frames, size, cmap, T_range, chains, flux, box, colorbar, trim)
+    draws, legend, cl, fk, cs, fs, stamps = _overlays(
+        frames, lay, chains, flux, flux_cell, isolated_fraction, max_width, chain_scale,
+        flux_scale, labels, tuple(int(v) for v in colormap_lut(cmap)[0]))
+    img = template(lay, cmap).copy()
+    lut = colormap_lut(cmap)
+    lo, hi = lay.T_range
+    f = lay.font_px
+    wall_t = max(2, round(0.15 * f))
+    for k, fr in enumerate(frames):
+        b = lay.plots[k]
+        x = np.asarray(fr["x"], float)
+        cpx = lay.px(x, k) - (b.x0, b.y0) if len(x) else np.zeros((0, 2))
+        rgb, _ = rasterize(b.h, b.w, cpx, np.asarray(fr["r"], float) * lay.scale,
+                           lut[lut_index(fr["T"], lo, hi)])
+        walls = fr.get("walls")
+        if walls is not None and float(walls[3]) < lay.box[1]:
+            yp = int(round(b.h - float(walls[3]) * b.h / lay.box[1]))
+            rgb[max(0, yp - wall_t // 2):max(0, yp - wall_t // 2 + wall_t)] = WALL
+        dr = draws[k]
+        _paint(rgb, dr, (b.x0, b.y0))
+        img[b.y0 + 1:b.y1, b.x0 + 1:b.x1] = rgb[1:, 1:]   # inside the spines (at x0, x1, y0, y1)
+        _text(img, dr.text, f)
+    if lay.legend is not None:
+        b = lay.legend
+        m = 2 * lay.font_px
+        x0, y0 = max(0, b.x0 - m), max(0, b.y0 - m)
+        x1, y1 = min(img.shape[1], b.x1 + m), min(img.shape[0], b.y1 + m)
+        sub = img[y0:y1, x0:x1].copy()
+        _paint(sub, legend, (x0, y0))
+        img[y0:y1, x0:x1] = sub
+        _text(img, legend.text, f)
+    return Picture(img, lay, cl, fk, cs, fs, stamps)
 
 
-def _bar_geometry(lay):
-    x0 = lay.width - lay.bar + 10
-    y_top = lay.margin + lay.top + 10
-    y_bot = lay.height - lay.margin - 30
-    return x0, y_top, max(y_bot - y_top, 2)
+def _paint(rgb: np.ndarray, dr: _Drawing, origin) -> None:
+    """Overlay shapes of a drawing into rgb (whose top-left pixel is at origin), by colour."""
+    h, w = rgb.shape[:2]
+    for (x0, y0, x1, y1), col in dr.rects:
+        x0, y0 = int(round(x0 - origin[0])), int(round(y0 - origin[1]))
+        x1, y1 = int(round(x1 - origin[0])), int(round(y1 - origin[1]))
+        rgb[max(0, y0):max(0, y1), max(0, x0):max(0, x1)] = col
+    layers: dict = {}
+
+    def layer(col):
+        if col not in layers:
+            layers[col] = _Strokes(w, h, origin)
+        return layers[col]
+
+    for p, q, wd, col in dr.lines:
+        layer(col).line(p, q, wd)
+    for pts, col in dr.polys:
+        if pts is not None:
+            layer(col).polygon(pts)
+    for c, r, wd, col in dr.rings:
+        layer(col).ring(c, r, wd)
+    for col, s in layers.items():
+        s.composite(rgb, col)
 
 
-def _colorbar_pixels(img, lay, lut) -> None:
-    """The colour bar's gradient, written straight into the pixel array."""
-    x0, y_top, h = _bar_geometry(lay)
-    rows = lut[(255 * (1 - np.arange(h) / (h - 1))).astype(int)]
-    if img.ndim == 2:  # uint32 canvas
-        rows = pack_rgb(rows)
-        img[y_top:y_top + h, x0:x0 + 16] = rows[:, None]
-    else:
-        img[y_top:y_top + h, x0:x0 + 16] = rows[:, None, :]
-
-
-def _colorbar(draw, lay, lut, lo, hi) -> None:
-    """Frame, ticks and labels of the colour bar (the gradient: _colorbar_pixels)."""
-    x0, y_top, h = _bar_geometry(lay)
-    draw.rectangle([x0, y_top, x0 + 16, y_top + h], outline=INK)
-    for frac in (0.0, 0.25, 0.5, 0.75, 1.0):
-        y = y_top + (1 - frac) * h
-        draw.line([(x0 + 16, y), (x0 + 20, y)], fill=INK)
-        draw.text((x0 + 23, y - 6), f"{lo + frac * (hi - lo):.4g}", fill=INK)
-    draw.text((x0, y_top - 16), "T (K)", fill=INK)
-
-
-def _draw_flux(draw, frame, lay, cell, isolated_fraction, cpx, r) -> None:
-    pos, J, thr = heat_flux(frame, cell)
-    mag = np.linalg.norm(J, axis=1)
-    if len(mag) and mag.max() > 0:
-        d_px = 2.0 * float(np.mean(r)) * lay.scale
-        longest = 3.0 * d_px if cell is None else cell * lay.scale
-        scale = longest / mag.max()
-        ppx = lay.px(pos)
-        ramp = colormap_lut("cool")
-        for p, v, m in zip(ppx, J, mag):
-            if m <= 1e-3 * mag.max():
-                continue
-            L = m * scale
-            d = np.array([v[0], -v[1]]) / m * L
-            tip = p + d / 2
-            tail = p - d / 2
-            col = tuple(int(c) for c in ramp[int(255 * m / mag.max())])
-            draw.line([tuple(tail), tuple(tip)], fill=col, width=2)
-            back = -d / max(L, 1e-9) * min(4.0, 0.4 * L)
-            side = np.array([-back[1], back[0]]) * 0.6
-            draw.polygon([tuple(tip), tuple(tip + back + side), tuple(tip + back - side)],
-                         fill=col)
-    if len(thr) and thr.mean() > 0:
-        iso = np.flatnonzero(thr < isolated_fraction * thr.mean())
-        for k in iso:
-            c, rp = cpx[k], max(r[k] * lay.scale * 0.8, 1.5)
-            draw.ellipse([c[0] - rp, c[1] - rp, c[0] + rp, c[1] + rp], outline=(255, 255, 255),
-                         width=1)
+def thermal_map(frame: dict, size=(1280, 720), cmap: str = "inferno", T_range=None,
+                chains: bool = False, flux: bool = False, flux_cell: float | None = None,
+                isolated_fraction: float = 0.1, max_width: float = 6.0, label: str | None = None,
+                box=None, colorbar: bool = True, chain_scale=None,
+                flux_scale=None) -> np.ndarray:
+    """Render one frame as an (H, W, 3) uint8 image (see :func:`render_figure` for the
+    arguments; label: the text above the map, default the time stamp)."""
+    return render_figure([frame], size=size, cmap=cmap, T_range=T_range, chains=chains,
+                         flux=flux, flux_cell=flux_cell, isolated_fraction=isolated_fraction,
+                         max_width=max_width, labels=[label], box=box, colorbar=colorbar,
+                         chain_scale=chain_scale, flux_scale=flux_scale).image
 
 
 def panel(frames: list, size=(1920, 540), **kw) -> np.ndarray:
-    """Several frames side by side (Figure 3 style), one shared colour bar on the right.
-
-    size is the whole image; each frame gets an equal column.
-    """
+    """Several frames in one figure (Figure 3 style): a grid of plots sharing their axes, one
+    colour bar. size is the largest image: the grid that draws the beds largest is chosen and
+    the image trimmed to its content (no dead bands). Overlays share one scale and legend."""
     if not frames:
         raise RenderError("panel needs at least one frame")
-    from PIL import Image, ImageDraw
+    kw.setdefault("trim", True)
+    if "label" in kw:
+        kw["labels"] = [kw.pop("label")] * len(frames)
+    return render_figure(list(frames), size=size, **kw).image
 
-    n = len(frames)
-    W, H = int(size[0]), int(size[1])
-    bar = 90
-    col = (W - bar) // n
-    lo, hi = _range_of(frames[-1], kw.pop("T_range", None))
-    canvas = np.empty((H, W, 3), np.uint8)
-    canvas[...] = BACKGROUND
-    for k, f in enumerate(frames):
-        sub = thermal_map(f, size=(col, H), T_range=(lo, hi), colorbar=False, **kw)
-        canvas[:, k * col:(k + 1) * col] = sub
-    lay = Layout(W, H, (1.0, 1.0), bar=bar)
-    lut = colormap_lut(kw.get("cmap", "inferno"))
-    _colorbar_pixels(canvas, lay, lut)
-    pil = Image.fromarray(canvas)
-    _colorbar(ImageDraw.Draw(pil), lay, lut, lo, hi)
-    return np.asarray(pil)
+
+def write_figure(frames, path, size=(1280, 720), cmap: str = "inferno", T_range=None,
+                 chains: bool = False, flux: bool = False, flux_cell: float | None = None,
+                 isolated_fraction: float = 0.1, max_width: float = 6.0, labels=None,
+                 box=None, colorbar: bool = True, trim: bool = False, chain_scale=None,
+                 flux_scale=None, format: str | None = None) -> Picture:
+    """Write one or several frames as a vector figure (SVG or PDF, from the path's suffix or
+    format) with matplotlib: the same layout as :func:`render_figure`, disks as circles in mm,
+    chains as lines, arrows as polygons. Returns the Picture (image None)."""
+    path = Path(path)
+    fmt = (format or path.suffix.lstrip(".")).lower()
+    if fmt not in ("svg", "pdf"):
+        raise RenderError(f"{path}: vector figures are .svg or .pdf")
+    fig, pic = vector_figure(frames, size=size, cmap=cmap, T_range=T_range, chains=chains,
+                             flux=flux, flux_cell=flux_cell,
+                             isolated_fraction=isolated_fraction, max_width=max_width,
+                             labels=labels, box=box, colorbar=colorbar, trim=trim,
+                             chain_scale=chain_scale, flux_scale=flux_scale)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format=fmt)
+    return pic
+
+
+def vector_figure(frames, size=(1280, 720), cmap: str = "inferno", T_range=None,
+                  chains: bool = False, flux: bool = False, flux_cell: float | None = None,
+                  isolated_fraction: float = 0.1, max_width: float = 6.0, labels=None,
+                  box=None, colorbar: bool = True, trim: bool = False, chain_scale=None,
+                  flux_scale=None):
+    """The matplotlib Figure that :func:`write_figure` saves, and its Picture (image None)."""
+    import matplotlib
+    from matplotlib.collections import EllipseCollection, LineCollection, PolyCollection
+    from matplotlib.colors import Normalize
+
+    if not isinstance(frames, (list, tuple)):
+        frames = [frames]
+    frames, lay = _prepare(frames, size, cmap, T_range, chains, flux, box, colorbar, trim)
+    draws, legend, cl, fk, cs, fs, stamps = _overlays(
+        frames, lay, chains, flux, flux_cell, isolated_fraction, max_width, chain_scale,
+        flux_scale, labels, tuple(int(v) for v in colormap_lut(cmap)[0]))
+    fig, axes, ov = _mpl_figure(lay, cmap)
+    pt = 72.0 / DPI
+    norm = Normalize(*lay.T_range)
+    cm = matplotlib.colormaps[cmap]
+    f = lay.font_px
+
+    def to_mm(p, k):
+        b = lay.plots[k]
+        p = np.asarray(p, float).reshape(-1, 2)
+        return np.stack([(p[:, 0] - b.x0) / b.w * lay.box[0] * 1e3,
+                         (b.y1 - p[:, 1]) / b.h * lay.box[1] * 1e3], axis=1)
+
+    def shapes(ax, dr, conv, transform):
+        out_c = _rgb01(OUTLINE)
+        for (x0, y0, x1, y1), col in dr.rects:
+            (a, b_), (c, d) = conv(np.array([[x0, y0], [x1, y1]]))
+            ax.add_patch(matplotlib.patches.Rectangle((min(a, c), min(b_, d)), abs(c - a),
+                                                      abs(d - b_), facecolor=_rgb01(col),
+                                                      edgecolor="none", transform=transform))
+        if dr.lines:
+            seg = [conv(np.array([p, q])) for p, q, _, _ in dr.lines]
+            wd = np.array([w for _, _, w, _ in dr.lines]) * pt
+            for lw, col, alpha in ((wd + 2 * pt, out_c, OUTLINE_ALPHA),
+                                   (wd, None, 1.0)):
+                cols = [col or _rgb01(c) for *_, c in dr.lines]
+                ax.add_collection(LineCollection(seg, linewidths=lw, colors=cols, alpha=alpha,
+                                                 capstyle="butt", transform=transform))
+        if dr.polys:
+            polys = [conv(p) for p, _ in dr.polys if p is not None]
+            cols = [_rgb01(c) for p, c in dr.polys if p is not None]
+            ax.add_collection(PolyCollection(polys, facecolors=out_c, edgecolors=out_c,
+                                             linewidths=2 * pt, alpha=OUTLINE_ALPHA,
+                                             transform=transform))
+            ax.add_collection(PolyCollection(polys, facecolors=cols, edgecolors="none",
+                                             transform=transform))
+        for c, r, wd, col in dr.rings:
+            cc = conv(np.array([c]))[0]
+            rr = abs(conv(np.array([[c[0] + r, c[1]]]))[0][0] - cc[0])
+            for lw, ec, alpha in ((wd + 2, out_c, OUTLINE_ALPHA), (wd, _rgb01(col), 1.0)):
+                ax.add_patch(matplotlib.patches.Circle(cc, rr, fill=False, lw=lw * pt, ec=ec,
+                                                       alpha=alpha, transform=transform))
+
+    for k, (fr, ax) in enumerate(zip(frames, axes)):
+        x = np.asarray(fr["x"], float) * 1e3
+        r = np.asarray(fr["r"], float) * 1e3
+        if len(x):
+            disks = EllipseCollection(2 * r, 2 * r, np.zeros(len(r)), units="xy", offsets=x,
+                                      offset_transform=ax.transData, cmap=cm, norm=norm,
+                                      linewidths=0)
+            disks.set_array(np.asarray(fr["T"], float))
+            ax.add_collection(disks)
+        walls = fr.get("walls")
+        if walls is not None and float(walls[3]) < lay.box[1]:
+            ax.axhline(float(walls[3]) * 1e3, color=_rgb01(WALL), lw=max(2, round(0.15 * f)) * pt)
+        shapes(ax, draws[k], lambda p, k=k: to_mm(p, k), ax.transData)
+        for xx, yy, s in draws[k].text:
+            ov.text(xx, yy, s, fontsize=f * pt, color=_rgb01(INK), va="baseline", ha="left")
+    shapes(ov, legend, lambda p: np.asarray(p, float).reshape(-1, 2), ov.transData)
+    for xx, yy, s in legend.text:
+        ov.text(xx, yy, s, fontsize=f * pt, color=_rgb01(INK), va="baseline", ha="left")
+    return fig, Picture(None, lay, cl, fk, cs, fs, stamps)
 
 
 def write_png(img: np.ndarray, path) -> Path:
-    """Write an image array as PNG (imageio)."""
-    import imageio.v3 as iio
+    """Write an image array as PNG (Pillow; zlib level 3: three times faster than the default
+    level for a few per cent more bytes on these flat-coloured figures)."""
+    from PIL import Image
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    iio.imwrite(path, img)
+    Image.fromarray(np.ascontiguousarray(img)).save(path, format="PNG", compress_level=3)
     return path
 
 
 def movie_writer(path, fps: int = 10):
-    """An imageio writer for MP4 (ffmpeg plugin) or GIF (pillow). Returns (writer, path, note):
-    an .mp4 request falls back to .gif when the ffmpeg plugin is absent, and says so."""
+    """An imageio writer for MP4 (ffmpeg plugin, libx264 preset veryfast) or GIF (pillow).
+    Returns (writer, path, note): an .mp4 request falls back to .gif when the ffmpeg plugin is
+    absent, and says so."""
     import imageio.v2 as iio2
 
     path = Path(path)
@@ -406,7 +1142,8 @@ def movie_writer(path, fps: int = 10):
             import imageio_ffmpeg  # noqa: F401
 
             return iio2.get_writer(path, fps=fps, codec="libx264", quality=7,
-                                   macro_block_size=8, ffmpeg_log_level="error"), path, note
+                                   macro_block_size=8, ffmpeg_log_level="error",
+                                   output_params=["-preset", "veryfast"]), path, note
         except ImportError:
             path = path.with_suffix(".gif")
             note = f"imageio's ffmpeg plugin is not installed: wrote a GIF instead ({path})"
@@ -440,13 +1177,15 @@ def parse_frames(spec: str, count: int) -> list[int]:
 
 def render_run(path, frames: str = ":", what: str = "thermal", movie=None, fps: int = 10,
                size=(1280, 720), out_dir=None, force: bool = False, cmap: str = "inferno",
-               flux_cell: float | None = None, progress: bool = False) -> dict:
-    """Render saved frames of a run file to numbered PNGs, one panel PNG, or a movie.
+               flux_cell: float | None = None, progress: bool = False,
+               format: str = "png") -> dict:
+    """Render saved frames of a run file to numbered images (PNG, SVG or PDF: format), one
+    panel image, or a movie (raster only).
 
     Existing files are not overwritten unless force (checked before anything is written).
 
     Returns: dict with ``files`` (paths written), ``note`` (e.g. the GIF fallback) and
-    ``seconds_raster`` / ``seconds_encode`` (time spent rasterising and writing).
+    ``seconds_raster`` / ``seconds_encode`` (time spent drawing and writing).
     """
     import time
 
@@ -457,6 +1196,10 @@ def render_run(path, frames: str = ":", what: str = "thermal", movie=None, fps: 
         raise RenderError(f"{path}: run file not found")
     if what not in WHAT:
         raise RenderError(f"--what {what!r}: expected one of {', '.join(WHAT)}")
+    if format not in FORMATS:
+        raise RenderError(f"--format {format!r}: expected one of {', '.join(FORMATS)}")
+    if movie is not None and format != "png":
+        raise RenderError(f"--format {format}: movies are raster; drop --format or --movie")
     colormap_lut(cmap)  # fail early on an unknown colormap
     try:
         ctx = run_context(path)
@@ -473,9 +1216,9 @@ def render_run(path, frames: str = ":", what: str = "thermal", movie=None, fps: 
     if movie is not None:
         targets = [Path(movie)]
     elif what == "panel":
-        targets = [out_dir / f"panel_{idx[0]:05d}-{idx[-1]:05d}.png"]
+        targets = [out_dir / f"panel_{idx[0]:05d}-{idx[-1]:05d}.{format}"]
     else:
-        targets = [out_dir / f"{what}_{k:05d}.png" for k in idx]
+        targets = [out_dir / f"{what}_{k:05d}.{format}" for k in idx]
     existing = [str(t) for t in targets if t.exists()]
     if existing and not force:
         raise RenderError(f"{len(existing)} output file(s) exist (first: {existing[0]}); pass "
@@ -489,11 +1232,19 @@ def render_run(path, frames: str = ":", what: str = "thermal", movie=None, fps: 
         bar = tqdm(total=len(idx), desc="render", unit="frame")
     if what == "panel":
         t0 = time.perf_counter()
-        img = panel([read_frame(path, k) for k in idx], size=size, cmap=cmap,
-                    T_range=ctx["T_range"], box=ctx["box"])
-        t1 = time.perf_counter()
-        written.append(write_png(img, targets[0]))
+        sel = [read_frame(path, k) for k in idx]
+        if format == "png":
+            img = panel(sel, size=size, cmap=cmap, T_range=ctx["T_range"], box=ctx["box"])
+            t1 = time.perf_counter()
+            written.append(write_png(img, targets[0]))
+        else:
+            t1 = time.perf_counter()
+            write_figure(sel, targets[0], size=size, cmap=cmap, T_range=ctx["T_range"],
+                         box=ctx["box"], trim=True)
+            written.append(targets[0])
         t_r, t_e = t1 - t0, time.perf_counter() - t1
+        if bar:
+            bar.update(len(idx))
     else:
         writer = None
         if movie is not None:
@@ -502,12 +1253,18 @@ def render_run(path, frames: str = ":", what: str = "thermal", movie=None, fps: 
         try:
             for n, k in enumerate(idx):
                 t0 = time.perf_counter()
-                img = thermal_map(read_frame(path, k), **kw)
-                t1 = time.perf_counter()
-                if writer is not None:
-                    writer.append_data(img)
+                fr = read_frame(path, k)
+                if format != "png":
+                    t1 = time.perf_counter()
+                    write_figure([fr], targets[n], **kw)
+                    written.append(targets[n])
                 else:
-                    written.append(write_png(img, targets[n]))
+                    img = thermal_map(fr, **kw)
+                    t1 = time.perf_counter()
+                    if writer is not None:
+                        writer.append_data(img)
+                    else:
+                        written.append(write_png(img, targets[n]))
                 t_e += time.perf_counter() - t1
                 t_r += t1 - t0
                 if bar:
