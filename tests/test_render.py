@@ -107,6 +107,25 @@ def test_layout_of_a_thermal_map(size):
     assert rows.max() - rows.min() >= 0.6 * f           # digit height of the x tick labels
 
 
+def test_a_recoloured_or_moved_bed_is_redrawn():
+    # the pixel layout of the disks is reused while they stay put: the picture must follow T
+    # and the positions all the same
+    fr = _two()
+    lut = render.colormap_lut("viridis")
+    pic = render.render_figure([fr], size=(800, 500), cmap="viridis")
+    c = pic.layout.px(fr["x"]).astype(int)
+    hot = dict(fr, T=np.array([350.0, 300.0]))                     # swapped temperatures
+    img = render.thermal_map(hot, size=(800, 500), cmap="viridis")
+    assert tuple(img[c[0, 1], c[0, 0]]) == tuple(lut[255])
+    assert tuple(img[c[1, 1], c[1, 0]]) == tuple(lut[0])
+    moved = dict(fr, x=fr["x"] + np.array([[0.005, 0.0], [0.0, 0.0]]))
+    img = render.thermal_map(moved, size=(800, 500), cmap="viridis")
+    assert tuple(img[c[0, 1], c[0, 0]]) == render.PLOT_FACE             # gone from there
+    c2 = pic.layout.px(moved["x"][0]).astype(int)
+    assert tuple(img[c2[1], c2[0]]) == tuple(lut[0])                  # and drawn here
+    assert np.array_equal(render.thermal_map(fr, size=(800, 500), cmap="viridis"), pic.image)
+
+
 def test_font_grows_with_the_image():
     sizes = [(640, 360), (1280, 720), (1920, 1080)]
     fs = [render.font_px(s) for s in sizes]

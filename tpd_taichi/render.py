@@ -451,27 +451,105 @@ def pack_rgb(rgb) -> np.ndarray:
 _MASKS: dict = {}
 
 
-def _disk_masks(rad: float):
-    """Pixel offsets of a disk of radius rad px and their coverage for each of _SUB x _SUB
-    sub-pixel centre positions: (ox, oy, coverage (_SUB**2, K) float32, core (K,) bool: covered
-    fully at every sub-position)."""
-    m = _MASKS.get(rad)
+def _disk_mask(rad: float, q: int):
+    """The pixels a disk of radius rad px reaches with its centre at sub-pixel position q
+    (of _SUB x _SUB), as (dx, dy) offsets: (core (2, Kc): fully covered, rim (2, Kr): partly,
+    rim coverage (Kr,) float64, reach R px)."""
+    key = (rad, q)
+    m = _MASKS.get(key)
     if m is None:
         R = int(math.ceil(rad + 0.5))
         oy, ox = np.mgrid[-R:R + 1, -R:R + 1]
         ox, oy = ox.ravel(), oy.ravel()
-        sub = (np.arange(_SUB) + 0.5) / _SUB
-        sy, sx = np.meshgrid(sub, sub, indexing="ij")
-        dx = ox[None, :] + 0.5 - sx.ravel()[:, None]
-        dy = oy[None, :] + 0.5 - sy.ravel()[:, None]
+        sx, sy = ((q % _SUB) + 0.5) / _SUB, ((q // _SUB) + 0.5) / _SUB
         # coverage of a pixel by a disk edge: 1/2 + (r - d), clipped (exact for a straight edge)
-        cov = np.clip(rad - np.hypot(dx, dy) + 0.5, 0.0, 1.0).astype(np.float32)
-        keep = cov.max(axis=0) > 0
-        m = (ox[keep], oy[keep], np.ascontiguousarray(cov[:, keep]), cov.min(axis=0)[keep] >= 1)
-        if len(_MASKS) > 512:
+        cov = np.clip(rad - np.hypot(ox + 0.5 - sx, oy + 0.5 - sy) + 0.5, 0.0, 1.0)
+        core, rim = cov >= 1.0, (cov > 0) & (cov < 1.0)
+        m = (np.stack([ox[core], oy[core]]), np.stack([ox[rim], oy[rim]]), cov[rim], R)
+        if len(_MASKS) > 4096:
             _MASKS.clear()
-        _MASKS[rad] = m
+        _MASKS[key] = m
     return m
+
+
+_GEOMETRY: dict = {}
+
+
+def _disk_geometry(h: int, w: int, c: np.ndarray, radii: np.ndarray):
+    """Which disk colours each pixel and how much of the pixel the disks cover, for disks at
+    c (N, 2) px with radii (N,) px in an h x w image: (owner (h*w,) int64, N where no disk,
+    edge pixels (M,), their coverage as uint32 alpha 0..256 (M,), coverage (h, w) 0..1).
+
+    Cached for the last geometry: a frozen bed (a heat stage with frozen mechanics, the
+    frames of a panel) is laid out once and only recoloured per frame.
+    """
+    g = _GEOMETRY
+    if (g.get("hw") == (h, w) and g["c"].shape == c.shape and np.array_equal(g["c"], c)
+            and np.array_equal(g["r"], radii)):
+        return g["geometry"]
+    n = h * w
+    N = len(c)
+    own = np.full(n + 1, N, np.int64)
+    A = np.zeros(n + 1)
+    if N:
+        cx = np.floor(c[:, 0]).astype(np.int64)
+        cy = np.floor(c[:, 1]).astype(np.int64)
+        q = (np.minimum(((c[:, 1] - cy) * _SUB).astype(np.int64), _SUB - 1) * _SUB +
+             np.minimum(((c[:, 0] - cx) * _SUB).astype(np.int64), _SUB - 1))
+        rq = np.maximum(np.round(radii * 8.0), 1.0)
+        key = rq.astype(np.int64) * (_SUB * _SUB) + q
+        order = np.argsort(key, kind="stable")
+        groups = np.split(order, np.flatnonzero(np.diff(key[order])) + 1)
+        masks = [_disk_mask(float(key[g_[0]] // (_SUB * _SUB)) / 8.0,
+                            int(key[g_[0]] % (_SUB * _SUB))) for g_ in groups]
+        n_rim = sum(len(g_) * m[1].shape[1] for g_, m in zip(groups, masks))
+        n_core = sum(len(g_) * m[0].shape[1] for g_, m in zip(groups, masks))
+        ri = np.empty(n_rim, np.int64)          # pixel of every (disk, rim pixel) ...
+        rc = np.empty(n_rim)                    # ... and how much of it the disk covers
+        ci = np.empty(n_core, np.int64)         # pixels inside the disks
+        base = cy * w + cx
+        at_r = at_c = 0
+        cores = []
+        for sel, (oc, orim, cov, R) in zip(groups, masks):
+            x_, y_ = cx[sel], cy[sel]
+            inside = (x_ >= R) & (x_ + R < w) & (y_ >= R) & (y_ + R < h)
+            for part, cut in ((sel[inside], False), (sel[~inside], True)):
+                m_ = len(part)
+                if not m_:
+                    continue
+                views = []
+                for o, buf, at in ((orim, ri, at_r), (oc, ci, at_c)):
+                    idx = buf[at:at + m_ * o.shape[1]].reshape(m_, o.shape[1])
+                    if cut:    # disks cut by the border: their outside pixels go to a dump slot
+                        px = cx[part, None] + o[0][None, :]
+                        py = cy[part, None] + o[1][None, :]
+                        idx[:] = np.where((px >= 0) & (px < w) & (py >= 0) & (py < h),
+                                          py * w + px, n)
+                    else:
+                        np.add(base[part, None], (o[1] * w + o[0])[None, :], out=idx)
+                    views.append(idx)
+                rc[at_r:at_r + m_ * len(cov)].reshape(m_, len(cov))[:] = cov
+                own[views[0]] = part[:, None]
+                cores.append((views[1], part[:, None]))
+                at_r += m_ * len(cov)
+                at_c += m_ * oc.shape[1]
+        A = np.bincount(ri, rc, minlength=n + 1)
+        for idx, who in cores:         # after every rim: interiors win over neighbours' rims
+            own[idx] = who
+        A[ci] = 1.0
+    A = A[:n]
+    e = np.flatnonzero(A < 1.0 - 1e-6)     # partly covered (and empty) pixels
+    a = (A[e] * 256.0).astype(np.uint32)
+    np.minimum(A, 1.0, out=A)
+    geometry = (own[:n], e, a, A.reshape(h, w))
+    for arr in geometry:
+        arr.setflags(write=False)
+    g.update(hw=(h, w), c=c.copy(), r=radii.copy(), geometry=geometry)
+    return geometry
+
+
+_M = np.uint32(0x00FF00FF)
+_U8 = np.uint32(8)
 
 
 def rasterize(height: int, width: int, centers_px, radii_px, colors,
@@ -481,63 +559,33 @@ def rasterize(height: int, width: int, centers_px, radii_px, colors,
 
     centers_px (N, 2) float pixel coordinates ((0, 0) is the top-left corner of the top-left
     pixel), radii_px (N,), colors (N, 3) uint8. Each disk's coverage of the pixels at its edge
-    is computed (centre placed to 1/4 px, radius to 1/8 px); a pixel takes the colour of a disk
-    covering it (disk interiors win over neighbours' edges) blended with the background by the
-    summed coverage, so touching disks leave no seam and edges against the background are
-    smooth.
+    is computed (centre placed to 1/4 px, radius to 1/8 px; one mask per radius and sub-pixel
+    position, so a bed costs a few flat fancy-indexed writes and one bincount); a pixel takes
+    the colour of a disk covering it (disk interiors win over neighbours' edges) blended with
+    the background by the summed coverage, so touching disks leave no seam and edges against
+    the background are smooth. The layout of the pixels is kept for the next call with the
+    same disks (then only the colours are looked up).
     """
     h, w = int(height), int(width)
-    n = h * w
-    canvas = np.full(n + 1, pack_rgb(background), np.uint32)
-    A = np.zeros(n + 1)
-    idxs, covs, cores = [], [], []
-    c = np.asarray(centers_px, float).reshape(-1, 2)
-    if len(c):
-        col = pack_rgb(np.asarray(colors, np.uint8).reshape(-1, 3))
-        cx = np.floor(c[:, 0]).astype(np.int64)
-        cy = np.floor(c[:, 1]).astype(np.int64)
-        q = (np.minimum(((c[:, 1] - cy) * _SUB).astype(np.int64), _SUB - 1) * _SUB +
-             np.minimum(((c[:, 0] - cx) * _SUB).astype(np.int64), _SUB - 1))
-        rq = np.maximum(np.round(np.asarray(radii_px, float).reshape(-1) * 8.0) / 8.0, 0.125)
-        for rad in np.unique(rq):
-            sel = np.flatnonzero(rq == rad)
-            ox, oy, cov, core = _disk_masks(float(rad))
-            R = int(max(np.abs(ox).max(), np.abs(oy).max()))
-            inside = ((cx[sel] - R >= 0) & (cx[sel] + R < w) & (cy[sel] - R >= 0) &
-                      (cy[sel] + R < h))
-            for part, cut in ((sel[inside], False), (sel[~inside], True)):
-                if not len(part):
-                    continue
-                if cut:        # disks cut by the border: their outside pixels go to a dump slot
-                    px = cx[part, None] + ox[None, :]
-                    py = cy[part, None] + oy[None, :]
-                    idx = np.where((px >= 0) & (px < w) & (py >= 0) & (py < h), py * w + px, n)
-                else:
-                    idx = (cy[part] * w + cx[part])[:, None] + (oy * w + ox)[None, :]
-                cq = cov[q[part]]
-                canvas[np.where(cq > 0, idx, n)] = col[part, None]   # where the disk reaches
-                cores.append((idx[:, core], col[part, None]))
-                idxs.append(idx.ravel())
-                covs.append(cq.ravel())
-        for idx, cc in cores:          # after every edge: interiors win over neighbours' edges
-            canvas[idx] = cc
-        if idxs:
-            A = np.bincount(np.concatenate(idxs) if len(idxs) > 1 else idxs[0],
-                            np.concatenate(covs) if len(covs) > 1 else covs[0], minlength=n + 1)
-    A = A[:n]
-    img = canvas[:n]
-    e = np.flatnonzero((A > 0) & (A < 1.0 - 1e-6))
-    if len(e):                          # partly covered pixels: blend with the background
-        a = (A[e] * 256.0).astype(np.uint32)
+    c = np.ascontiguousarray(centers_px, float).reshape(-1, 2)
+    r = np.ascontiguousarray(radii_px, float).reshape(-1)
+    own, e, a, cover = _disk_geometry(h, w, c, r)
+    bgp = pack_rgb(background)
+    pal = np.empty(len(c) + 1, np.uint32)
+    pal[:len(c)] = pack_rgb(np.asarray(colors, np.uint8).reshape(-1, 3))
+    pal[len(c)] = bgp
+    img = pal[own]
+    if len(e):        # blend with the background: two channels at a time in 16-bit lanes
         p = img[e]
-        out = np.full(len(e), np.uint32(255 << 24))
-        for sh, bgc in zip((0, 8, 16), background):
-            ch = (p >> np.uint32(sh)) & np.uint32(255)
-            out |= (((ch * a + np.uint32(bgc) * (np.uint32(256) - a)) >> np.uint32(8)) &
-                    np.uint32(255)) << np.uint32(sh)
-        img[e] = out
-    rgb = img.view(np.uint8).reshape(h, w, 4)[..., :3]
-    return rgb, np.minimum(A, 1.0).reshape(h, w)
+        b = np.uint32(256) - a
+        rb = (((p & _M) * a + (bgp & _M) * b) >> _U8) & _M
+        ga = ((((p >> _U8) & _M) * a + ((bgp >> _U8) & _M) * b) >> _U8) & _M
+        img[e] = rb | (ga << _U8)
+    from PIL import Image
+
+    # RGBA words -> contiguous RGB: Pillow's converter is twice as fast as a strided NumPy copy
+    rgb = np.array(Image.frombuffer("RGBA", (w, h), img, "raw", "RGBA", 0, 1).convert("RGB"))
+    return rgb, cover
 
 
 class _Strokes:
@@ -554,23 +602,31 @@ class _Strokes:
         self.empty = True
 
     def _p(self, p):
-        q = (np.asarray(p, float) - self.origin) * _SS - 0.5
-        return [tuple(v) for v in q.reshape(-1, 2)]
+        return ((np.asarray(p, float) - self.origin) * _SS - 0.5).tolist()
 
-    def line(self, p, q, width: float):
-        self.draw.line(self._p([p, q]), fill=255, width=max(1, int(round(width * _SS))))
-        self.empty = False
+    def lines(self, P, Q, widths):
+        """Segments P[k] -> Q[k] (px), widths[k] px wide."""
+        d = self.draw.line
+        for p, q, w in zip(self._p(P), self._p(Q),
+                           np.maximum(1, np.round(np.asarray(widths) * _SS)).astype(int).tolist()):
+            d((p[0], p[1], q[0], q[1]), fill=255, width=w)
+        self.empty = self.empty and not len(P)
 
-    def polygon(self, pts):
-        self.draw.polygon(self._p(pts), fill=255)
-        self.empty = False
+    def polygons(self, polys):
+        """Filled polygons (M, K, 2) px."""
+        d = self.draw.polygon
+        for pts in self._p(polys):
+            d([tuple(v) for v in pts], fill=255)
+        self.empty = self.empty and not len(polys)
 
-    def ring(self, c, r: float, width: float):
-        (x, y), = self._p([c])
-        R = r * _SS
-        self.draw.ellipse([x - R, y - R, x + R, y + R], outline=255,
-                          width=max(1, int(round(width * _SS))))
-        self.empty = False
+    def rings(self, C, radii, widths):
+        """Circles (no fill) at C (M, 2) px of radii (M,) px, widths (M,) px wide."""
+        d = self.draw.ellipse
+        for (x, y), R, w in zip(self._p(C), (np.asarray(radii) * _SS).tolist(),
+                                np.maximum(1, np.round(np.asarray(widths) * _SS)).astype(int)
+                                .tolist()):
+            d([x - R, y - R, x + R, y + R], outline=255, width=w)
+        self.empty = self.empty and not len(C)
 
     def composite(self, rgb: np.ndarray, color) -> None:
         """Paint the shapes into rgb (height, width, 3) uint8 in place, outline first."""
@@ -680,21 +736,20 @@ def chain_widths(fn, scale, max_width: float) -> np.ndarray:
     return 1.0 + (max_width - 1.0) * np.clip(u, 0.0, 1.0)
 
 
-def _arrow(tail, tip, shaft: float):
-    """Polygon (7 points, px) of an arrow from tail to tip with a shaft this wide (px)."""
-    tail, tip = np.asarray(tail, float), np.asarray(tip, float)
-    d = tip - tail
-    L = float(np.hypot(*d))
-    if L <= 0:
-        return None
+def _arrows(tails, tips, shaft: float) -> np.ndarray:
+    """Polygons (M, 7, 2) px of arrows from tails (M, 2) to tips (M, 2) with a shaft this wide
+    (px); the head is 3 shafts long (at most half the arrow) and 3.2 shafts wide."""
+    tails, tips = np.asarray(tails, float).reshape(-1, 2), np.asarray(tips, float).reshape(-1, 2)
+    d = tips - tails
+    L = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)[:, None]
     u = d / L
-    nrm = np.array([-u[1], u[0]])
-    hl = min(3.0 * shaft, 0.5 * L)
+    nrm = np.stack([-u[:, 1], u[:, 0]], axis=1)
+    hl = np.minimum(3.0 * shaft, 0.5 * L)
     hw = 1.6 * shaft
-    neck = tip - u * hl
+    neck = tips - u * hl
     s = 0.5 * shaft
-    return np.array([tail + nrm * s, neck + nrm * s, neck + nrm * hw, tip, neck - nrm * hw,
-                     neck - nrm * s, tail - nrm * s])
+    return np.stack([tails + nrm * s, neck + nrm * s, neck + nrm * hw, tips, neck - nrm * hw,
+                     neck - nrm * s, tails - nrm * s], axis=1)
 
 
 @dataclass
@@ -703,9 +758,9 @@ class _Drawing:
     and text. Built once, drawn by either back end."""
 
     rects: list = field(default_factory=list)      # ((x0, y0, x1, y1), colour): swatches
-    lines: list = field(default_factory=list)      # (p, q, width, colour)
-    polys: list = field(default_factory=list)      # (points, colour)
-    rings: list = field(default_factory=list)      # (centre, r, width, colour)
+    lines: list = field(default_factory=list)      # (P (L,2), Q (L,2), widths (L,), colour)
+    polys: list = field(default_factory=list)      # (polygons (M,K,2), colour)
+    rings: list = field(default_factory=list)      # (centres (M,2), r (M,), widths (M,), colour)
     text: list = field(default_factory=list)       # (x, y baseline, string)
 
 
@@ -823,20 +878,21 @@ def _overlays(frames, lay: FigureLayout, chains, flux, flux_cell, isolated_fract
                 wid = chain_widths(np.asarray(c["fn"])[idx], chain_scale, mw)
                 pi = cpx[np.asarray(c["i"])[idx]]
                 pj = cpx[np.asarray(c["j"])[idx]]
-                dr.lines += [(p, q, w, CHAIN) for p, q, w in zip(pi, pj, wid)]
+                dr.lines.append((pi, pj, wid, CHAIN))
         if flux:
             pos, J, thr = fluxes[k]
             if flux_scale is not None and len(J):
                 ppx = lay.px(pos, k)
-                for p, v in zip(ppx, J):
-                    dv = np.array([v[0], -v[1]]) * flux_scale
-                    if np.hypot(*dv) < 1.5:
-                        continue
-                    dr.polys.append((_arrow(p - dv / 2, p + dv / 2, shaft), FLUX))
+                dv = np.stack([J[:, 0], -J[:, 1]], axis=1) * flux_scale
+                ok = np.hypot(dv[:, 0], dv[:, 1]) >= 1.5          # shorter: not drawn
+                if ok.any():
+                    dr.polys.append((_arrows(ppx[ok] - dv[ok] / 2, ppx[ok] + dv[ok] / 2, shaft),
+                                     FLUX))
             if len(thr) and thr.mean() > 0:
-                for i in np.flatnonzero(thr < isolated_fraction * thr.mean()):
-                    rp = max(r[i] * lay.scale * 0.75, 1.5)
-                    dr.rings.append((cpx[i], rp, max(1.0, 0.12 * rp), ISOLATED))
+                iso = np.flatnonzero(thr < isolated_fraction * thr.mean())
+                if len(iso):
+                    rp = np.maximum(r[iso] * lay.scale * 0.75, 1.5)
+                    dr.rings.append((cpx[iso], rp, np.maximum(1.0, 0.12 * rp), ISOLATED))
         draws.append(dr)
     # the legend, under the colour bar
     legend = _Drawing()
@@ -871,7 +927,8 @@ def _overlays(frames, lay: FigureLayout, chains, flux, flux_cell, isolated_fract
                 for v in vals:
                     w = float(chain_widths(v, chain_scale, mw))
                     y = sample_row(0.5 * mw)
-                    legend.lines.append(((b.x0 + 3, y), (b.x0 + sw - 3, y), w, CHAIN))
+                    legend.lines.append((np.array([[b.x0 + 3, y]]), np.array([[b.x0 + sw - 3, y]]),
+                                         np.array([w]), CHAIN))
                     legend.text.append((tx, y + 0.36 * f, f"{_fmt_value(v)} N"))
                     chain_legend.append((v, w))
         if "flux" in lay.legend_kinds:
@@ -882,14 +939,15 @@ def _overlays(frames, lay: FigureLayout, chains, flux, flux_cell, isolated_fract
                 e = 10 ** math.floor(math.log10(vmax))
                 v = max(mult * e for mult in (1, 2, 5) if mult * e <= vmax * (1 + 1e-9))
                 L = v * flux_scale
-                legend.polys.append((_arrow((b.x0 + 3, y), (b.x0 + 3 + L, y), shaft), FLUX))
+                legend.polys.append((_arrows((b.x0 + 3, y), (b.x0 + 3 + L, y), shaft), FLUX))
                 legend.text.append((tx, y + 0.36 * f, f"{_fmt_value(v)} W"))
                 flux_key = (v, L)
             else:
                 legend.text.append((b.x0, y + 0.36 * f, "no flow"))
             rr = min(0.35 * f, 0.5 * sw)
             y = sample_row(rr + 0.5)
-            legend.rings.append(((b.x0 + sw / 2, y), rr, max(1.0, 0.12 * rr), ISOLATED))
+            legend.rings.append((np.array([[b.x0 + sw / 2, y]]), np.array([rr]),
+                                 np.array([max(1.0, 0.12 * rr)]), ISOLATED))
             legend.text.append((tx, y + 0.36 * f, "isolated"))
     return draws, legend, chain_legend, flux_key, chain_scale, flux_scale, stamps
 
@@ -981,13 +1039,12 @@ def _paint(rgb: np.ndarray, dr: _Drawing, origin) -> None:
             layers[col] = _Strokes(w, h, origin)
         return layers[col]
 
-    for p, q, wd, col in dr.lines:
-        layer(col).line(p, q, wd)
-    for pts, col in dr.polys:
-        if pts is not None:
-            layer(col).polygon(pts)
-    for c, r, wd, col in dr.rings:
-        layer(col).ring(c, r, wd)
+    for P, Q, wd, col in dr.lines:
+        layer(col).lines(P, Q, wd)
+    for polys, col in dr.polys:
+        layer(col).polygons(polys)
+    for C, R, wd, col in dr.rings:
+        layer(col).rings(C, R, wd)
     for col, s in layers.items():
         s.composite(rgb, col)
 
@@ -1074,28 +1131,29 @@ def vector_figure(frames, size=(1280, 720), cmap: str = "inferno", T_range=None,
             ax.add_patch(matplotlib.patches.Rectangle((min(a, c), min(b_, d)), abs(c - a),
                                                       abs(d - b_), facecolor=_rgb01(col),
                                                       edgecolor="none", transform=transform))
-        if dr.lines:
-            seg = [conv(np.array([p, q])) for p, q, _, _ in dr.lines]
-            wd = np.array([w for _, _, w, _ in dr.lines]) * pt
-            for lw, col, alpha in ((wd + 2 * pt, out_c, OUTLINE_ALPHA),
-                                   (wd, None, 1.0)):
-                cols = [col or _rgb01(c) for *_, c in dr.lines]
-                ax.add_collection(LineCollection(seg, linewidths=lw, colors=cols, alpha=alpha,
+        for P, Q, wd, col in dr.lines:
+            seg = np.stack([conv(P), conv(Q)], axis=1)
+            for lw, c, alpha in ((np.asarray(wd) * pt + 2 * pt, out_c, OUTLINE_ALPHA),
+                                 (np.asarray(wd) * pt, _rgb01(col), 1.0)):
+                ax.add_collection(LineCollection(seg, linewidths=lw, colors=[c], alpha=alpha,
                                                  capstyle="butt", transform=transform))
-        if dr.polys:
-            polys = [conv(p) for p, _ in dr.polys if p is not None]
-            cols = [_rgb01(c) for p, c in dr.polys if p is not None]
-            ax.add_collection(PolyCollection(polys, facecolors=out_c, edgecolors=out_c,
+        for polys, col in dr.polys:
+            pp = conv(polys.reshape(-1, 2)).reshape(polys.shape)
+            ax.add_collection(PolyCollection(pp, facecolors=out_c, edgecolors=out_c,
                                              linewidths=2 * pt, alpha=OUTLINE_ALPHA,
                                              transform=transform))
-            ax.add_collection(PolyCollection(polys, facecolors=cols, edgecolors="none",
+            ax.add_collection(PolyCollection(pp, facecolors=_rgb01(col), edgecolors="none",
                                              transform=transform))
-        for c, r, wd, col in dr.rings:
-            cc = conv(np.array([c]))[0]
-            rr = abs(conv(np.array([[c[0] + r, c[1]]]))[0][0] - cc[0])
-            for lw, ec, alpha in ((wd + 2, out_c, OUTLINE_ALPHA), (wd, _rgb01(col), 1.0)):
-                ax.add_patch(matplotlib.patches.Circle(cc, rr, fill=False, lw=lw * pt, ec=ec,
-                                                       alpha=alpha, transform=transform))
+        for C, R, wd, col in dr.rings:
+            cc = conv(C)
+            rr = np.abs(conv(C + np.stack([R, np.zeros(len(R))], axis=1))[:, 0] - cc[:, 0])
+            for lw, ec, alpha in ((np.asarray(wd) + 2, out_c, OUTLINE_ALPHA),
+                                  (np.asarray(wd), _rgb01(col), 1.0)):
+                ax.add_collection(EllipseCollection(2 * rr, 2 * rr, np.zeros(len(rr)),
+                                                    units="xy", offsets=cc,
+                                                    offset_transform=transform,
+                                                    facecolors="none", edgecolors=[ec],
+                                                    linewidths=lw * pt, alpha=alpha))
 
     for k, (fr, ax) in enumerate(zip(frames, axes)):
         x = np.asarray(fr["x"], float) * 1e3
