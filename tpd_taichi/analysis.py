@@ -281,23 +281,99 @@ def fit_simulation(sim, frames: list, robin: bool = False, bin_height: float | N
                       robin=robin, bin_height=bin_height)
 
 
-def plot_profiles(fit: EmaFit, data: dict, path, svg: bool = False):
-    """Figure 4 style: width-averaged T against height at several times, simulation as
-    symbols, the fitted slab solution as lines. Writes PNG (and SVG)."""
+def sci(x: float, sig: int = 3) -> str:
+    """A number for a label: sig significant digits, plain between 1e-3 and 1e4, otherwise
+    mantissa and a short exponent (3.05e-8, not 3.0500e-08)."""
+    x = float(x)
+    if x == 0 or not math.isfinite(x):
+        return f"{x:g}"
+    if 1e-3 <= abs(x) < 1e4:
+        return f"{float(f'{x:.{sig}g}'):g}"
+    m, e = f"{x:.{sig - 1}e}".split("e")
+    return f"{m}e{int(e)}"
+
+
+def plus_minus(x: float, err: float) -> str:
+    """x +- err rounded together: err to one significant digit (two when it starts with 1),
+    x to the same decimal place: ``0.37 ± 0.02``."""
+    x, err = float(x), float(err)
+    if not (math.isfinite(err) and err > 0):
+        return sci(x)
+    e = math.floor(math.log10(err))
+    if round(err / 10 ** e) < 2:
+        e -= 1
+    dec = max(0, -e)
+    if abs(x) >= 1e4 or abs(x) < 1e-3:
+        p = math.floor(math.log10(abs(x))) if x else e
+        return f"({x / 10 ** p:.{max(0, p - e)}f} ± {err / 10 ** p:.{max(0, p - e)}f})e{p}"
+    return f"{round(x, dec):.{dec}f} ± {round(err, dec):.{dec}f}"
+
+
+def fit_label(fit: EmaFit) -> str:
+    """Legend text of an EMA fit: alpha (and Bi, k_eff) rounded."""
+    s = f"EMA slab fit: α = {sci(fit.alpha)} m²/s"
+    if fit.bi is not None:
+        s += f", Bi = {sci(fit.bi, 2)}"
+    if fit.k_eff is not None:
+        s += f"\nk_eff = {sci(fit.k_eff)} W/(m K)"
+    return s
+
+
+def nice_axis(axis, nbins: int = 6) -> None:
+    """Round ticks (1, 2 or 5 times a power of ten) on a linear matplotlib axis."""
+    from matplotlib.ticker import MaxNLocator
+
+    axis.set_major_locator(MaxNLocator(nbins=nbins, steps=[1, 2, 5, 10]))
+
+
+def log_axis(axis) -> None:
+    """Log axis with labels at 1, 2 and 5 times each power of ten, in plain numbers ("20",
+    "0.5"), and unlabelled minor ticks (matplotlib labels minor ticks of a short log axis,
+    and they overlap)."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    axis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    axis.set_major_formatter(FuncFormatter(lambda v, _: sci(v, 3)))
+    axis.set_minor_locator(LogLocator(base=10, subs=np.arange(1, 10)))
+    axis.set_minor_formatter(NullFormatter())
+
+
+def profiles_figure(fit: EmaFit, data: dict):
+    """The Figure 4 plot (see :func:`plot_profiles`) as a matplotlib Figure."""
+    from matplotlib.lines import Line2D
+
+    from .render import fmt_time
+
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=120)
     T0, Th, H = data["T0"], data["T_h"], data["H"]
     yy = np.linspace(0, H, 200)
     colors = plt.cm.viridis(np.linspace(0, 0.9, len(data["profiles"])))
+    handles = []
     for pr, c in zip(data["profiles"], colors):
-        ax.plot(pr["y"] * 1e3, pr["T"], "o", ms=3.5, color=c, label=f"t = {pr['t']:.4g} s")
+        ax.plot(pr["y"] * 1e3, pr["T"], "o", ms=3.5, color=c)
         th = slab_theta(yy, np.full_like(yy, pr["t"]), fit.alpha, H, fit.bi)
         ax.plot(yy * 1e3, Th + th * (T0 - Th), "-", color=c, lw=1)
+        handles.append(Line2D([], [], color=c, marker="o", ms=3.5, lw=1,
+                              label=f"t = {fmt_time(pr['t'])}"))
+    handles.append(Line2D([], [], color="k", marker="o", ms=3.5, lw=0,
+                          label="simulation (width average)"))
+    handles.append(Line2D([], [], color="k", lw=1, label=fit_label(fit)))
+    ax.set_xlim(0, H * 1e3)
+    nice_axis(ax.xaxis)
+    nice_axis(ax.yaxis)
     ax.set_xlabel("height above the heated wall y (mm)")
     ax.set_ylabel("width-averaged temperature (K)")
-    ax.set_title("EMA slab fit: " + fit.summary().replace(", k_eff", "\nk_eff"), fontsize=8)
-    ax.legend(fontsize=7)
-    return save_figure(fig, path, svg)
+    ax.legend(handles=handles, fontsize=8, frameon=False)
+    fig.tight_layout()
+    return fig
+
+
+def plot_profiles(fit: EmaFit, data: dict, path, svg: bool = False):
+    """Figure 4 style: width-averaged T against height at several times, simulation as
+    symbols, the fitted slab solution as lines (legend: the times, the fitted alpha, Bi and
+    k_eff, rounded). Writes PNG (and SVG)."""
+    return save_figure(profiles_figure(fit, data), path, svg)
 
 
 def pyplot():

@@ -424,28 +424,48 @@ def load_slope(load, k, confidence: float = 0.95) -> dict:
                 confidence=confidence, n=n)
 
 
-def plot_slope(results: list[dict], slope: dict, path, svg: bool = False) -> list[str]:
-    """Figure 6 style: k_eff against load on log-log axes, the fitted slope with its interval
-    and the Hertz 1/3 line through the data's centre."""
-    from .analysis import pyplot, save_figure
+def slope_figure(results: list[dict], slope: dict):
+    """The Figure 6 plot (see :func:`plot_slope`) as a matplotlib Figure."""
+    from .analysis import log_axis, plus_minus, pyplot
+    from .scene import G_STANDARD
 
     plt = pyplot()
-    F = np.array([r["load_N"] for r in results])
+    kg = np.array([r["load_N"] for r in results]) / G_STANDARD
     k = np.array([r["k_eff"] for r in results])
     ke = np.array([r.get("k_eff_err") or 0.0 for r in results])
     fig, ax = plt.subplots(figsize=(5.6, 4.4), dpi=120)
-    ax.errorbar(F, k, yerr=ke, fmt="o", ms=4, color="k", label="simulation")
-    ff = np.geomspace(F.min() / 1.3, F.max() * 1.3, 50)
-    ax.plot(ff, np.exp(slope["intercept"]) * ff ** slope["slope"], "-", color="C3",
-            label=f"fit: slope {slope['slope']:.3f} [{slope['ci'][0]:.3f}, {slope['ci'][1]:.3f}]")
-    gx, gy = np.exp(np.mean(np.log(F))), np.exp(np.mean(np.log(k)))
-    ax.plot(ff, gy * (ff / gx) ** (1 / 3), "--", color="0.5", label="Hertz: slope 1/3")
+    ax.errorbar(kg, k, yerr=ke, fmt="o", ms=4, color="k", label="simulation")
+    mm = np.geomspace(kg.min() / 1.3, kg.max() * 1.3, 50)
+    ff = mm * G_STANDARD
+    half = 0.5 * (slope["ci"][1] - slope["ci"][0])
+    conf = int(round(100 * slope.get("confidence", 0.95)))
+    lab = (f"fit: slope {plus_minus(slope['slope'], half)} ({conf} %)" if math.isfinite(half)
+           else f"fit: slope {slope['slope']:.2f}")
+    ax.plot(mm, np.exp(slope["intercept"]) * ff ** slope["slope"], "-", color="C3", label=lab)
+    gx, gy = np.exp(np.mean(np.log(kg))), np.exp(np.mean(np.log(k)))
+    ax.plot(mm, gy * (mm / gx) ** (1 / 3), "--", color="0.5", label="Hertz: slope 1/3")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_xlabel("load on the piston (N)")
+    log_axis(ax.xaxis)
+    log_axis(ax.yaxis)
+    ax.set_xlabel("load on the piston (kg)")
     ax.set_ylabel("k_eff (W/(m K))")
-    ax.legend(fontsize=8)
-    return save_figure(fig, path, svg)
+    top = ax.secondary_xaxis("top", functions=(lambda m: m * G_STANDARD,
+                                               lambda f: f / G_STANDARD))
+    log_axis(top.xaxis)
+    top.set_xlabel("load (N)")
+    ax.legend(fontsize=8, frameon=False)
+    fig.tight_layout()
+    return fig
+
+
+def plot_slope(results: list[dict], slope: dict, path, svg: bool = False) -> list[str]:
+    """Figure 6 style: k_eff against load on log-log axes (load in kg as in the paper, N on the
+    top axis), the fitted slope with its confidence half-width and the Hertz 1/3 line through
+    the data's centre. Writes PNG (and SVG)."""
+    from .analysis import save_figure
+
+    return save_figure(slope_figure(results, slope), path, svg)
 
 
 def main(argv=None) -> int:
