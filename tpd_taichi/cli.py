@@ -31,12 +31,26 @@ class Terminated(KeyboardInterrupt):
     "interrupted", the run file closed and readable)."""
 
 
-@contextlib.contextmanager
-def _sigterm_interrupts():
-    """While a run is in progress, SIGTERM raises Terminated in the main thread."""
-    def handler(signum, frame):
+_TERM = {"seen": False}
+
+
+def _check_term(sim, stage) -> None:
+    """A tick hook: a SIGTERM whose exception Python discarded (it can arrive inside a
+    finaliser or weakref callback, where exceptions are only printed) still ends the run at
+    the next chunk of steps."""
+    if _TERM["seen"]:
         raise Terminated()
 
+
+@contextlib.contextmanager
+def _sigterm_interrupts():
+    """While a run is in progress, SIGTERM raises Terminated in the main thread (and is
+    remembered, see :func:`_check_term`)."""
+    def handler(signum, frame):
+        _TERM["seen"] = True
+        raise Terminated()
+
+    _TERM["seen"] = False
     try:
         old = signal.signal(signal.SIGTERM, handler)
     except ValueError:  # not the main thread (e.g. called from a worker thread)
@@ -141,6 +155,7 @@ def _simulate(a, build, out, log, frames_dir):
                 _err(("terminated" if isinstance(e, Terminated) else "interrupted") +
                      " while building the bed; nothing was run")
                 return None, EXIT_TERM if isinstance(e, Terminated) else EXIT_INTERRUPT
+            sim.on_tick(_check_term)
             if getattr(a, "view", False):
                 from .viewer import Viewer
 
