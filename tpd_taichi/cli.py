@@ -360,7 +360,8 @@ def cmd_render(a) -> int:
     try:
         res = render_run(a.run, frames=a.frames, what=a.what, movie=a.movie, fps=a.fps,
                          size=a.size, out_dir=a.output, force=a.force, cmap=a.cmap,
-                         flux_cell=a.flux_cell, progress=not a.quiet, format=a.format)
+                         flux_cell=a.flux_cell, progress=not a.quiet, view=a.view, at=a.at,
+                         format=a.format)
     except RenderError as e:
         _err(str(e))
         return EXIT_INPUT
@@ -566,6 +567,12 @@ def build_parser() -> argparse.ArgumentParser:
                     "are always raster; default png)")
     rd.add_argument("-o", "--output", metavar="DIR", help="folder for PNGs (default: "
                     "frames/ next to the run file)")
+    rd.add_argument("--view", default="slice", choices=("slice", "front", "back"),
+                    help="3-D runs: slice = the spheres cut by the vertical plane y = --at; "
+                    "front / back = an orthographic view of that face (e.g. --view front)")
+    rd.add_argument("--at", type=float, metavar="Y",
+                    help="3-D runs: the slice plane y in m (default the middle of the box; "
+                    "e.g. --at 0.01)")
     rd.add_argument("--force", action="store_true", help="overwrite existing images")
     rd.add_argument("--quiet", action="store_true")
     rd.set_defaults(func=cmd_render)

@@ -199,6 +199,7 @@ class FigureLayout:
     x_labelled: tuple           # per plot: tick labels and "x (mm)" under it
     y_labelled: tuple           # per plot: tick labels and "y (mm)" left of it
     metrics: dict = field(default_factory=dict)
+    vertical: str = "y"         # the name of the vertical axis (z for a view of a 3-D bed)
 
     @property
     def scale(self) -> float:
@@ -234,7 +235,8 @@ def _legend_size(kinds, f: int):
 
 
 def figure_layout(box, size=(1280, 720), n: int = 1, T_range=(0.0, 1.0),
-                  colorbar: bool = True, legend=(), trim: bool = False) -> FigureLayout:
+                  colorbar: bool = True, legend=(), trim: bool = False,
+                  vertical: str = "y") -> FigureLayout:
     """Lay out n plots of the box (W, H) m in an image of size (width, height) px.
 
     The plots keep the box's aspect ratio; the grid (rows x columns) is the one that draws them
@@ -246,11 +248,13 @@ def figure_layout(box, size=(1280, 720), n: int = 1, T_range=(0.0, 1.0),
     """
     return _figure_layout((float(box[0]), float(box[1])), (int(size[0]), int(size[1])), int(n),
                           (float(T_range[0]), float(T_range[1])), bool(colorbar),
-                          tuple(k for k in LEGEND_KINDS if k in tuple(legend)), bool(trim))
+                          tuple(k for k in LEGEND_KINDS if k in tuple(legend)), bool(trim),
+                          str(vertical))
 
 
 @functools.lru_cache(maxsize=32)
-def _figure_layout(box, size, n, T_range, colorbar, legend, trim) -> FigureLayout:
+def _figure_layout(box, size, n, T_range, colorbar, legend, trim,
+                   vertical="y") -> FigureLayout:
     Wpx, Hpx = int(size[0]), int(size[1])
     Wm, Hm = float(box[0]), float(box[1])
     if not (Wm > 0 and Hm > 0 and math.isfinite(Wm) and math.isfinite(Hm)):
@@ -337,7 +341,7 @@ def _figure_layout(box, size, n, T_range, colorbar, legend, trim) -> FigureLayou
                         cbar_ticks=ct, cbar_labels=cl, x_labelled=tuple(xl_on),
                         y_labelled=tuple(yl_on),
                         metrics=dict(pad=pad, tick=tick, tpad=tpad, line=line, lh=lh,
-                                     band=band, sample=round(2.4 * f)))
+                                     band=band, sample=round(2.4 * f)), vertical=vertical)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -376,7 +380,7 @@ def _mpl_figure(lay: FigureLayout, cmap: str):
         if lay.x_labelled[k]:
             ax.set_xlabel("x (mm)", fontsize=fs, color=ink, labelpad=0.25 * lay.font_px * pt)
         if lay.y_labelled[k]:
-            ax.set_ylabel("y (mm)", fontsize=fs, color=ink, labelpad=m["pad"] * pt)
+            ax.set_ylabel(f"{lay.vertical} (mm)", fontsize=fs, color=ink, labelpad=m["pad"] * pt)
         for s in ax.spines.values():
             s.set_linewidth(pt)
             s.set_color(ink)
@@ -415,7 +419,7 @@ def _template_cached(key):
 
 def _layout_key(lay: FigureLayout):
     return (lay.size, lay.box, lay.T_range, lay.rows, lay.cols, len(lay.plots),
-            lay.legend_kinds, lay.colorbar, tuple(lay.plots))
+            lay.legend_kinds, lay.colorbar, tuple(lay.plots), lay.vertical)
 
 
 class _Key(tuple):
@@ -786,7 +790,8 @@ def _stamp(frame) -> str:
     if ht is not None and float(ht) > 0:
         s += f"   heating {fmt_time(float(ht))}"
     st = frame.get("stage")
-    return s + (f"   [{st}]" if st else "")
+    s += f"   [{st}]" if st else ""
+    return s + (f"   {frame['view']}" if frame.get("view") else "")
 
 
 def fmt_time(t: float) -> str:
@@ -964,7 +969,8 @@ def _prepare(frames, size, cmap, T_range, chains, flux, box, colorbar, trim):
     lo, hi = _range_of(frames[-1], T_range)
     legend = tuple(k for k, on in (("chains", chains), ("flux", flux)) if on)
     lay = figure_layout((Wb, Hb), size, n=len(frames), T_range=(lo, hi), colorbar=colorbar,
-                        legend=legend, trim=trim)
+                        legend=legend, trim=trim,
+                        vertical="z" if frames[-1].get("view") else "y")
     return frames, lay
 
 
@@ -1236,9 +1242,14 @@ def parse_frames(spec: str, count: int) -> list[int]:
 def render_run(path, frames: str = ":", what: str = "thermal", movie=None, fps: int = 10,
                size=(1280, 720), out_dir=None, force: bool = False, cmap: str = "inferno",
                flux_cell: float | None = None, progress: bool = False,
-               format: str = "png") -> dict:
+               format: str = "png", view: str = "slice", at: float | None = None) -> dict:
     """Render saved frames of a run file to numbered images (PNG, SVG or PDF: format), one
     panel image, or a movie (raster only).
+
+    A 3-D run is drawn in the vertical x-z plane (:func:`tpd_taichi.views.planar`): ``view`` =
+    "slice" (the spheres cut by the plane y = at, default the middle of the box, drawn as their
+    circles of intersection, with the chains and heat flow between cut spheres), "front" or
+    "back" (orthographic views of a face of the bed, nearer spheres over farther ones).
 
     Existing files are not overwritten unless force (checked before anything is written).
 
@@ -1266,6 +1277,22 @@ def render_run(path, frames: str = ":", what: str = "thermal", movie=None, fps: 
         raise RenderError(f"{path}: cannot read the run file: {e}") from None
     except ValueError as e:
         raise RenderError(str(e)) from None
+    from .views import VIEWS, planar
+
+    dim = len(ctx["box"])
+    if view not in VIEWS:
+        raise RenderError(f"--view {view!r}: expected one of {', '.join(VIEWS)}")
+    if dim == 2 and (view != "slice" or at is not None):
+        raise RenderError("--view and --at choose the plane of a 3-D run; this run is 2-D")
+    if dim == 3:
+        D = ctx["box"][1]
+        if at is not None and not 0.0 <= at <= D:
+            raise RenderError(f"--at {at:g}: expected a plane y within the box depth 0..{D:.4g} m")
+        ctx = dict(ctx, box=(ctx["box"][0], ctx["box"][2]))
+        _read = read_frame
+
+        def read_frame(p, k):  # noqa: F811 - the planar frame of a 3-D one
+            return planar(_read(p, k), view, at)
     if what == "panel" and movie is not None:
         raise RenderError("--what panel makes one image; drop --movie")
     out_dir = Path(out_dir) if out_dir else path.parent / "frames"
