@@ -90,3 +90,53 @@ def test_viewer_opens_runs_saves_and_quits(xvfb, tmp_path):
     assert colored.mean() > 0.2                     # the bed fills a good part of the window
     assert len(np.unique(img.reshape(-1, 3), axis=0)) > 5
     assert "frames at" in out
+
+
+def test_viewer_shows_a_3d_bed(xvfb, tmp_path):
+    """A 3-D scene in the window: the mid-depth slice, then (key v) the front view; both saved
+    frames show a coloured bed."""
+    d = make_scene({"dimension": 3, "particles.generate": {"kind": "fcc", "layers": "square",
+                                                           "nx": 6, "ny": 5, "nz": 4},
+                    "stages": [{"kind": "pack", "max_time": 0.05, "damping": 200.0,
+                                "series_every": 50}]})
+    d["particles"].pop("length")
+    scene = tmp_path / "v3.toml"
+    scene.write_text(tomli_w.dumps(d))
+    save = tmp_path / "shots"
+    env = {**os.environ, "DISPLAY": xvfb}
+    proc = subprocess.Popen([sys.executable, "-m", "tpd_taichi", "view", str(scene),
+                             "--save-dir", str(save), "--width", "600"], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wid = None
+        for _ in range(160):
+            r = _xdo(xvfb, "search", "--name", "tpd view")
+            if r.stdout.strip():
+                wid = r.stdout.split()[0]
+                break
+            time.sleep(0.5)
+        assert wid, "the viewer window did not appear"
+        time.sleep(2.0)
+        for key in ("s", "v", "s"):
+            _xdo(xvfb, "key", "--window", wid, key)
+            time.sleep(0.6)
+        for _ in range(40):
+            if len(list(save.glob("view_*.png"))) >= 2:
+                break
+            time.sleep(0.25)
+        _xdo(xvfb, "key", "--window", wid, "q")
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out
+    shots = sorted(save.glob("view_*.png"))
+    assert len(shots) >= 2, out
+    import imageio.v3 as iio
+
+    fills = []
+    for s in shots[:2]:
+        img = iio.imread(s)[..., :3].astype(int)
+        fills.append((np.abs(img - 255).sum(axis=2) > 60).mean())
+    assert min(fills) > 0.1
+    assert fills[1] > fills[0]     # the front view shows every sphere, the slice only the cut

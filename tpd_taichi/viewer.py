@@ -6,6 +6,9 @@ loading, and by temperature while heating. Keys:
 * space: pause / resume      * + / -: simulation speed (chunks of steps per drawn frame)
 * c: stress chains           * f: heat-flow arrows
 * s: save the frame as PNG   * q or Esc: quit
+* v (3-D beds): switch between the mid-depth slice and the orthographic front view
+
+A 3-D bed is shown in the vertical x-z plane through :func:`tpd_taichi.views.planar`.
 
 The window needs a display (X11). Without one, :func:`view` raises :class:`NoDisplay` with a
 pointer to headless rendering (``tpd run --frames``, ``tpd render``).
@@ -20,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .render import chain_contacts, colormap_lut, heat_flux
+from .views import planar
 
 
 class NoDisplay(RuntimeError):
@@ -43,7 +47,7 @@ class Viewer:
     """Window state and drawing. Built by :func:`view`."""
 
     def __init__(self, sim, width: int = 1200, save_dir: Path | None = None,
-                 exit_at_end: bool = False):
+                 exit_at_end: bool = False, view: str = "slice"):
         import taichi as ti
 
         self.sim = sim
@@ -74,6 +78,7 @@ class Viewer:
         self._save = False
         self._pos = None
         self._radius = max(float(np.mean(sim.bed.r)) * self.scale_px, 1.0)
+        self.view = view        # 3-D: "slice" or "front"
 
     # ------------------------------------------------------------------ input
     def handle_events(self) -> None:
@@ -100,6 +105,8 @@ class Viewer:
                 self.flux = not self.flux
             elif k == "s":
                 self._save = True
+            elif k == "v" and self.sim.dim == 3:
+                self.view = "front" if self.view == "slice" else "slice"
         if not ti_gui.running:
             raise _Quit
 
@@ -109,13 +116,24 @@ class Viewer:
         gui = self.gui
         e = sim.engine
         frozen = sim._mode == ("frozen",)
-        if not (frozen and self._pos is not None):  # a frozen bed does not move
-            self._pos = e.x.to_numpy() / np.array([sim.bed.width, sim.bed.height])
-        pos = self._pos
-        p = {"x": pos * np.array([sim.bed.width, sim.bed.height]), "T": e.T.to_numpy(),
-             "r": sim.bed.r}
+        scale = np.array([sim.bed.width, sim.bed.height])
         need_contacts = self.chains or self.flux or not self.heating
         c = sim.contacts() if need_contacts else None
+        radius = self._radius
+        index = None
+        if sim.dim == 3:  # the planar view: its rows, their radii and the contacts among them
+            fr = planar(dict(x=e.x.to_numpy(), r=sim.bed.r, T=e.T.to_numpy(), contacts=c,
+                             box=sim.bed.extent), self.view)
+            p = {"x": fr["x"], "T": fr["T"], "r": fr["r"]}
+            index = fr["index"]
+            pos = p["x"] / scale
+            radius = np.maximum(p["r"] * self.scale_px, 0.5)
+            c3, c = c, fr.get("contacts")
+        else:
+            if not (frozen and self._pos is not None):  # a frozen bed does not move
+                self._pos = e.x.to_numpy() / scale
+            pos = self._pos
+            p = {"x": pos * scale, "T": e.T.to_numpy(), "r": sim.bed.r}
         if self.heating:
             lo, hi = sim.T_bounds
             k = np.clip((p["T"] - lo) / max(hi - lo, 1e-300) * 255, 0, 255).astype(np.int64)
@@ -123,21 +141,25 @@ class Viewer:
             legend = f"T {lo:.4g}..{hi:.4g} K"
         else:
             load = np.zeros(sim.n)
-            if c is not None and len(c["fn"]):
-                np.add.at(load, c["i"], c["fn"])
-                np.add.at(load, c["j"], c["fn"])
-            top = load.max()
+            cl = c3 if index is not None else c
+            if cl is not None and len(cl["fn"]):
+                np.add.at(load, cl["i"], cl["fn"])
+                np.add.at(load, cl["j"], cl["fn"])
+            if index is not None:
+                load = load[index]
+            top = load.max() if len(load) else 0.0
             k = (np.clip(np.log10(np.maximum(load, top * 1e-4) / top) / 4 + 1, 0, 1) * 255) \
-                .astype(np.int64) if top > 0 else np.zeros(sim.n, np.int64)
+                .astype(np.int64) if top > 0 else np.zeros(len(load), np.int64)
             colors = _rgb_words(self.lut_F, k)
             legend = f"force: log scale, max {top:.3g} N"
-        gui.circles(pos, radius=self._radius, color=colors)
+        gui.circles(pos, radius=radius, color=colors)
         if self.chains and c is not None:
             idx = chain_contacts({"contacts": c})
             if len(idx):
                 gui.lines(pos[c["i"][idx]], pos[c["j"][idx]], radius=1.5, color=0x202020)
         if self.flux:
-            frame = {"x": p["x"], "contacts": c, "wall_contacts": sim.wall_contacts()}
+            frame = {"x": p["x"], "contacts": c,
+                     "wall_contacts": sim.wall_contacts() if index is None else None}
             _, J, _ = heat_flux(frame)
             mag = np.linalg.norm(J, axis=1)
             if mag.max() > 0:
@@ -146,7 +168,8 @@ class Viewer:
                 keep = mag > 1e-3 * mag.max()
                 gui.arrows(pos[keep], d[keep], radius=1, color=0x1f77b4)
         fps = self.frames / max(time.perf_counter() - self.t0, 1e-9)
-        gui.text(f"{status}   {legend}   speed x{self.speed}"
+        where = f"   {self.view} (v)" if index is not None else ""
+        gui.text(f"{status}   {legend}{where}   speed x{self.speed}"
                  f"{' slow' if self.delay else ''}{'  PAUSED' if self.paused else ''}   "
                  f"{fps:.0f} fps", pos=(0.01, 0.99), font_size=16, color=0x000000)
         target = None
