@@ -148,18 +148,18 @@ def tangential_mindlin_3d(xi, n, v_t, dt, c, m_eff, g_eff, a_geo, mu, fn):
 
     Returns: (F_t vector in N, updated xi vector in m).
     """
-    old = xi.norm()
-    xp = xi - xi.dot(n) * n
-    pn = xp.norm()
-    if pn > 0.0:
-        xp *= old / pn
+    xn = xi.dot(n)
+    xp = xi - xn * n
+    pn2 = xp.dot(xp)
+    if xn != 0.0 and pn2 > 0.0:  # |xp|^2 = |xi|^2 - xn^2: one root restores the length
+        xp *= ti.sqrt((pn2 + xn * xn) / pn2)
     k_t = 8.0 * g_eff * a_geo
     xi_new = xp + v_t * dt
     ft = -k_t * xi_new - c * ti.sqrt(m_eff * k_t) * v_t
     cap = mu * fn
-    f = ft.norm()
-    if f > cap:
-        ft *= cap / f
+    f2 = ft.dot(ft)
+    if f2 > cap * cap:  # slip (a root only here)
+        ft *= cap / ti.sqrt(f2)
         xi_new = -ft / k_t if k_t > 0 else ti.Vector([0.0, 0.0, 0.0])
     return ft, xi_new
 

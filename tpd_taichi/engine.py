@@ -55,6 +55,10 @@ PARALLEL_MIN = 50000          # coupled DEM: parallel wins clearly at 100k (1.5-
                               # 1.05e7); at 20k it ranges 0.8-1.8e7 with thread wake-up jitter
                               # against a steady 1.1-1.4e7 serial
 FROZEN_PARALLEL_MIN = 200000  # frozen heat: serial passes still win at 100k on 2 cores
+PARALLEL_MIN_3D = 10000       # coupled DEM of spheres (about 12 contacts, vector springs): a
+                              # step of a 20k bed takes ~10 ms, so the launch cost is small;
+                              # 20k frictional spheres: 3.2e6 particle-steps/s on 2 threads
+                              # against 2.4e6 serial (bench/vs_lammps.py bed)
 
 # failure codes written by kernels: code * (n + 1) + particle
 FAIL_NAN, FAIL_OVERLAP, FAIL_LEFT_BOX = 1, 2, 3
@@ -191,7 +195,7 @@ class Engine:
         self.fail_step = ti.field(ti.i64, ())
         self.step_no = ti.field(ti.i64, ())         # coupled steps done (the failure clock)
         self.damping = ti.field(ti.f64, ())         # background viscous damping rate (1/s)
-        self.parallel = n >= PARALLEL_MIN
+        self.parallel = n >= (PARALLEL_MIN if D == 2 else PARALLEL_MIN_3D)
         self.frozen_parallel = n >= FROZEN_PARALLEL_MIN
         self.always_rebuild = False  # benchmark: rebuild the cell list every step (no skin reuse)
         cell = 2.0 * float(np.max(r)) + self.skin if n else 1.0

@@ -1,0 +1,203 @@
+"""tpd_taichi and LAMMPS side by side on the same bed, in one run: particle-steps per second.
+
+The bed is a touching lattice of 304 stainless-steel particles under gravity on a hot bottom
+wall (2-D: a hex monolayer of cylinders; 3-D: an fcc crystal of spheres with its (100) planes
+horizontal, 12 contacts each, compressed by 2e-6 of the spacing so that every neighbour
+touches). Both codes get the same positions, material, laws (Hertz, Mindlin friction,
+restitution damping, heat radius: H = 2 k a), wall and time step, and run:
+
+* coupled: full DEM with heat conduction every step (LAMMPS: pair granular + fix nve/sphere +
+  fix heat/flow; tpd: ``Simulation.step(n, heat=True)``);
+* heat only: LAMMPS evaluates the granular pair style and integrates only temperatures (no
+  fix nve/sphere), its closest equivalent of tpd's frozen network; tpd: the frozen explicit
+  Euler passes (``Engine.frozen_steps``). Same step count, so the ratio is per step.
+
+LAMMPS comes from the package registry into its own virtual environment (``pip install
+'lammps[mpi]'``: LAMMPS 22 Jul 2025 with GRANULAR and MPICH); its real binary is
+``site-packages/lammps/lmp`` in that venv and needs ``LD_LIBRARY_PATH=<venv>/lib``. It runs
+on 2 MPI ranks (``<venv>/bin/mpirun -np 2``); LAMMPS's own "Loop time" is used (no start-up).
+tpd runs with 2 threads; its first step (JIT) is excluded. Ratios measured in one run on the
+same machine are the figures that count on a noisy machine.
+
+Usage::
+
+    python bench/vs_lammps.py --dim 3 --sizes 20000 100000
+    python bench/vs_lammps.py --dim 2 --sizes 20000 --steps 2000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+VENV = Path(os.environ.get("TPD_LAMMPS_VENV", Path(tempfile.gettempdir()) / "tpd-lammps-venv"))
+SS = dict(E=193e9, nu=0.29, rho=8000.0, c=500.0, k=16.2, mu=0.3, e=0.6)
+R = 1.5875e-3
+L = 6.35e-3
+EPS = 2e-6
+
+
+def lammps() -> tuple[Path, Path, dict]:
+    """(lmp binary, mpirun, environment), installing LAMMPS into VENV on first use."""
+    py = VENV / "bin" / "python"
+    if not py.exists():
+        print(f"installing LAMMPS into {VENV} (pip install 'lammps[mpi]') ...", flush=True)
+        subprocess.run([sys.executable, "-m", "venv", str(VENV)], check=True)
+        subprocess.run([str(py), "-m", "pip", "install", "-q", "lammps[mpi]"], check=True)
+    site = next((VENV / "lib").glob("python3*/site-packages"))
+    env = dict(os.environ, LD_LIBRARY_PATH=str(VENV / "lib"), OMP_NUM_THREADS="1")
+    return site / "lammps" / "lmp", VENV / "bin" / "mpirun", env
+
+
+def scene(n: int, dim: int) -> dict:
+    if dim == 2:
+        ny = max(int(round(math.sqrt(n / 2.0))), 1)
+        gen = {"kind": "hex", "nx": max(n // ny, 1), "ny": ny, "spacing": 1.0, "jitter": 0.0}
+        part = {"length": L}
+    else:
+        side = max(int(round((n / 2.0) ** (1.0 / 3.0) * 1.26)), 2)   # about twice as wide as deep
+        per2 = side * side + (side - 1) ** 2
+        nz = max(int(round(2 * n / per2)), 2)
+        gen = {"kind": "fcc", "layers": "square", "nx": side, "ny": side, "nz": nz,
+               "spacing": 1.0, "jitter": 0.0}
+        part = {}
+    return {"name": f"vs{dim}d{n}", "dimension": dim, "seed": 0,
+            "materials": {"steel": {"preset": "ss304", "restitution": SS["e"]}},
+            "particles": {"material": "steel", "radius": R, **part, "generate": gen},
+            "walls": {"bottom": {"thermal": "fixed", "temperature": 350.0}},
+            "neighbors": {"capacity": 24},
+            "stages": [{"kind": "heat", "mechanics": "coupled", "duration": 1.0}]}
+
+
+def tpd_worker(n: int, dim: int, steps: int, threads: int, out: str) -> dict:
+    import numpy as np
+
+    import tpd_taichi as tp
+    from tpd_taichi import runtime
+
+    runtime.init("cpu", threads=threads)
+    sim = tp.Simulation(tp.Scene.from_dict(scene(n, dim)), threads=threads)
+    x = sim.particles()["x"] * (1.0 - EPS)             # every neighbour pair overlaps
+    sim.set_state(x=x)
+    sim.engine.set_wall_heating([w == "bottom" for w in sim.wall_names])
+    np.savez(out, x=x, r=sim.bed.r, box=np.array(sim.bed.extent), dt=sim.dt_mech)
+    sim.step(1, heat=True)                              # JIT
+    sim.step(20, heat=True)
+    t0 = time.perf_counter()
+    sim.step(steps, heat=True)
+    coupled = time.perf_counter() - t0
+    c = sim.contacts()
+    e = sim.engine
+    e.freeze()
+    e.set_wall_heating([w == "bottom" for w in sim.wall_names])
+    e.frozen_steps(1e-3, 16)
+    t0 = time.perf_counter()
+    e.frozen_steps(1e-3, steps)
+    frozen = time.perf_counter() - t0
+    return dict(n=sim.n, coupled=sim.n * steps / coupled, frozen=sim.n * steps / frozen,
+                contacts_per_particle=2 * len(c["i"]) / sim.n, dt=sim.dt_mech,
+                parallel=bool(e.parallel), rebuilds=e.nl.builds)
+
+
+def lammps_input(data: dict, dim: int, steps: int, move: bool, path: Path) -> None:
+    x, r, box, dt = data["x"], data["r"], data["box"], float(data["dt"])
+    n = len(r)
+    lines = ["LAMMPS data file (tpd_taichi bench/vs_lammps.py)", "", f"{n} atoms", "1 atom types",
+             f"0 {box[0]:.10g} xlo xhi"]
+    if dim == 2:
+        lines += [f"0 {box[1]:.10g} ylo yhi", "-0.5 0.5 zlo zhi"]
+        # cylinders: LAMMPS 2-D granular particles are disks of the given density per area;
+        # mass rho pi r^2 L is matched with a per-area density rho L
+        dens = SS["rho"] * L
+    else:
+        lines += [f"0 {box[1]:.10g} ylo yhi", f"0 {box[2]:.10g} zlo zhi"]
+        dens = SS["rho"]
+    lines += ["", "Atoms # sphere", ""]
+    for i in range(n):
+        z = x[i, 2] if dim == 3 else 0.0
+        lines.append(f"{i + 1} 1 {2 * r[i]:.10g} {dens:.10g} {x[i, 0]:.12g} {x[i, 1]:.12g} "
+                     f"{z:.12g}")
+    (path.parent / "bed.data").write_text("\n".join(lines) + "\n")
+    vert = "z" if dim == 3 else "y"
+    model = (f"hertz/material {SS['E']:g} {SS['e']:g} {SS['nu']:g} damping tsuji "
+             f"tangential mindlin NULL 1.0 {SS['mu']:g} heat radius {SS['k']:g}")
+    inp = [f"units si", f"dimension {dim}", "boundary f f f" if dim == 3 else "boundary f f p",
+           "atom_style sphere", "atom_modify map array", "comm_modify vel yes",
+           "newton off", "read_data bed.data",
+           "fix prop all property/atom temperature heatflow",
+           "set group all temperature 300.0",
+           f"pair_style granular", f"pair_coeff * * {model}",
+           f"neighbor {0.3 * float(r.mean()):.6g} bin", "neigh_modify delay 0 every 1 check yes",
+           f"timestep {dt:.10g}",
+           "fix grav all gravity 9.80665 vector " + ("0 0 -1" if dim == 3 else "0 -1 0"),
+           f"fix wall all wall/gran granular {model} {vert}plane 0.0 NULL temperature 350.0",
+           "fix heat all heat/flow constant 500.0"]
+    if dim == 2:
+        inp.append("fix e2d all enforce2d")
+    if move:
+        inp.insert(inp.index("fix heat all heat/flow constant 500.0"), "fix nve all nve/sphere")
+    inp += ["thermo 1000", f"run {steps}"]
+    path.write_text("\n".join(inp) + "\n")
+
+
+def run_lammps(data: dict, dim: int, steps: int, move: bool, ranks: int) -> float:
+    lmp, mpirun, env = lammps()
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "in.bed"
+        lammps_input(data, dim, steps, move, p)
+        out = subprocess.run([str(mpirun), "-np", str(ranks), str(lmp), "-in", "in.bed",
+                              "-log", "none"], cwd=d, env=env, capture_output=True, text=True)
+        if out.returncode:
+            raise RuntimeError(f"LAMMPS failed:\n{out.stdout[-3000:]}\n{out.stderr[-2000:]}")
+        m = re.search(r"Loop time of ([0-9.eE+-]+) on", out.stdout)
+        if not m:
+            raise RuntimeError(f"no loop time in the LAMMPS output:\n{out.stdout[-2000:]}")
+        return len(data["r"]) * steps / float(m.group(1))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--dim", type=int, default=3, choices=(2, 3))
+    p.add_argument("--sizes", type=int, nargs="+", default=[20000, 100000])
+    p.add_argument("--steps", type=int, help="steps per measurement (default 4e7 / N)")
+    p.add_argument("--threads", type=int, default=2, help="tpd threads and LAMMPS MPI ranks")
+    p.add_argument("--worker", nargs=5, help=argparse.SUPPRESS)
+    a = p.parse_args()
+    if a.worker:
+        n, dim, steps, thr, out = a.worker
+        print(json.dumps(tpd_worker(int(n), int(dim), int(steps), int(thr), out)))
+        return
+    import numpy as np
+
+    print(f"{'dim':>3} {'N':>7} {'Z':>5} {'steps':>6} | {'tpd coupled':>11} {'LAMMPS':>9} "
+          f"{'ratio':>5} | {'tpd frozen':>10} {'LAMMPS heat':>11} {'ratio':>6}   (particle-steps/s)")
+    for n in a.sizes:
+        steps = a.steps or max(int(4e7 / n), 50)
+        with tempfile.TemporaryDirectory() as d:
+            npz = str(Path(d) / "bed.npz")
+            r = subprocess.run([sys.executable, __file__, "--worker", str(n), str(a.dim),
+                                str(steps), str(a.threads), npz], capture_output=True, text=True,
+                               cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+            if r.returncode:
+                raise RuntimeError(r.stderr[-3000:])
+            t = json.loads(r.stdout.strip().splitlines()[-1])
+            data = dict(np.load(npz))
+        lc = run_lammps(data, a.dim, steps, True, a.threads)
+        lh = run_lammps(data, a.dim, steps, False, a.threads)
+        print(f"{a.dim:>3} {t['n']:>7} {t['contacts_per_particle']:>5.2f} {steps:>6} | "
+              f"{t['coupled']:>11.3g} {lc:>9.3g} {t['coupled'] / lc:>5.2f} | "
+              f"{t['frozen']:>10.3g} {lh:>11.3g} {t['frozen'] / lh:>6.1f}   {t['rebuilds']}",
+              flush=True)
+
+
+if __name__ == "__main__":
+    main()
