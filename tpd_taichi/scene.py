@@ -29,11 +29,58 @@ G_STANDARD = 9.80665  # m/s^2, converts a load in kg to N
 
 WALL_NAMES = ("left", "right", "bottom", "top")
 
-#: Handbook 304 stainless steel at room temperature (see shared physics notes, section 6).
-#: friction and restitution are typical values for steel on steel, not measured for the paper.
+#: Material presets at room temperature (SI). density, youngs_modulus, poisson_ratio,
+#: conductivity and heat_capacity are handbook values (sources in PRESET_SOURCES, printed in
+#: the scene reference); friction and restitution are TYPICAL values for dry contacts of the
+#: material on itself as used in DEM work, not measured: set them from experiments when they
+#: matter (restitution mostly sets how fast a bed settles; friction changes the packing).
+#:
+#: * ss304: AISI 304 stainless steel, annealed. ASM Handbook Vol. 1 (Properties and Selection:
+#:   Irons, Steels), AK Steel 304/304L product data bulletin: rho 8000 kg/m^3, E 193 GPa,
+#:   nu 0.29, k 16.2 W/(m K) (at 100 C), c 500 J/(kg K) (0-100 C). The paper's material
+#:   (physics notes, section 6).
+#: * ss316: AISI 316 stainless steel, annealed. Same sources (316/316L bulletin): rho 8000,
+#:   E 193 GPa, nu 0.30, k 16.3 W/(m K) (at 100 C), c 500 J/(kg K).
+#: * al6061_t6: aluminium alloy 6061-T6. ASM Handbook Vol. 2 (Nonferrous Alloys): rho 2700,
+#:   E 68.9 GPa, nu 0.33, k 167 W/(m K), c 896 J/(kg K).
+#: * copper: C11000 (electrolytic tough pitch) copper, annealed. Copper Development
+#:   Association data sheet / ASM Handbook Vol. 2: rho 8890, E 117 GPa, nu 0.34,
+#:   k 391 W/(m K), c 385 J/(kg K).
+#: * soda_lime_glass: soda-lime (plate) glass. Incropera & DeWitt, Fundamentals of Heat and Mass
+#:   Transfer, Table A.3 (300 K): rho 2500, k 1.4 W/(m K), c 750 J/(kg K); E 72 GPa, nu 0.22
+#:   (ASM Engineered Materials Handbook Vol. 4, Ceramics and Glasses).
+#: * alumina: dense sintered alpha-alumina (> 99.5 % Al2O3). Munro, J. Am. Ceram. Soc.
+#:   80(8):1919, 1997 (evaluated values at 20 C): rho 3984, E 416 GPa, nu 0.231,
+#:   k 33 W/(m K), c 755 J/(kg K).
 PRESETS: dict[str, dict[str, float]] = {
     "ss304": dict(density=8000.0, youngs_modulus=193e9, poisson_ratio=0.29, friction=0.3,
                   restitution=0.6, conductivity=16.2, heat_capacity=500.0),
+    "ss316": dict(density=8000.0, youngs_modulus=193e9, poisson_ratio=0.30, friction=0.3,
+                  restitution=0.6, conductivity=16.3, heat_capacity=500.0),
+    "al6061_t6": dict(density=2700.0, youngs_modulus=68.9e9, poisson_ratio=0.33, friction=0.4,
+                      restitution=0.5, conductivity=167.0, heat_capacity=896.0),
+    "copper": dict(density=8890.0, youngs_modulus=117e9, poisson_ratio=0.34, friction=0.4,
+                   restitution=0.5, conductivity=391.0, heat_capacity=385.0),
+    "soda_lime_glass": dict(density=2500.0, youngs_modulus=72e9, poisson_ratio=0.22,
+                            friction=0.3, restitution=0.9, conductivity=1.4,
+                            heat_capacity=750.0),
+    "alumina": dict(density=3984.0, youngs_modulus=416e9, poisson_ratio=0.231, friction=0.3,
+                    restitution=0.8, conductivity=33.0, heat_capacity=755.0),
+}
+
+#: What each preset is and where its handbook values come from (the scene reference prints it).
+PRESET_SOURCES: dict[str, str] = {
+    "ss304": "AISI 304 stainless steel, annealed; ASM Handbook Vol. 1, AK Steel 304/304L data "
+             "bulletin (k at 100 C)",
+    "ss316": "AISI 316 stainless steel, annealed; ASM Handbook Vol. 1, AK Steel 316/316L data "
+             "bulletin (k at 100 C)",
+    "al6061_t6": "aluminium 6061-T6; ASM Handbook Vol. 2",
+    "copper": "C11000 copper, annealed; Copper Development Association data sheet, ASM "
+              "Handbook Vol. 2",
+    "soda_lime_glass": "soda-lime plate glass; Incropera & DeWitt Table A.3 (300 K) for rho, "
+                       "k, c; ASM Engineered Materials Handbook Vol. 4 for E, nu",
+    "alumina": "sintered alpha-alumina (> 99.5 %); Munro, J. Am. Ceram. Soc. 80:1919 (1997), "
+               "20 C",
 }
 
 
@@ -859,8 +906,15 @@ def reference_markdown() -> str:
 
 def _preset_table() -> str:
     keys = [k for k in MATERIAL_KEYS if k != "preset"]
-    rows = ["| preset | " + " | ".join(keys) + " |", "|" + "---|" * (len(keys) + 1)]
+    units = [MATERIAL_KEYS[k].unit for k in keys]
+    rows = ["Room-temperature values. density, youngs_modulus, poisson_ratio, conductivity and "
+            "heat_capacity are handbook values (source in the last column); **friction and "
+            "restitution are typical values for dry contacts, not measured**: set them from "
+            "experiments where they matter. Any key given next to `preset` overrides it.", "",
+            "| preset | " + " | ".join(f"{k} ({u})" for k, u in zip(keys, units)) +
+            " | source |", "|" + "---|" * (len(keys) + 2)]
     for name, vals in PRESETS.items():
-        rows.append(f"| `{name}` | " + " | ".join(f"{vals[k]:g}" for k in keys) + " |")
+        rows.append(f"| `{name}` | " + " | ".join(f"{vals[k]:g}" for k in keys) +
+                    f" | {PRESET_SOURCES[name]} |")
     return "\n".join(rows) + "\n"
 
