@@ -332,3 +332,107 @@ def test_info_into_a_closed_pipe_ends_quietly(small_run):
                        stdout=w, stderr=subprocess.PIPE, cwd=ROOT, timeout=120)
     os.close(w)
     assert p.stderr.decode() == "" and p.returncode in (0, 141), p
+
+
+# ---------------------------------------------------------------- conventions: --set, names, help
+def test_validate_set_overrides_and_names_a_bad_key_or_value(tmp_path, capsys):
+    scene = _write(tmp_path / "s.toml", make_scene())
+    assert main(["validate", str(scene), "--set", "particles.generate.nx=7",
+                 "--set", "contact.normal=line", "--set", "stages[1].duration=5e3"]) == 0
+    assert "(21 particles" in capsys.readouterr().out          # 7 x 3, not 4 x 3
+    for item, words in [
+            ("particles.generate.nxx=7", "s.toml --set: particles.generate.nxx: unknown key; "
+                                         "did you mean 'nx'?"),
+            ("particles.radius=-1", "s.toml --set: particles.radius: got -1; expected a "
+                                    "number in m > 0"),
+            ("contact.normal=lne", "contact.normal: got 'lne'; expected one of 'hertz', 'line'"),
+            ("stages[7].duration=1", "stages[7].duration: stages has 2 entries"),
+            ("seed.x=1", "seed.x: seed is not a table"),
+            ("nx", "--set: expected KEY=VALUE")]:
+        assert main(["validate", str(scene), "--set", item]) == 2, item
+        err = capsys.readouterr().err
+        assert words in err and "Traceback" not in err, (item, err)
+
+
+def test_run_set_changes_the_run_and_frames_is_a_deprecated_alias(tmp_path, capsys):
+    scene = _write(tmp_path / "s.toml", make_scene())
+    out = tmp_path / "o"
+    assert main(["run", str(scene), "-o", str(out), "--quiet", "--max-steps", "3",
+                 "--set", "walls.bottom.temperature=400", "--set", "stages[1].frames=3",
+                 "--frames"]) == 0
+    err = capsys.readouterr().err
+    assert "--frames` is deprecated" in err and "--render-frames" in err
+    import tomllib
+    with h5py.File(out / "run.h5", "r") as f:
+        text = f["scene"][()]
+        stored = tomllib.loads(text.decode() if isinstance(text, bytes) else text)
+    assert stored["walls"]["bottom"]["temperature"] == 400.0
+    assert stored["stages"][1]["frames"] == 3
+    assert len(list((out / "frames").glob("thermal_*.png"))) > 0
+    assert main(["run", str(scene), "-o", str(out), "--quiet", "--max-steps", "3",
+                 "--render-frames", "--force"]) == 0
+    assert "deprecated" not in capsys.readouterr().err
+    assert main(["run", str(scene), "--no-output", "--set", "walls.bottom.temprature=400"]) == 2
+    assert "walls.bottom.temprature: unknown key; did you mean 'temperature'?" in \
+        capsys.readouterr().err
+
+
+def _subparsers():
+    import argparse
+
+    from tpd_taichi.cli import build_parser
+
+    p = build_parser()
+    sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
+    return p, sub.choices
+
+
+def test_every_option_has_help_with_an_example_and_every_verb_examples_that_parse():
+    import shlex
+
+    parser, verbs = _subparsers()
+    for name, sp in verbs.items():
+        for act in sp._actions:
+            if act.dest == "help":
+                continue
+            assert act.help and "e.g." in act.help, (name, act.option_strings or act.dest)
+        assert sp.epilog and sp.epilog.startswith("examples:"), name
+        lines = [ln.split("#")[0].strip() for ln in sp.epilog.splitlines()[1:]]
+        assert any(ln.startswith(f"tpd {name}") for ln in lines), name
+        for ln in lines:
+            args = shlex.split(ln)
+            assert args[0] == "tpd", ln
+            parser.parse_args([a for a in args[1:] if a != ">" and not a.endswith(".md")])
+
+
+def test_option_names_mean_one_thing_across_verbs():
+    _, verbs = _subparsers()
+    simulating = ("run", "resume", "view", "sweep", "pack")
+    for name in simulating:
+        opts = {o for a in verbs[name]._actions for o in a.option_strings}
+        assert {"--arch", "--threads", "--max-steps"} <= opts, name
+    # --frames selects frames wherever it takes a value; on run it is only a deprecated flag
+    for name in ("render", "analyze"):
+        act = next(a for a in verbs[name]._actions if "--frames" in a.option_strings)
+        assert act.metavar == "START:STOP:STEP"
+    act = next(a for a in verbs["run"]._actions if "--frames" in a.option_strings)
+    assert "deprecated" in act.help
+
+
+def test_pack_takes_threads_arch_and_max_steps(tmp_path, capsys):
+    d = make_scene({"stages": [{"kind": "pack", "max_time": 0.05, "damping": 300.0},
+                               {"kind": "heat", "duration": 10.0}]})
+    scene = _write(tmp_path / "p.toml", d)
+    out = tmp_path / "pack"
+    assert main(["pack", str(scene), "-o", str(out), "--arch", "cpu",
+                 "--max-steps", "20", "--quiet"]) == 0
+    with h5py.File(out / "packed.h5", "r") as f:
+        assert int(f.attrs["steps"]) == 20 and int(f.attrs["max_steps"]) == 20
+    capsys.readouterr()
+    assert main(["pack", str(scene), "-o", str(out), "--max-steps", "20", "--quiet"]) == 0
+    assert "reused" in capsys.readouterr().out      # same scene, same cap: the packing is kept
+    assert main(["pack", str(scene), "-o", str(out), "--max-steps", "30", "--quiet"]) == 0
+    assert "packed" in capsys.readouterr().out      # another cap: packed again
+    with h5py.File(out / "packed.h5", "r") as f:
+        assert int(f.attrs["steps"]) == 30
+

@@ -45,6 +45,17 @@ def test_cases_and_set_parsing():
     assert len(cs) == 6 and len({c["id"] for c in cs}) == 6
     assert cs[0]["overrides"] == {"walls.top.load_kg": 1, "particles.radius_spread": 0.01,
                                   "seed": 0}
+    # values read as in tpd run --set (TOML, else a string); a TOML array is the list
+    assert sweep.parse_set(["contact.normal=line,hertz", "walls.top.load_kg=[1, 2.5]",
+                            "output.velocities=true"]) == {
+        "contact.normal": ["line", "hertz"], "walls.top.load_kg": [1, 2.5],
+        "output.velocities": [True]}
+    # seeds start at the scene's seed; a swept seed is not overridden
+    assert [c["overrides"]["seed"] for c in sweep.cases({"a": [1]}, 3, base_seed=7)] == [7, 8, 9]
+    assert [c["overrides"] for c in sweep.cases({"seed": [4, 5]}, 1, base_seed=7)] == \
+        [{"seed": 4}, {"seed": 5}]
+    with pytest.raises(ValueError, match="'seed' is also a swept key"):
+        sweep.cases({"seed": [4, 5]}, 2)
 
 
 def test_local_sweep_failure_resume_and_cluster_agree(scene_file, tmp_path):
@@ -56,6 +67,16 @@ def test_local_sweep_failure_resume_and_cluster_agree(scene_file, tmp_path):
     assert (out / res["failed"][0]["id"] / "error.txt").exists()
     k = {r["id"]: r["k_eff"] for r in res["results"]}
     assert all(v > 0 for v in k.values())
+    # the sweep keeps the scene's seed: a case is the same run as `tpd run` at that load
+    import tpd_taichi as tp
+    from tpd_taichi.analysis import fit_run
+
+    assert [r["overrides"]["seed"] for r in res["results"]] == [SCENE["seed"]] * 2
+    run = tmp_path / "direct" / "run.h5"
+    tp.run(tp.load_scene(scene_file).replace(**{"walls.top.load_N": 5.0}), output=run)
+    assert res["results"][0]["overrides"]["walls.top.load_N"] == 5.0
+    assert res["results"][0]["k_eff"] == pytest.approx(fit_run(run, robin=True)[0].k_eff,
+                                                        rel=1e-12)
     assert res["slope"] is not None and 0.2 < res["slope"]["slope"] < 0.6
     again = sweep.run_sweep(scene_file, SETS, 1, out, workers=2)   # resumes: nothing to run
     assert sorted(again["skipped"]) == sorted(k) and not again["failed"]
@@ -80,7 +101,7 @@ def test_cli_sweep_rejects_a_bad_value_before_running(scene_file, tmp_path, caps
 def test_killed_worker_is_reported_and_the_others_survive(scene_file, tmp_path, monkeypatch):
     # two cases on two workers: the first kills itself (SIGKILL, as the out-of-memory killer
     # would) while the second runs
-    ids = [c["id"] for c in sweep.cases(SETS, 1)]
+    ids = [c["id"] for c in sweep.cases(SETS, 1, base_seed=SCENE["seed"])]
     out = tmp_path / "killed"
     monkeypatch.setenv(sweep.KILL_ENV, ids[0])
     res = sweep.run_sweep(scene_file, SETS, 1, out, workers=2)
@@ -144,3 +165,42 @@ def test_pack_once_writes_a_bed_and_a_scene_that_loads_from_it(tmp_path):
     with pytest.raises(ValueError, match="different scene"):
         sweep.pack_once(src, tmp_path / "pack")
     assert tpd(["pack", str(src), "-o", str(tmp_path / "pack"), "--quiet"]) == 2
+
+
+def _fake_results(out, sets, k_of_load):
+    """Finished cases on disk (result.json, as a sweep writes them), so that a sweep over
+    them runs nothing and only reports."""
+    for c in sweep.cases(sets, 1, base_seed=SCENE["seed"]):
+        load = c["overrides"]["walls.top.load_N"]
+        (out / c["id"]).mkdir(parents=True)
+        (out / c["id"] / "result.json").write_text(json.dumps(dict(
+            id=c["id"], overrides=c["overrides"], load_N=load, k_eff=k_of_load(load),
+            k_eff_err=1e-4, alpha=1e-8)))
+
+
+def test_cli_sweep_prints_in_numeric_order_and_says_why_no_interval(scene_file, tmp_path,
+                                                                    capsys):
+    sets = {"walls.top.load_N": [30.0, 3.0, 10.0]}
+    out = tmp_path / "three"
+    _fake_results(out, sets, lambda F: 0.05 * F ** 0.3 * (1 + 0.01 * (F == 10.0)))
+    assert main(["sweep", str(scene_file), "--set", "walls.top.load_N=30.0,3.0,10.0",
+                 "-o", str(out), "--quiet"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    loads = [float(ln.split("load ")[1].split(" N")[0]) for ln in lines if " N, k_eff" in ln]
+    assert loads == [3.0, 10.0, 30.0]                       # not the string order 10, 3, 30
+    assert any("95 % interval [" in ln for ln in lines)
+    out2 = tmp_path / "two"
+    _fake_results(out2, {"walls.top.load_N": [3.0, 30.0]}, lambda F: 0.05 * F ** 0.3)
+    assert main(["sweep", str(scene_file), "--set", "walls.top.load_N=3.0,30.0",
+                 "-o", str(out2), "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "nan" not in text
+    assert "load exponent: 0.3000, no interval: the interval needs 3 or more (load, k_eff) " \
+        "points; got 2" in text
+
+
+def test_cli_sweep_refuses_seeds_on_a_swept_seed_before_running(scene_file, tmp_path, capsys):
+    assert main(["sweep", str(scene_file), "--set", "seed=1,2", "--seeds", "2",
+                 "-o", str(tmp_path / "o")]) == 2
+    assert "'seed' is also a swept key" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

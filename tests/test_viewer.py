@@ -25,7 +25,7 @@ def test_view_without_display_says_so(monkeypatch, capsys):
     monkeypatch.delenv("DISPLAY", raising=False)
     assert main(["view"]) == 2
     err = capsys.readouterr().err
-    assert "no display" in err and "--frames" in err
+    assert "no display" in err and "--render-frames" in err
     assert main(["run", "--view", "--no-output"]) == 2
 
 

@@ -17,7 +17,7 @@ import warnings
 from pathlib import Path
 
 from . import __version__
-from .scene import SceneError, load_scene
+from .scene import SceneError, load_scene, parse_assignment
 
 EXIT_OK, EXIT_INPUT, EXIT_SIM = 0, 2, 3
 EXIT_INTERRUPT, EXIT_TERM = 130, 143  # Ctrl-C, SIGTERM (128 + signal number)
@@ -59,10 +59,31 @@ def _default_scene() -> Path:
     return local if local.is_file() else DEFAULT_SCENE
 
 
+def _load(path, sets):
+    """The scene file with the ``--set KEY=VALUE`` overrides applied and validated (a bad key
+    or value is a SceneError naming it: ``scene.toml --set: key.path: ...``)."""
+    scene = load_scene(path)
+    if sets:
+        scene = scene.with_overrides(dict(sets), source=f"{path} --set")
+    return scene
+
+
+def _assignment(text: str):
+    """An argparse type: ``KEY=VALUE`` (the value as TOML, else a plain string)."""
+    try:
+        return parse_assignment(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def cmd_run(a) -> int:
     scene_path = Path(a.scene) if a.scene else _default_scene()
+    if a.frames_deprecated:
+        print("tpd: warning: `tpd run --frames` is deprecated (on render and analyze --frames "
+              "selects frames); use --render-frames", file=sys.stderr)
+    render_frames = a.render_frames or a.frames_deprecated
     try:
-        scene = load_scene(scene_path)
+        scene = _load(scene_path, a.set)
     except SceneError as e:
         _err(str(e))
         return EXIT_INPUT
@@ -87,12 +108,12 @@ def cmd_run(a) -> int:
         from .viewer import has_display
 
         if not has_display():
-            _err("--view: no display (DISPLAY is not set); render headless with --frames, or "
-                 "later with `tpd render RUN.h5`")
+            _err("--view: no display (DISPLAY is not set); render headless with "
+                 "--render-frames, or later with `tpd render RUN.h5`")
             return EXIT_INPUT
 
     frames_dir = None
-    if a.frames:  # checked before anything is written
+    if render_frames:  # checked before anything is written
         frames_dir = (root if out is not None else
                       Path(scene.output["directory"]) / scene.name) / "frames"
         old = sorted(frames_dir.glob("thermal_*.png")) if frames_dir.is_dir() else []
@@ -240,7 +261,7 @@ def _render_while_running(sim, folder: Path) -> None:
 
 def cmd_validate(a) -> int:
     try:
-        scene = load_scene(a.scene)
+        scene = _load(a.scene, a.set)
         from .builder import build_bed
 
         bed = build_bed(scene)
@@ -351,7 +372,7 @@ def cmd_view(a) -> int:
 
     scene_path = Path(a.scene) if a.scene else _default_scene()
     try:
-        scene = load_scene(scene_path)
+        scene = _load(scene_path, a.set)
         res = view(scene, arch=a.arch, threads=a.threads, width=a.width, save_dir=a.save_dir,
                    exit_at_end=a.exit_at_end, max_steps=a.max_steps)
     except (SceneError, NoDisplay) as e:
@@ -397,7 +418,7 @@ def cmd_analyze(a) -> int:
 
 
 def cmd_sweep(a) -> int:
-    from .sweep import parse_set, plot_slope, run_sweep
+    from .sweep import cases, parse_set, plot_slope, run_sweep
 
     try:
         scene = load_scene(a.scene)
@@ -408,6 +429,7 @@ def cmd_sweep(a) -> int:
         for key, vals in sets.items():  # every case must be a valid scene before any runs
             for v in vals:
                 scene.replace(**{key: v})
+        cases(sets, seeds, base_seed=scene.seed)  # e.g. --seeds 3 on a swept seed
     except SceneError as e:
         _err(str(e))
         return EXIT_INPUT
@@ -423,7 +445,8 @@ def cmd_sweep(a) -> int:
 
     try:
         res = run_sweep(a.scene, sets, seeds, out_dir, workers=a.workers,
-                        scheduler=a.scheduler, robin=not a.dirichlet, progress=progress)
+                        scheduler=a.scheduler, robin=not a.dirichlet, progress=progress,
+                        arch=a.arch, threads=a.threads, max_steps=a.max_steps)
     except ValueError as e:  # e.g. seeds > 1 on a bed from a file
         _err(str(e))
         return EXIT_INPUT
@@ -437,10 +460,15 @@ def cmd_sweep(a) -> int:
               f"{r['k_eff_err']:.2g} W/(m K), alpha = {r['alpha']:.4g} m^2/s")
     if res["slope"]:
         sl = res["slope"]
-        print(f"load exponent: {sl['slope']:.4f}, {int(sl['confidence'] * 100)} % interval "
-              f"[{sl['ci'][0]:.4f}, {sl['ci'][1]:.4f}] ({sl['n']} cases; Hertz alone: 1/3)")
+        interval = (f"{int(sl['confidence'] * 100)} % interval [{sl['ci'][0]:.4f}, "
+                    f"{sl['ci'][1]:.4f}]" if not sl.get("why") else f"no interval: {sl['why']}")
+        print(f"load exponent: {sl['slope']:.4f}, {interval} ({sl['n']} cases; Hertz alone: "
+              "1/3)")
         files = plot_slope(res["results"], sl, out_dir / "k_eff_vs_load.png", svg=a.svg)
         print(f"output: {', '.join(files)}")
+    elif res["results"]:
+        print(f"load exponent: not fitted: it needs cases at 2 or more different loads (got "
+              f"{len({r['load_N'] for r in res['results']})})")
     print(f"cases in {out_dir}")
     for r in res["failed"]:
         _err(f"case {r['id']} failed: {r['error']}")
@@ -448,12 +476,28 @@ def cmd_sweep(a) -> int:
 
 
 def cmd_pack(a) -> int:
-    from .sweep import main as sweep_main
+    from .simulation import SimulationError
+    from .sweep import pack_once
 
-    argv = ["pack", a.scene] + (["-o", a.output] if a.output else []) + \
-        (["--threads", str(a.threads)] if a.threads else []) + \
-        (["--force"] if a.force else []) + (["--quiet"] if a.quiet else [])
-    return sweep_main(argv)
+    try:
+        res = pack_once(a.scene, a.output, threads=a.threads, force=a.force,
+                        progress=not a.quiet, arch=a.arch, max_steps=a.max_steps)
+    except ValueError as e:  # SceneError, no pack stage, a packed.h5 from another scene
+        _err(str(e))
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        _err("interrupted while packing")
+        return EXIT_INTERRUPT
+    except SimulationError as e:
+        _err(str(e))
+        return EXIT_SIM
+    info = res["info"]
+    print(f"{'reused' if res['reused'] else 'packed'}: {res['packed']} ({info['n']} particles, "
+          f"converged: {bool(info['converged'])}, pack wall time {info['wall_time']:.1f} s, "
+          f"largest overlap {max(info['max_overlap_pair'], info['max_overlap_wall']):.2g} of the "
+          "radius)")
+    print(f"scene: {res['scene']}\nnext: tpd sweep {res['scene']}")
+    return EXIT_OK
 
 
 def cmd_reference(a) -> int:
@@ -463,110 +507,250 @@ def cmd_reference(a) -> int:
     return EXIT_OK
 
 
+def _examples(*lines: str) -> str:
+    """An epilog: 'examples:' and one command (with its comment) per line."""
+    return "examples:\n" + "\n".join(f"  {ln}" for ln in lines)
+
+
+def _verb(sub, name: str, help: str, description: str, examples: tuple[str, ...]):
+    return sub.add_parser(name, help=help, description=description,
+                          epilog=_examples(*examples),
+                          formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
+def _arch(p) -> None:
+    p.add_argument("--arch", default="cpu", choices=("cpu", "cuda", "vulkan", "gpu"),
+                   help="Taichi backend (default cpu; a missing GPU falls back to the CPU with "
+                   "a warning), e.g. --arch cuda")
+
+
+def _threads(p, default: str = "all cores") -> None:
+    p.add_argument("--threads", type=int, metavar="N",
+                   help=f"CPU threads (default: {default}), e.g. --threads 2")
+
+
+def _max_steps(p) -> None:
+    p.add_argument("--max-steps", type=int, metavar="N",
+                   help="cap the steps of each stage (a smoke test: stages stop early, marked "
+                   "'stopped at --max-steps'), e.g. --max-steps 100")
+
+
+def _set_one(p) -> None:
+    p.add_argument("--set", action="append", type=_assignment, metavar="KEY=VALUE",
+                   help="override a scene key (repeatable; dotted path, stages by index; the "
+                   "value is TOML, a bare word is a string; validated like the file), e.g. "
+                   "--set walls.top.load_kg=30 --set stages[2].duration=5000")
+
+
+def _quiet(p, what: str = "no progress bars or summary") -> None:
+    p.add_argument("--quiet", action="store_true", help=f"{what}, e.g. --quiet")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="tpd", description="Thermal Particle Dynamics in Taichi")
-    p.add_argument("--version", action="version", version=f"tpd {__version__}")
-    sub = p.add_subparsers(dest="cmd", required=True)
-    r = sub.add_parser("run", help="run a scene (default: the quickstart scene)")
-    r.add_argument("scene", nargs="?", help="scene TOML file")
-    r.add_argument("-o", "--output", metavar="DIR", help="output folder (run.h5 goes inside)")
-    r.add_argument("--arch", default="cpu", choices=("cpu", "cuda", "vulkan", "gpu"))
-    r.add_argument("--threads", type=int, metavar="N", help="CPU threads (default: all)")
-    r.add_argument("--max-steps", type=int, metavar="N", help="cap the steps of each stage")
-    r.add_argument("--no-output", action="store_true", help="write no run file")
-    r.add_argument("--force", action="store_true", help="overwrite an existing run file")
-    r.add_argument("--quiet", action="store_true", help="no progress bars or summary")
-    r.add_argument("--view", action="store_true", help="also show the run live in a window")
-    r.add_argument("--frames", action="store_true",
-                   help="also render a thermal map PNG of every frame into <output>/frames")
+    p = argparse.ArgumentParser(
+        prog="tpd", description="Thermal Particle Dynamics in Taichi: DEM mechanics and "
+        "contact conduction of a monolayer of cylinders (Vargas & McCarthy 2001).",
+        epilog=_examples("tpd run                                   # the quickstart scene",
+                         "tpd analyze outputs/quickstart/run.h5     # its EMA fit",
+                         "tpd run --help                            # options of one verb"),
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"tpd {__version__}",
+                   help="print the version and exit, e.g. tpd --version")
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="VERB")
+
+    r = _verb(sub, "run", "run a scene (default: the quickstart scene)",
+              "Run every stage of a scene and write its run file (run.h5).",
+              ("tpd run                                   # scenes/quickstart.toml",
+               "tpd run scenes/paper_bed.toml --force     # the paper's bed, about 8 min",
+               "tpd run scenes/quickstart.toml --set walls.top.load_kg=30 "
+               "-o outputs/quickstart_30kg --force",
+               "tpd run scenes/paper_bed.toml --max-steps 100 --no-output   # smoke test"))
+    r.add_argument("scene", nargs="?", help="scene TOML file (default: scenes/quickstart.toml, "
+                   "else the packaged copy), e.g. scenes/paper_bed.toml")
+    r.add_argument("-o", "--output", metavar="DIR", help="output folder, run.h5 goes inside "
+                   "(default: <output.directory>/<name>), e.g. -o outputs/trial1")
+    _set_one(r)
+    _arch(r)
+    _threads(r)
+    _max_steps(r)
+    r.add_argument("--no-output", action="store_true",
+                   help="write no run file, e.g. --max-steps 100 --no-output")
+    r.add_argument("--force", action="store_true", help="overwrite an existing run file (and "
+                   "frame images), e.g. --force")
+    _quiet(r)
+    r.add_argument("--view", action="store_true", help="also show the run live in a window "
+                   "(needs a display), e.g. --view")
+    r.add_argument("--render-frames", action="store_true", help="also render a thermal map "
+                   "PNG of every saved frame into <output>/frames while running, e.g. "
+                   "--render-frames")
+    r.add_argument("--frames", action="store_true", dest="frames_deprecated",
+                   help="deprecated alias of --render-frames (prints a warning; on render and "
+                   "analyze --frames selects frames), e.g. use --render-frames")
     r.set_defaults(func=cmd_run)
-    rs = sub.add_parser("resume", help="continue an interrupted, failed or killed run from its "
-                        "last checkpoint (see output.checkpoints)",
-                        description="Continue a stopped run from its last full-state "
-                        "checkpoint, bit-identically to a run that never stopped (serial CPU "
-                        "path). Example: tpd resume outputs/paper_bed/run.h5")
-    rs.add_argument("run", help="the run file (run.h5; a killed run's run.h5.part is found)")
+
+    rs = _verb(sub, "resume", "continue an interrupted, failed or killed run from its last "
+               "checkpoint (see output.checkpoints)",
+               "Continue a stopped run from its last full-state checkpoint, bit-identically to "
+               "a run that never stopped (serial CPU path).",
+               ("tpd resume outputs/paper_bed/run.h5",
+                "tpd resume outputs/paper_bed/run.h5 -o outputs/paper_bed_resumed --force"))
+    rs.add_argument("run", help="the run file (a killed run's run.h5.part is found), e.g. "
+                    "outputs/paper_bed/run.h5")
     rs.add_argument("-o", "--output", metavar="DIR", help="write the continued run to "
-                    "DIR/run.h5 instead (the original is left as it is)")
-    rs.add_argument("--arch", default="cpu", choices=("cpu", "cuda", "vulkan", "gpu"))
-    rs.add_argument("--threads", type=int, metavar="N", help="CPU threads (default: all)")
-    rs.add_argument("--max-steps", type=int, metavar="N", help="cap the steps of each stage")
-    rs.add_argument("--force", action="store_true", help="replace an existing DIR/run.h5")
-    rs.add_argument("--quiet", action="store_true", help="no progress bars or summary")
+                    "DIR/run.h5 instead (the original is left as it is), e.g. "
+                    "-o outputs/paper_bed_resumed")
+    _arch(rs)
+    _threads(rs)
+    _max_steps(rs)
+    rs.add_argument("--force", action="store_true", help="replace an existing DIR/run.h5, "
+                    "e.g. --force")
+    _quiet(rs)
     rs.set_defaults(func=cmd_resume)
-    v = sub.add_parser("validate", help="check a scene without running it")
-    v.add_argument("scene")
+
+    v = _verb(sub, "validate", "check a scene without running it",
+              "Check a scene (every problem at once), build its bed, check the mechanical step "
+              "and the run file's size against the free disk space.",
+              ("tpd validate scenes/paper_bed.toml",
+               "tpd validate scenes/quickstart.toml --set particles.generate.nx=60"))
+    v.add_argument("scene", help="scene TOML file, e.g. scenes/paper_bed.toml")
+    _set_one(v)
     v.set_defaults(func=cmd_validate)
-    i = sub.add_parser("info", help="summarise a run file")
-    i.add_argument("run")
+
+    i = _verb(sub, "info", "summarise a run file",
+              "Print a run file's status, stages, frames and stability checks.",
+              ("tpd info outputs/quickstart/run.h5",))
+    i.add_argument("run", help="run file, e.g. outputs/quickstart/run.h5")
     i.set_defaults(func=cmd_info)
-    vw = sub.add_parser("view", help="run a scene live in a window (needs a display)")
-    vw.add_argument("scene", nargs="?", help="scene TOML file (default: the quickstart scene)")
-    vw.add_argument("--arch", default="cpu", choices=("cpu", "cuda", "vulkan", "gpu"))
-    vw.add_argument("--threads", type=int, metavar="N")
+
+    vw = _verb(sub, "view", "run a scene live in a window (needs a display)",
+               "Run a scene in a Taichi GUI window. Keys: space pause, +/- speed, c chains, "
+               "f flux, s save PNG, q quit.",
+               ("tpd view", "tpd view scenes/paper_bed.toml --exit-at-end"))
+    vw.add_argument("scene", nargs="?", help="scene TOML file (default: the quickstart scene), "
+                    "e.g. scenes/paper_bed.toml")
+    _set_one(vw)
+    _arch(vw)
+    _threads(vw)
     vw.add_argument("--width", type=_positive(int, "window width in px", 64), default=1200,
-                    help="window width in px")
+                    help="window width in px (>= 64; default 1200), e.g. --width 800")
     vw.add_argument("--save-dir", metavar="DIR", help="where s saves frames (default: "
-                    "outputs/<scene name>)")
-    vw.add_argument("--max-steps", type=int, metavar="N", help="cap the steps of each stage")
-    vw.add_argument("--exit-at-end", action="store_true", help="close when the stages are done")
+                    "outputs/<scene name>), e.g. --save-dir outputs/shots")
+    _max_steps(vw)
+    vw.add_argument("--exit-at-end", action="store_true", help="close when the stages are "
+                    "done, e.g. --exit-at-end")
     vw.set_defaults(func=cmd_view)
-    rd = sub.add_parser("render", help="render saved frames: PNGs, a panel, or a movie")
-    rd.add_argument("run", help="run file (run.h5)")
+
+    rd = _verb(sub, "render", "render saved frames: PNGs, a panel, or a movie",
+               "Render a run file's saved frames as thermal maps, force chains, heat-flow "
+               "arrows, a panel of several times or a movie.",
+               ("tpd render outputs/quickstart/run.h5 --force",
+                "tpd render outputs/quickstart/run.h5 --what chains --frames -1 --force",
+                "tpd render outputs/quickstart/run.h5 --movie outputs/quickstart/heat.mp4 "
+                "--fps 15 --force"))
+    rd.add_argument("run", help="run file, e.g. outputs/quickstart/run.h5")
     rd.add_argument("--frames", default=":", metavar="START:STOP:STEP",
-                    help="frame selection (Python slice over the saved frames; default all)")
-    rd.add_argument("--what", default="thermal", choices=("thermal", "chains", "flux", "panel"))
-    rd.add_argument("--movie", metavar="OUT.mp4|OUT.gif", help="write one movie instead of PNGs")
-    rd.add_argument("--fps", type=_positive(int, "frames per second"), default=10)
-    rd.add_argument("--size", type=_size, default=(1280, 720), metavar="WxH")
-    rd.add_argument("--cmap", default="inferno", help="matplotlib colormap (default inferno)")
+                    help="frame selection, a Python slice or index over the saved frames "
+                    "(default all), e.g. --frames -1 (the last) or --frames 2::3")
+    rd.add_argument("--what", default="thermal", choices=("thermal", "chains", "flux", "panel"),
+                    help="picture: thermal map (default), force chains, heat-flow arrows, or a "
+                    "panel of the selected frames side by side, e.g. --what chains")
+    rd.add_argument("--movie", metavar="OUT.mp4|OUT.gif", help="write one movie instead of "
+                    "PNGs (GIF when ffmpeg is absent), e.g. --movie outputs/quickstart/heat.mp4")
+    rd.add_argument("--fps", type=_positive(int, "frames per second"), default=10,
+                    help="movie frames per second (default 10), e.g. --fps 15")
+    rd.add_argument("--size", type=_size, default=(1280, 720), metavar="WxH",
+                    help="image size in pixels (default 1280x720), e.g. --size 1920x540")
+    rd.add_argument("--cmap", default="inferno", help="matplotlib colormap (default inferno), "
+                    "e.g. --cmap viridis")
     rd.add_argument("--flux-cell", type=_positive(float, "cell size in m"), metavar="M",
-                    help="average the heat-flow arrows over square cells of this size (m)")
+                    help="average the heat-flow arrows over square cells of this size (m), "
+                    "e.g. --flux-cell 0.005")
     rd.add_argument("-o", "--output", metavar="DIR", help="folder for PNGs (default: "
-                    "frames/ next to the run file)")
-    rd.add_argument("--force", action="store_true", help="overwrite existing images")
-    rd.add_argument("--quiet", action="store_true")
+                    "frames/ next to the run file), e.g. -o outputs/pictures")
+    rd.add_argument("--force", action="store_true", help="overwrite existing images, e.g. "
+                    "--force")
+    _quiet(rd, "no progress bar or timing")
     rd.set_defaults(func=cmd_render)
-    an = sub.add_parser("analyze", help="width-averaged profiles and the 1-D EMA fit (Fig. 4)")
-    an.add_argument("run", help="run file (run.h5)")
+
+    an = _verb(sub, "analyze", "width-averaged profiles and the 1-D EMA fit (Fig. 4)",
+               "Fit the 1-D effective-medium slab solution to the width-averaged temperature "
+               "profiles of the heated frames; print alpha, k_eff (and Bi_w) and plot them.",
+               ("tpd analyze outputs/quickstart/run.h5 --force",
+                "tpd analyze outputs/quickstart/run.h5 --robin --force"))
+    an.add_argument("run", help="run file, e.g. outputs/quickstart/run.h5")
     an.add_argument("--frames", default=":", metavar="START:STOP:STEP",
-                    help="frames to fit (heated ones are used; default all)")
+                    help="frames to fit, a Python slice (heated ones are used; default all), "
+                    "e.g. --frames 3:")
     an.add_argument("--robin", action="store_true",
-                    help="fit the wall Biot number too (finite wall conductance)")
+                    help="fit the wall Biot number too (finite wall conductance), e.g. --robin")
     an.add_argument("--bin", type=_positive(float, "bin height in m"), metavar="M",
-                    help="bin height (m; default one diameter)")
+                    help="bin height (m; default one diameter), e.g. --bin 0.00635")
     an.add_argument("-o", "--output", metavar="DIR", help="folder for the plot (default: next "
-                    "to the run file)")
-    an.add_argument("--svg", action="store_true", help="also write an SVG")
-    an.add_argument("--force", action="store_true", help="overwrite an existing plot")
+                    "to the run file), e.g. -o outputs/plots")
+    an.add_argument("--svg", action="store_true", help="also write an SVG, e.g. --svg")
+    an.add_argument("--force", action="store_true", help="overwrite an existing plot, e.g. "
+                    "--force")
     an.set_defaults(func=cmd_analyze)
-    sw = sub.add_parser("sweep", help="run a parameter sweep and fit k_eff against load (Fig. 6)")
-    sw.add_argument("scene")
+
+    sw = _verb(sub, "sweep", "run a parameter sweep and fit k_eff against load (Fig. 6)",
+               "Run one case per value combination (and seed), each in its own process, fit "
+               "k_eff from each and the load exponent with a 95 % interval. A rerun skips "
+               "finished cases. Seeds start at the scene's own seed.",
+               ("tpd sweep scenes/paper_fig6_sweep.toml   # its [sweep] table",
+                "tpd sweep scenes/quickstart.toml --set walls.top.load_kg=3,10,30 "
+                "-o outputs/quickstart_sweep",
+                "tpd sweep scenes/quickstart.toml --set walls.top.load_kg=10 --seeds 3 "
+                "-o outputs/quickstart_seeds"))
+    sw.add_argument("scene", help="scene TOML file, e.g. scenes/paper_fig6_sweep.toml")
     sw.add_argument("--set", action="append", metavar="KEY=V1,V2,...",
-                    help="dotted scene key and its values (repeatable); default: the scene's "
-                    "[sweep] table")
+                    help="a dotted scene key and the values to sweep (repeatable: every "
+                    "combination runs; each value read as in tpd run --set); default: the "
+                    "scene's [sweep] table, e.g. --set walls.top.load_kg=1,3,10")
     sw.add_argument("--seeds", type=_positive(int, "seeds per combination"),
-                    help="seeds per combination (default 1 or [sweep])")
+                    help="seeds per combination: the scene's seed, seed + 1, ... (default: "
+                    "[sweep].seeds or 1, the scene's seed alone), e.g. --seeds 3")
     sw.add_argument("--workers", type=_positive(int, "local processes"),
-                    help="local processes (default: one per core)")
+                    help="cases at a time, one process each (default: one per core), e.g. "
+                    "--workers 2")
     sw.add_argument("--scheduler", metavar="ADDRESS",
-                    help="run the cases on a dask.distributed scheduler instead")
+                    help="run the cases on a dask.distributed scheduler instead (the cluster "
+                    "extra), e.g. --scheduler tcp://10.0.0.5:8786")
+    _arch(sw)
+    _threads(sw, "1 per case when several run at once, else all cores")
+    _max_steps(sw)
     sw.add_argument("--dirichlet", action="store_true",
-                    help="fit with a fixed bottom temperature (default: Robin, alpha and Bi_w)")
-    sw.add_argument("-o", "--output", metavar="DIR")
-    sw.add_argument("--svg", action="store_true")
-    sw.add_argument("--quiet", action="store_true")
+                    help="fit with a fixed bottom temperature (default: Robin, alpha and "
+                    "Bi_w), e.g. --dirichlet")
+    sw.add_argument("-o", "--output", metavar="DIR", help="folder of the cases (default: "
+                    "<output.directory>/<name>_sweep), e.g. -o outputs/fig6")
+    sw.add_argument("--svg", action="store_true", help="also write the plot as SVG, e.g. --svg")
+    _quiet(sw, "no per-case progress lines")
     sw.set_defaults(func=cmd_sweep)
-    pk = sub.add_parser("pack", help="settle a scene's bed once (packed.h5) and write a scene "
-                        "with its remaining stages that starts from it (for load sweeps)")
-    pk.add_argument("scene")
+
+    pk = _verb(sub, "pack", "settle a scene's bed once (packed.h5) and write a scene with its "
+               "remaining stages that starts from it (for load sweeps)",
+               "Run the scene's leading pack stage(s) once; write packed.h5 (the settled bed), "
+               "pack_run.h5 and <name>_from_pack.toml (the later stages, starting from "
+               "packed.h5). An existing packed.h5 of the same scene is reused.",
+               ("tpd pack scenes/paper_fig6_sweep.toml -o outputs/paper_fig6_pack",
+                "tpd sweep outputs/paper_fig6_pack/paper_fig6_from_pack.toml --workers 1"))
+    pk.add_argument("scene", help="scene TOML file whose first stage packs, e.g. "
+                    "scenes/paper_fig6_sweep.toml")
     pk.add_argument("-o", "--output", metavar="DIR",
-                    help="folder (default <output.directory>/<name>_pack)")
-    pk.add_argument("--threads", type=int)
-    pk.add_argument("--force", action="store_true", help="pack again over an existing file")
-    pk.add_argument("--quiet", action="store_true")
+                    help="folder (default <output.directory>/<name>_pack), e.g. "
+                    "-o outputs/paper_fig6_pack")
+    _arch(pk)
+    _threads(pk)
+    _max_steps(pk)
+    pk.add_argument("--force", action="store_true", help="pack again over an existing "
+                    "packed.h5, e.g. --force")
+    _quiet(pk)
     pk.set_defaults(func=cmd_pack)
-    sr = sub.add_parser("scene-reference", help="print the scene file reference (Markdown)")
+
+    sr = _verb(sub, "scene-reference", "print the scene file reference (Markdown)",
+               "Print every scene key, its unit, default and meaning, and the material "
+               "presets, as Markdown (docs/scene-reference.md is this output).",
+               ("tpd scene-reference > scene-reference.md",))
     sr.set_defaults(func=cmd_reference)
     return p
 

@@ -16,6 +16,7 @@ import copy
 import difflib
 import math
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -419,33 +420,96 @@ class Scene:
         return tomli_w.dumps(_strip_none(self.resolved))
 
     def replace(self, **changes) -> "Scene":
-        """A new validated scene with dotted-key overrides, e.g. ``{"walls.top.load_kg": 10}``."""
+        """A new validated scene with dotted-key overrides, e.g. ``{"walls.top.load_kg": 10}``
+        (a list entry by index: ``{"stages[2].duration": 5000.0}``)."""
+        return self.with_overrides(changes)
+
+    def with_overrides(self, changes: dict, source: str | None = None) -> "Scene":
+        """:meth:`replace` with the overrides as a dict; ``source`` names them in the messages
+        (e.g. ``"scene.toml --set"``; default: the scene's file).
+
+        Raises:
+            SceneError: a key that is not a dotted scene key, or a scene that is not valid with
+                the new values (every problem, each with its key path).
+        """
+        label = source or self.source or "<dict>"
         d = _strip_none(copy.deepcopy(self.resolved))
         for dotted, value in changes.items():
-            set_dotted(d, dotted, value)
+            try:
+                set_dotted(d, dotted, value)
+            except SceneError as e:
+                raise SceneError([f"{label}: {p}" for p in e.problems]) from None
         for w in WALL_NAMES:  # a new load in one unit replaces the other
             for new, old in (("load_kg", "load_N"), ("load_N", "load_kg")):
                 if f"walls.{w}.{new}" in changes and old in d.get("walls", {}).get(w, {}):
                     d["walls"][w].pop(old)
-        return _build(d, self.source or "<dict>", os.getcwd())
+        return _build(d, label, os.getcwd())
+
+
+_INDEXED = re.compile(r"^([A-Za-z_][A-Za-z0-9_-]*)\[(\d+)\]$")
 
 
 def set_dotted(d: dict, dotted: str, value) -> None:
-    """Set ``d["a"]["b"] = value`` for ``dotted = "a.b"`` (creating tables).
+    """Set ``d["a"]["b"] = value`` for ``dotted = "a.b"`` (creating tables); a part
+    ``name[n]`` is entry n of the array ``name`` (``stages[2].duration``).
 
     Raises:
-        SceneError: the key is not a dotted name, or a part of it is not a table.
+        SceneError: the key is not a dotted name, a part of it is not a table, or an index is
+            beyond its array.
     """
     parts = dotted.split(".") if isinstance(dotted, str) else []
     if not parts or not all(parts):
         raise SceneError([f"{_show(dotted)}: expected a dotted scene key such as "
-                          "'walls.top.load_kg'"])
-    for n, p in enumerate(parts[:-1]):
-        d = d.setdefault(p, {})
+                          "'walls.top.load_kg' or 'stages[2].duration'"])
+    for n, p in enumerate(parts):
+        last = n == len(parts) - 1
+        m = _INDEXED.match(p)
+        if m:
+            name, idx = m.group(1), int(m.group(2))
+            arr = d.get(name)
+            where = ".".join(parts[:n] + [name])
+            if not isinstance(arr, list):
+                raise SceneError([f"{dotted}: {where} is not an array (got {_show(arr)}), so "
+                                  f"it has no entry [{idx}]"])
+            if idx >= len(arr):
+                raise SceneError([f"{dotted}: {where} has {len(arr)} entries (indices 0 to "
+                                  f"{len(arr) - 1}); got index {idx}"])
+            if last:
+                arr[idx] = value
+                return
+            d = arr[idx]
+        elif last:
+            d[p] = value
+            return
+        else:
+            d = d.setdefault(p, {})
         if not isinstance(d, dict):
             raise SceneError([f"{dotted}: {'.'.join(parts[:n + 1])} is not a table (got "
                               f"{_show(d)}), so it has no key {parts[n + 1]!r}"])
-    d[parts[-1]] = value
+
+
+def parse_value(text: str):
+    """A ``--set KEY=VALUE`` value: TOML (``3``, ``2.5e-3``, ``true``, ``"line"``,
+    ``[1, 2]``, ``{kind = "hex"}``); text that is not a TOML value is taken as a string, so
+    ``contact.normal=line`` needs no quotes."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except (tomllib.TOMLDecodeError, ValueError):
+        return text
+
+
+def parse_assignment(text: str) -> tuple[str, Any]:
+    """``"walls.top.load_kg=30"`` -> ``("walls.top.load_kg", 30)`` (the value by
+    :func:`parse_value`).
+
+    Raises:
+        ValueError: no ``=`` or an empty key.
+    """
+    key, eq, value = text.partition("=")
+    if not eq or not key.strip():
+        raise ValueError(f"expected KEY=VALUE (a dotted scene key and a TOML value, e.g. "
+                         f"walls.top.load_kg=30), got {text!r}")
+    return key.strip(), parse_value(value.strip())
 
 
 def load_scene(path: str | os.PathLike) -> Scene:

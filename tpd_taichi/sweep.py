@@ -15,7 +15,7 @@ Pack once: a load sweep on one packing need not settle the bed for every case.
 :func:`pack_once` runs a scene's leading pack stage(s) once and writes the settled bed
 (``packed.h5``) and a scene that starts from it with the remaining stages (load, heat) and the
 same ``[sweep]`` table; ``tpd sweep`` on that scene then runs only the load and heat stages.
-From the shell: ``python -m tpd_taichi.sweep pack SCENE -o DIR``.
+From the shell: ``tpd pack SCENE -o DIR``.
 
 The load exponent is the slope of log k_eff against log load, fitted by least squares with a
 Student-t confidence interval (Hertz point contacts alone give 1/3; the paper found 0.37).
@@ -41,46 +41,79 @@ KILL_ENV = "TPD_TEST_KILL_CASE"   # test hook: the case id whose worker kills it
 
 
 def parse_set(items: list[str]) -> dict:
-    """``["walls.top.load_kg=1,3,10"]`` -> ``{"walls.top.load_kg": [1.0, 3.0, 10.0]}``."""
+    """``["walls.top.load_kg=1,3,10"]`` -> ``{"walls.top.load_kg": [1, 3, 10]}``.
+
+    Each value is read as in ``tpd run --set`` (:func:`tpd_taichi.scene.parse_value`: TOML, or
+    a plain string); a TOML array (``KEY=[1, 3, 10]``) is the list itself.
+    """
+    from .scene import parse_value
+
     out = {}
     for it in items:
-        if "=" not in it:
-            raise ValueError(f"--set {it!r}: expected KEY=V1,V2,...")
-        k, v = it.split("=", 1)
-        vals = []
-        for s in v.split(","):
-            s = s.strip()
-            try:
-                vals.append(int(s) if s.lstrip("-").isdigit() else float(s))
-            except ValueError:
-                vals.append(s)
-        if not vals or not k.strip():
-            raise ValueError(f"--set {it!r}: expected KEY=V1,V2,...")
+        k, eq, v = it.partition("=")
+        if not eq or not k.strip() or not v.strip():
+            raise ValueError(f"--set {it!r}: expected KEY=V1,V2,... (a dotted scene key and "
+                             "its values, e.g. walls.top.load_kg=1,3,10)")
+        whole = parse_value(v.strip())
+        vals = whole if isinstance(whole, list) else \
+            [parse_value(s.strip()) for s in v.split(",")]
+        if not vals or any(x == "" for x in vals):
+            raise ValueError(f"--set {it!r}: expected KEY=V1,V2,... (an empty value)")
         out[k.strip()] = vals
     return out
 
 
-def cases(sets: dict, seeds: int) -> list[dict]:
-    """Every combination of the value lists, times seeds 0..seeds-1; each with a stable id."""
+def cases(sets: dict, seeds: int = 1, base_seed: int = 0) -> list[dict]:
+    """Every combination of the value lists, times ``seeds`` seeds; each with a stable id.
+
+    The seeds are base_seed, base_seed + 1, ... (``run_sweep`` passes the scene's own seed,
+    so a sweep with one seed builds the same bed as ``tpd run`` on that scene). When ``seed``
+    is itself a swept key, its values are the seeds (and ``seeds`` must be 1).
+    """
     keys = list(sets)
+    if "seed" in sets and seeds > 1:
+        raise ValueError(f"seeds = {seeds} and 'seed' is also a swept key; give one of them")
+    seed_list = [None] if "seed" in sets else range(base_seed, base_seed + seeds)
     out = []
     for combo in itertools.product(*(sets[k] for k in keys)):
-        for seed in range(seeds):
+        for seed in seed_list:
             over = dict(zip(keys, combo))
-            over["seed"] = seed
-            cid = "_".join(f"{k.split('.')[-1]}={v}" for k, v in zip(keys, combo)) + \
-                f"_seed={seed}"
+            cid = "_".join(f"{k.split('.')[-1]}={v}" for k, v in zip(keys, combo))
+            if seed is not None:
+                over["seed"] = seed
+                cid += f"_seed={seed}"
             out.append({"id": cid, "overrides": over})
     return out
 
 
+def _value_order(v):
+    """Sort key of a swept value: numbers in numeric order, then anything else as text."""
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        return (0, float(v), "")
+    return (1, 0.0, str(v))
+
+
+def case_order(sets: dict):
+    """A sort key for case results: the swept values in numeric order (10 after 3, not
+    before), key by key in the order given, then the seed."""
+    keys = list(sets)
+
+    def key(r):
+        over = r.get("overrides", {})
+        return tuple(_value_order(over.get(k)) for k in keys) + \
+            (_value_order(over.get("seed", 0)), r.get("id", ""))
+    return key
+
+
 def run_case(scene_path: str, case: dict, out_dir: str, robin: bool = True,
-             threads: int | None = None) -> dict:
+             threads: int | None = None, arch: str = "cpu",
+             max_steps: int | None = None) -> dict:
     """Run one case to its run file and EMA fit; returns (and writes) its result dict.
 
     The result holds the fit (alpha, k_eff with standard errors, Bi, residual rms, phi), the
     load in N, the mean contact force, and per stage its convergence, reason, steps and wall
-    time (``stages``), plus the case's total wall time in s (``wall_time``).
+    time (``stages``), plus the case's total wall time in s (``wall_time``) and ``max_steps``
+    (the cap on each stage's steps it ran with, None for none).
     """
     import tpd_taichi as tp
     from .analysis import fit_run
@@ -92,7 +125,8 @@ def run_case(scene_path: str, case: dict, out_dir: str, robin: bool = True,
         os.kill(os.getpid(), getattr(signal, "SIGKILL", signal.SIGTERM))
     scene = tp.load_scene(scene_path).replace(**case["overrides"])
     run = folder / "run.h5"
-    sim = tp.Simulation(scene, threads=threads, output=run, force=True)
+    sim = tp.Simulation(scene, arch=arch, threads=threads, output=run, force=True,
+                        max_steps=max_steps)
     sim.run()
     fit, data = fit_run(run, robin=robin)
     c = sim.contacts()
@@ -105,7 +139,7 @@ def run_case(scene_path: str, case: dict, out_dir: str, robin: bool = True,
                residual_rms=fit.residual_rms, phi=fit.phi,
                load_N=scene.walls["top"].load, mean_contact_force=float(np.mean(c["fn"]))
                if len(c["fn"]) else math.nan, n=sim.n, steps=sim.steps, stages=stages,
-               wall_time=time.perf_counter() - w0)
+               max_steps=max_steps, wall_time=time.perf_counter() - w0)
     (folder / "result.json").write_text(json.dumps(res, indent=1))
     err = folder / "error.txt"
     if err.exists():
@@ -121,16 +155,17 @@ def _failure(out_dir, case, msg: str) -> dict:
     return {"id": case["id"], "overrides": case["overrides"], "error": msg}
 
 
-def _safe_case(scene_path, case, out_dir, robin, threads):
+def _safe_case(scene_path, case, out_dir, opts: dict):
+    """run_case with ``opts`` (robin, threads, arch, max_steps); a failure is recorded."""
     try:
-        return run_case(scene_path, case, out_dir, robin, threads)
+        return run_case(scene_path, case, out_dir, **opts)
     except BaseException as e:  # reported, not fatal for the sweep
         return _failure(out_dir, case, f"{type(e).__name__}: {e}")
 
 
-def _case_process(scene_path, case, out_dir, robin, threads) -> None:
+def _case_process(scene_path, case, out_dir, opts: dict) -> None:
     """Body of a case's own worker process: the outcome goes to result.json or error.txt."""
-    _safe_case(scene_path, case, out_dir, robin, threads)
+    _safe_case(scene_path, case, out_dir, opts)
 
 
 def died_message(exitcode: int | None) -> str:
@@ -165,7 +200,7 @@ def _outcome(out_dir, case, exitcode) -> dict:
     return out
 
 
-def _run_local(scene_path, todo, out_dir, workers, robin, progress) -> list[dict]:
+def _run_local(scene_path, todo, out_dir, workers, opts, progress) -> list[dict]:
     """Run the cases, each in a fresh spawned process, at most ``workers`` at a time.
 
     One process per case (rather than a pool of reused workers) makes a death exact to
@@ -178,7 +213,8 @@ def _run_local(scene_path, todo, out_dir, workers, robin, progress) -> list[dict
 
     ctx = mp.get_context("spawn")
     n = workers or max(1, min(len(todo), os.cpu_count() or 1))
-    threads = 1 if n > 1 else None
+    if opts.get("threads") is None:  # several cases at once: one thread each
+        opts = dict(opts, threads=1 if n > 1 else None)
     queue, running, out = list(todo), {}, []
     try:
         while queue or running:
@@ -188,7 +224,7 @@ def _run_local(scene_path, todo, out_dir, workers, robin, progress) -> list[dict
                 if stale.exists():
                     stale.unlink()
                 p = ctx.Process(target=_case_process, name=f"tpd-case-{c['id']}",
-                                args=(scene_path, c, str(out_dir), robin, threads))
+                                args=(scene_path, c, str(out_dir), opts))
                 p.start()
                 running[p.sentinel] = (p, c)
             for s in wait(list(running)):
@@ -205,12 +241,13 @@ def _run_local(scene_path, todo, out_dir, workers, robin, progress) -> list[dict
     return out
 
 
-def _run_dask(scene_path, todo, out_dir, scheduler, robin, progress) -> list[dict]:
+def _run_dask(scene_path, todo, out_dir, scheduler, opts, progress) -> list[dict]:
     from distributed import Client
 
     out = []
+    opts = dict(opts, threads=opts.get("threads") or 1)
     with Client(scheduler) as client:
-        futs = [client.submit(_safe_case, scene_path, c, str(out_dir), robin, 1, pure=False)
+        futs = [client.submit(_safe_case, scene_path, c, str(out_dir), opts, pure=False)
                 for c in todo]
         for c, fut in zip(todo, futs):
             try:
@@ -225,16 +262,21 @@ def _run_dask(scene_path, todo, out_dir, scheduler, robin, progress) -> list[dic
 
 
 def run_sweep(scene_path, sets: dict, seeds: int = 1, out_dir=None, workers: int | None = None,
-              scheduler: str | None = None, robin: bool = True, progress=None) -> dict:
+              scheduler: str | None = None, robin: bool = True, progress=None,
+              arch: str = "cpu", threads: int | None = None,
+              max_steps: int | None = None) -> dict:
     """Run every case not finished yet; returns {"results": [...], "failed": [...],
-    "skipped": [...], "slope": ...} (slope None with fewer than two loads). A case whose
-    worker died is in "failed" (its error names the signal or exit code) like any other
-    failure; a rerun runs the failed and unfinished cases again and skips the finished ones."""
-    scene_path = str(scene_path)
-    if seeds > 1:
-        import tpd_taichi as tp
+    "skipped": [...], "slope": ...} (slope None with fewer than two loads; results in the
+    numeric order of the swept values). The seeds start at the scene's own seed
+    (:func:`cases`). A case whose worker died is in "failed" (its error names the signal or
+    exit code) like any other failure; a rerun runs the failed and unfinished cases again and
+    skips the finished ones (finished with the same ``max_steps``)."""
+    import tpd_taichi as tp
 
-        if tp.load_scene(scene_path).particles.generate.kind == "file":
+    scene_path = str(scene_path)
+    scene = tp.load_scene(scene_path)
+    if seeds > 1:
+        if scene.particles.generate.kind == "file":
             raise ValueError(f"{scene_path}: seeds = {seeds}: the bed comes from a file "
                              "(particles.generate.kind = 'file'), which the seed does not "
                              "change, so the cases would be identical replicas; use seeds = 1 "
@@ -242,22 +284,30 @@ def run_sweep(scene_path, sets: dict, seeds: int = 1, out_dir=None, workers: int
     out_dir = Path(out_dir or Path("outputs") / (Path(scene_path).stem + "_sweep"))
     out_dir.mkdir(parents=True, exist_ok=True)
     todo, done = [], []
-    for c in cases(sets, seeds):
+    for c in cases(sets, seeds, base_seed=scene.seed):
         f = out_dir / c["id"] / "result.json"
+        old = None
         if f.exists():
-            done.append(json.loads(f.read_text()))
+            try:
+                old = json.loads(f.read_text())
+            except ValueError:  # half-written
+                old = None
+        if old is not None and old.get("max_steps") == max_steps:
+            done.append(old)
         else:
             todo.append(c)
     skipped = [r["id"] for r in done]
     new = []
+    opts = dict(robin=robin, threads=threads, arch=arch, max_steps=max_steps)
     if todo:
         if scheduler:
-            new = _run_dask(scene_path, todo, out_dir, scheduler, robin, progress)
+            new = _run_dask(scene_path, todo, out_dir, scheduler, opts, progress)
         else:
-            new = _run_local(scene_path, todo, out_dir, workers, robin, progress)
-    results = done + [r for r in new if "error" not in r]
-    failed = [r for r in new if "error" in r]
-    out = {"results": sorted(results, key=lambda r: r["id"]), "failed": failed,
+            new = _run_local(scene_path, todo, out_dir, workers, opts, progress)
+    order = case_order(sets)
+    results = sorted(done + [r for r in new if "error" not in r], key=order)
+    failed = sorted([r for r in new if "error" in r], key=order)
+    out = {"results": results, "failed": failed,
            "skipped": skipped, "out_dir": str(out_dir), "slope": None}
     loads = [r["load_N"] for r in results if r.get("load_N")]
     if len(set(loads)) >= 2:
@@ -307,7 +357,7 @@ def _pack_fingerprint(scene, n_pack: int) -> str:
 
 
 def pack_once(scene_path, out_dir=None, threads: int | None = None, force: bool = False,
-              progress: bool = False) -> dict:
+              progress: bool = False, arch: str = "cpu", max_steps: int | None = None) -> dict:
     """Settle a scene's bed once and write what a load sweep on that packing starts from.
 
     Runs the scene's leading pack stage(s) and writes, in ``out_dir`` (default
@@ -325,8 +375,10 @@ def pack_once(scene_path, out_dir=None, threads: int | None = None, force: bool 
       stage(s) and the same ``[sweep]`` table: ``tpd sweep`` on it runs the load and heat stages
       only.
 
-    An existing ``packed.h5`` made from the same scene is reused (the scene file is rewritten);
-    one made from a scene that packs differently is refused unless ``force``.
+    An existing ``packed.h5`` made from the same scene (and the same ``max_steps``, the cap on
+    the pack stage's steps: attr max_steps, -1 for none) is reused (the scene file is
+    rewritten); one made with another cap is packed again; one made from a scene that packs
+    differently is refused unless ``force``.
 
     Returns: dict(packed=path, scene=path, run=path, reused=bool, info=attrs dict).
     Raises: ValueError (no leading pack stage, a stale packed.h5), SceneError, SimulationError.
@@ -349,6 +401,7 @@ def pack_once(scene_path, out_dir=None, threads: int | None = None, force: bool 
     out_dir.mkdir(parents=True, exist_ok=True)
     packed, run = out_dir / PACKED, out_dir / "pack_run.h5"
     fp = _pack_fingerprint(scene, n_pack)
+    cap = -1 if max_steps is None else int(max_steps)
     reused = packed.exists() and not force
     if reused:
         with h5py.File(packed, "r") as f:
@@ -357,8 +410,10 @@ def pack_once(scene_path, out_dir=None, threads: int | None = None, force: bool 
             raise ValueError(f"{packed} was packed from a different scene (its pack-relevant "
                              "keys differ); "
                              "pass force=True (--force) to pack again")
-    else:
-        sim = tp.Simulation(scene, threads=threads, output=run, force=True, progress=progress)
+        reused = int(info.get("max_steps", -1)) == cap   # another cap: pack again
+    if not reused:
+        sim = tp.Simulation(scene, arch=arch, threads=threads, output=run, force=True,
+                            progress=progress, max_steps=max_steps)
         try:
             logs = [sim.run_stage(st.name) for st in scene.stages[:n_pack]]
         except BaseException as e:
@@ -374,7 +429,7 @@ def pack_once(scene_path, out_dir=None, threads: int | None = None, force: bool 
                     steps=int(sum(g.get("steps", 0) for g in logs)), sim_time=sim.time,
                     wall_time=float(sum(g.get("wall_time", 0.0) for g in logs)),
                     fingerprint=fp, source=str(scene_path.resolve()), n=sim.n,
-                    tpd_version=tp.__version__)
+                    tpd_version=tp.__version__, max_steps=cap)
         tmp = packed.with_suffix(".h5.tmp")
         with h5py.File(tmp, "w") as f:
             f["x"], f["r"], f["T"] = p["x"], p["r"], p["T"]
@@ -405,7 +460,12 @@ def pack_once(scene_path, out_dir=None, threads: int | None = None, force: bool 
 
 # ---------------------------------------------------------------------- slope
 def load_slope(load, k, confidence: float = 0.95) -> dict:
-    """Least-squares slope of log k against log load with a Student-t confidence interval."""
+    """Least-squares slope of log k against log load with a Student-t confidence interval.
+
+    Returns dict(slope, intercept, stderr, ci=(low, high), confidence, n, why): with two
+    points the line goes through both and has no interval (ci and stderr nan); ``why`` then
+    says so (None when the interval exists).
+    """
     from scipy import stats
 
     x, y = np.log(np.asarray(load, float)), np.log(np.asarray(k, float))
@@ -420,8 +480,10 @@ def load_slope(load, k, confidence: float = 0.95) -> dict:
         half = float(stats.t.ppf(0.5 + confidence / 2, n - 2)) * se
     else:
         se = half = math.nan
+    why = None if math.isfinite(half) else \
+        f"the interval needs 3 or more (load, k_eff) points; got {n}"
     return dict(slope=slope, intercept=icpt, stderr=se, ci=(slope - half, slope + half),
-                confidence=confidence, n=n)
+                confidence=confidence, n=n, why=why)
 
 
 def plot_slope(results: list[dict], slope: dict, path, svg: bool = False) -> list[str]:
@@ -437,7 +499,9 @@ def plot_slope(results: list[dict], slope: dict, path, svg: bool = False) -> lis
     ax.errorbar(F, k, yerr=ke, fmt="o", ms=4, color="k", label="simulation")
     ff = np.geomspace(F.min() / 1.3, F.max() * 1.3, 50)
     ax.plot(ff, np.exp(slope["intercept"]) * ff ** slope["slope"], "-", color="C3",
-            label=f"fit: slope {slope['slope']:.3f} [{slope['ci'][0]:.3f}, {slope['ci'][1]:.3f}]")
+            label=f"fit: slope {slope['slope']:.3f} [{slope['ci'][0]:.3f}, {slope['ci'][1]:.3f}]"
+            if all(math.isfinite(c) for c in slope["ci"]) else
+            f"fit: slope {slope['slope']:.3f} (no interval: {len(F)} points)")
     gx, gy = np.exp(np.mean(np.log(F))), np.exp(np.mean(np.log(k)))
     ax.plot(ff, gy * (ff / gx) ** (1 / 3), "--", color="0.5", label="Hertz: slope 1/3")
     ax.set_xscale("log")
@@ -449,42 +513,19 @@ def plot_slope(results: list[dict], slope: dict, path, svg: bool = False) -> lis
 
 
 def main(argv=None) -> int:
-    """``python -m tpd_taichi.sweep pack SCENE [-o DIR] [--threads N] [--force]``: pack once.
-    Exit codes as ``tpd``: 0 done, 2 bad input, 3 simulation failure, 130 interrupted."""
-    import argparse
+    """``python -m tpd_taichi.sweep pack SCENE [options]``: the same as ``tpd pack`` (see
+    ``tpd pack --help``). Exit codes as ``tpd``: 0 done, 2 bad input, 3 simulation failure,
+    130 interrupted."""
     import sys
 
-    from .scene import SceneError
+    from .cli import main as tpd_main
 
-    ap = argparse.ArgumentParser(prog="python -m tpd_taichi.sweep")
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    pk = sub.add_parser("pack", help="settle a scene's bed once; write packed.h5 and a scene "
-                        "with the remaining stages that starts from it")
-    pk.add_argument("scene")
-    pk.add_argument("-o", "--output", help="folder (default <output.directory>/<name>_pack)")
-    pk.add_argument("--threads", type=int)
-    pk.add_argument("--force", action="store_true", help="pack again over an existing file")
-    pk.add_argument("--quiet", action="store_true")
-    a = ap.parse_args(argv)
-    try:
-        res = pack_once(a.scene, a.output, threads=a.threads, force=a.force,
-                        progress=not a.quiet)
-    except (SceneError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] != "pack":
+        print("usage: python -m tpd_taichi.sweep pack SCENE [options] (the same as tpd pack)",
+              file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
-    except RuntimeError as e:  # SimulationError
-        print(f"error: {e}", file=sys.stderr)
-        return 3
-    info = res["info"]
-    print(f"{'reused' if res['reused'] else 'packed'}: {res['packed']} ({info['n']} particles, "
-          f"converged: {bool(info['converged'])}, pack wall time {info['wall_time']:.1f} s, "
-          f"largest overlap {max(info['max_overlap_pair'], info['max_overlap_wall']):.2g} of the "
-          "radius)")
-    print(f"scene: {res['scene']}\nnext: tpd sweep {res['scene']}")
-    return 0
+    return tpd_main(argv)
 
 
 if __name__ == "__main__":

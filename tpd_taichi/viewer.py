@@ -8,7 +8,7 @@ loading, and by temperature while heating. Keys:
 * s: save the frame as PNG   * q or Esc: quit
 
 The window needs a display (X11). Without one, :func:`view` raises :class:`NoDisplay` with a
-pointer to headless rendering (``tpd run --frames``, ``tpd render``).
+pointer to headless rendering (``tpd run --render-frames``, ``tpd render``).
 """
 
 from __future__ import annotations
@@ -193,12 +193,12 @@ def view(scene, arch: str = "cpu", threads=None, width: int = 1200, save_dir=Non
     """Open a window and run the scene's stages live. Returns a summary (frames, fps, saved).
 
     Raises:
-        NoDisplay: no X display (use ``tpd run --frames`` or ``tpd render`` instead).
+        NoDisplay: no X display (use ``tpd run --render-frames`` or ``tpd render`` instead).
     """
     if not has_display():
         raise NoDisplay("no display: DISPLAY is not set, so no window can open. Render "
-                        "images headless instead: `tpd run SCENE --frames` (PNG per frame) or "
-                        "`tpd render RUN.h5 [--movie OUT.mp4]`")
+                        "images headless instead: `tpd run SCENE --render-frames` (PNG per "
+                        "frame) or `tpd render RUN.h5 [--movie OUT.mp4]`")
     from .simulation import Simulation
 
     sim = Simulation(scene, arch=arch, threads=threads, max_steps=max_steps)
