@@ -436,3 +436,19 @@ def test_pack_takes_threads_arch_and_max_steps(tmp_path, capsys):
     with h5py.File(out / "packed.h5", "r") as f:
         assert int(f.attrs["steps"]) == 30
 
+
+def test_progress_without_a_terminal_is_plain_lines_with_the_criteria(tmp_path, capsys):
+    """Under pytest stderr is not a terminal: each stage ends with one plain line; pack and
+    load report their criteria in words, not a share of the step cap."""
+    d = make_scene({"walls.top": {"mechanics": "piston", "load_N": 5.0},
+                    "stages": [{"kind": "pack", "max_time": 0.01, "damping": 200.0},
+                               {"kind": "load", "max_time": 0.005, "damping": 200.0},
+                               {"kind": "heat", "duration": 10.0}]})
+    assert main(["run", str(_write(tmp_path / "s.toml", d)), "--no-output"]) == 0
+    err = capsys.readouterr().err
+    assert "\r" not in err
+    done = [ln for ln in err.splitlines() if ": done: " in ln]
+    assert [ln.split()[0] for ln in done] == ["pack", "load", "heat"]
+    assert "kinetic energy" in done[0] and "force balance" in done[0] and "%" not in done[0]
+    assert "piston force" in done[1] and "of the target" in done[1]
+    assert "100 %" in done[2]

@@ -540,11 +540,10 @@ class Simulation:
                 err = abs(row["piston_force"] - top.load) / top.load
                 ok = ok and err < st.tolerance
                 if bar:
-                    bar.set_postfix_str(f"F/F_target={row['piston_force'] / top.load:.4f} "
-                                        f"KE/thr={ke_mean / thr:.2g}", refresh=False)
+                    bar.criteria(ke_mean / thr, balance / st.tolerance if carried else None,
+                                 err / st.tolerance, row["piston_force"] / top.load)
             elif bar:
-                bar.set_postfix_str(f"KE/thr={ke_mean / thr:.2g} balance={balance:.2g}",
-                                    refresh=False)
+                bar.criteria(ke_mean / thr, balance / st.tolerance if carried else None)
             if bar:
                 bar.update(nstep)
             self._tick(st)
@@ -984,9 +983,12 @@ class Simulation:
             cb(self, {**attrs, **data, "contacts": contacts, "wall_contacts": wcontacts})
 
     def _bar(self, st, total, unit: str = "step"):
+        """A stage's progress (tpd_taichi.progress): pack and load show their convergence
+        criteria (total is only the step cap), heat stages their steps or seconds; a tqdm bar
+        on a terminal, plain lines every 10 s otherwise."""
         if not self.progress:
             return None
-        from tqdm import tqdm
+        from .progress import StageProgress
 
-        return tqdm(total=total, desc=f"{st.name:<8s}", unit=unit, file=sys.stderr,
-                    dynamic_ncols=True, mininterval=0.5)
+        return StageProgress(st.name, total, unit=unit, file=sys.stderr,
+                             kind="converge" if st.kind in ("pack", "load") else "count")
