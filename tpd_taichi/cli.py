@@ -492,8 +492,10 @@ def cmd_pack(a) -> int:
         _err(str(e))
         return EXIT_SIM
     info = res["info"]
+    conv = "no, stopped at --max-steps" if "--max-steps" in str(info.get("reason", "")) else \
+        ("yes" if info["converged"] else "no")
     print(f"{'reused' if res['reused'] else 'packed'}: {res['packed']} ({info['n']} particles, "
-          f"converged: {bool(info['converged'])}, pack wall time {info['wall_time']:.1f} s, "
+          f"converged: {conv}, pack wall time {info['wall_time']:.1f} s, "
           f"largest overlap {max(info['max_overlap_pair'], info['max_overlap_wall']):.2g} of the "
           "radius)")
     print(f"scene: {res['scene']}\nnext: tpd sweep {res['scene']}")
