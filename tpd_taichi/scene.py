@@ -290,7 +290,8 @@ TOP_KEYS = {
 }
 
 SWEEP_KEYS = {
-    "seeds": Key("int", "tpd sweep: seeds per value combination", 1, ge=1),
+    "seeds": Key("int", "tpd sweep: seeds per value combination: the scene's seed, seed + 1, ... "
+                 "(1: the scene's seed alone, as tpd run)", 1, ge=1),
     "set": Key("str", "tpd sweep: table of dotted scene keys to value lists, e.g. "
                "\"walls.top.load_kg\" = [1, 3, 10]", None),
 }
