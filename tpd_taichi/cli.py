@@ -708,10 +708,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a dotted scene key and the values to sweep (repeatable: every "
                     "combination runs; each value read as in tpd run --set); default: the "
                     "scene's [sweep] table, e.g. --set walls.top.load_kg=1,3,10")
-    sw.add_argument("--seeds", type=_positive(int, "seeds per combination"),
+    sw.add_argument("--seeds", type=_positive(int, "seeds per combination"), metavar="N",
                     help="seeds per combination: the scene's seed, seed + 1, ... (default: "
                     "[sweep].seeds or 1, the scene's seed alone), e.g. --seeds 3")
-    sw.add_argument("--workers", type=_positive(int, "local processes"),
+    sw.add_argument("--workers", type=_positive(int, "local processes"), metavar="N",
                     help="cases at a time, one process each (default: one per core), e.g. "
                     "--workers 2")
     sw.add_argument("--scheduler", metavar="ADDRESS",
