@@ -427,7 +427,8 @@ class Scene:
 
     def with_overrides(self, changes: dict, source: str | None = None) -> "Scene":
         """:meth:`replace` with the overrides as a dict; ``source`` names them in the messages
-        (e.g. ``"scene.toml --set"``; default: the scene's file).
+        (e.g. ``"scene.toml --set"``; default: the scene's file, and a key that is not a
+        dotted path through tables is reported by its path alone).
 
         Raises:
             SceneError: a key that is not a dotted scene key, or a scene that is not valid with
@@ -439,7 +440,9 @@ class Scene:
             try:
                 set_dotted(d, dotted, value)
             except SceneError as e:
-                raise SceneError([f"{label}: {p}" for p in e.problems]) from None
+                if source is None:  # the key path leads (replace's message, as before)
+                    raise
+                raise SceneError([f"{source}: {p}" for p in e.problems]) from None
         for w in WALL_NAMES:  # a new load in one unit replaces the other
             for new, old in (("load_kg", "load_N"), ("load_N", "load_kg")):
                 if f"walls.{w}.{new}" in changes and old in d.get("walls", {}).get(w, {}):
