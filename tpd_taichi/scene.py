@@ -16,6 +16,7 @@ import copy
 import difflib
 import math
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,11 +37,58 @@ def wall_names(dim: int) -> tuple:
     (x: left, right; y in 3-D: front, back; the vertical: bottom, top)."""
     return WALL_NAMES if dim == 2 else WALL_NAMES_3D
 
-#: Handbook 304 stainless steel at room temperature (see shared physics notes, section 6).
-#: friction and restitution are typical values for steel on steel, not measured for the paper.
+#: Material presets at room temperature (SI). density, youngs_modulus, poisson_ratio,
+#: conductivity and heat_capacity are handbook values (sources in PRESET_SOURCES, printed in
+#: the scene reference); friction and restitution are TYPICAL values for dry contacts of the
+#: material on itself as used in DEM work, not measured: set them from experiments when they
+#: matter (restitution mostly sets how fast a bed settles; friction changes the packing).
+#:
+#: * ss304: AISI 304 stainless steel, annealed. ASM Handbook Vol. 1 (Properties and Selection:
+#:   Irons, Steels), AK Steel 304/304L product data bulletin: rho 8000 kg/m^3, E 193 GPa,
+#:   nu 0.29, k 16.2 W/(m K) (at 100 C), c 500 J/(kg K) (0-100 C). The paper's material
+#:   (physics notes, section 6).
+#: * ss316: AISI 316 stainless steel, annealed. Same sources (316/316L bulletin): rho 8000,
+#:   E 193 GPa, nu 0.30, k 16.3 W/(m K) (at 100 C), c 500 J/(kg K).
+#: * al6061_t6: aluminium alloy 6061-T6. ASM Handbook Vol. 2 (Nonferrous Alloys): rho 2700,
+#:   E 68.9 GPa, nu 0.33, k 167 W/(m K), c 896 J/(kg K).
+#: * copper: C11000 (electrolytic tough pitch) copper, annealed. Copper Development
+#:   Association data sheet / ASM Handbook Vol. 2: rho 8890, E 117 GPa, nu 0.34,
+#:   k 391 W/(m K), c 385 J/(kg K).
+#: * soda_lime_glass: soda-lime (plate) glass. Incropera & DeWitt, Fundamentals of Heat and Mass
+#:   Transfer, Table A.3 (300 K): rho 2500, k 1.4 W/(m K), c 750 J/(kg K); E 72 GPa, nu 0.22
+#:   (ASM Engineered Materials Handbook Vol. 4, Ceramics and Glasses).
+#: * alumina: dense sintered alpha-alumina (> 99.5 % Al2O3). Munro, J. Am. Ceram. Soc.
+#:   80(8):1919, 1997 (evaluated values at 20 C): rho 3984, E 416 GPa, nu 0.231,
+#:   k 33 W/(m K), c 755 J/(kg K).
 PRESETS: dict[str, dict[str, float]] = {
     "ss304": dict(density=8000.0, youngs_modulus=193e9, poisson_ratio=0.29, friction=0.3,
                   restitution=0.6, conductivity=16.2, heat_capacity=500.0),
+    "ss316": dict(density=8000.0, youngs_modulus=193e9, poisson_ratio=0.30, friction=0.3,
+                  restitution=0.6, conductivity=16.3, heat_capacity=500.0),
+    "al6061_t6": dict(density=2700.0, youngs_modulus=68.9e9, poisson_ratio=0.33, friction=0.4,
+                      restitution=0.5, conductivity=167.0, heat_capacity=896.0),
+    "copper": dict(density=8890.0, youngs_modulus=117e9, poisson_ratio=0.34, friction=0.4,
+                   restitution=0.5, conductivity=391.0, heat_capacity=385.0),
+    "soda_lime_glass": dict(density=2500.0, youngs_modulus=72e9, poisson_ratio=0.22,
+                            friction=0.3, restitution=0.9, conductivity=1.4,
+                            heat_capacity=750.0),
+    "alumina": dict(density=3984.0, youngs_modulus=416e9, poisson_ratio=0.231, friction=0.3,
+                    restitution=0.8, conductivity=33.0, heat_capacity=755.0),
+}
+
+#: What each preset is and where its handbook values come from (the scene reference prints it).
+PRESET_SOURCES: dict[str, str] = {
+    "ss304": "AISI 304 stainless steel, annealed; ASM Handbook Vol. 1, AK Steel 304/304L data "
+             "bulletin (k at 100 C)",
+    "ss316": "AISI 316 stainless steel, annealed; ASM Handbook Vol. 1, AK Steel 316/316L data "
+             "bulletin (k at 100 C)",
+    "al6061_t6": "aluminium 6061-T6; ASM Handbook Vol. 2",
+    "copper": "C11000 copper, annealed; Copper Development Association data sheet, ASM "
+              "Handbook Vol. 2",
+    "soda_lime_glass": "soda-lime plate glass; Incropera & DeWitt Table A.3 (300 K) for rho, "
+                       "k, c; ASM Engineered Materials Handbook Vol. 4 for E, nu",
+    "alumina": "sintered alpha-alumina (> 99.5 %); Munro, J. Am. Ceram. Soc. 80:1919 (1997), "
+               "20 C",
 }
 
 
@@ -268,7 +316,8 @@ TOP_KEYS = {
 }
 
 SWEEP_KEYS = {
-    "seeds": Key("int", "tpd sweep: seeds per value combination", 1, ge=1),
+    "seeds": Key("int", "tpd sweep: seeds per value combination: the scene's seed, seed + 1, ... "
+                 "(1: the scene's seed alone, as tpd run)", 1, ge=1),
     "set": Key("str", "tpd sweep: table of dotted scene keys to value lists, e.g. "
                "\"walls.top.load_kg\" = [1, 3, 10]", None),
 }
@@ -400,33 +449,99 @@ class Scene:
         return tomli_w.dumps(_strip_none(self.resolved))
 
     def replace(self, **changes) -> "Scene":
-        """A new validated scene with dotted-key overrides, e.g. ``{"walls.top.load_kg": 10}``."""
+        """A new validated scene with dotted-key overrides, e.g. ``{"walls.top.load_kg": 10}``
+        (a list entry by index: ``{"stages[2].duration": 5000.0}``)."""
+        return self.with_overrides(changes)
+
+    def with_overrides(self, changes: dict, source: str | None = None) -> "Scene":
+        """:meth:`replace` with the overrides as a dict; ``source`` names them in the messages
+        (e.g. ``"scene.toml --set"``; default: the scene's file, and a key that is not a
+        dotted path through tables is reported by its path alone).
+
+        Raises:
+            SceneError: a key that is not a dotted scene key, or a scene that is not valid with
+                the new values (every problem, each with its key path).
+        """
+        label = source or self.source or "<dict>"
         d = _strip_none(copy.deepcopy(self.resolved))
         for dotted, value in changes.items():
-            set_dotted(d, dotted, value)
+            try:
+                set_dotted(d, dotted, value)
+            except SceneError as e:
+                if source is None:  # the key path leads (replace's message, as before)
+                    raise
+                raise SceneError([f"{source}: {p}" for p in e.problems]) from None
         for w in WALL_NAMES_3D:  # a new load in one unit replaces the other
             for new, old in (("load_kg", "load_N"), ("load_N", "load_kg")):
                 if f"walls.{w}.{new}" in changes and old in d.get("walls", {}).get(w, {}):
                     d["walls"][w].pop(old)
-        return _build(d, self.source or "<dict>", os.getcwd())
+        return _build(d, label, os.getcwd())
+
+
+_INDEXED = re.compile(r"^([A-Za-z_][A-Za-z0-9_-]*)\[(\d+)\]$")
 
 
 def set_dotted(d: dict, dotted: str, value) -> None:
-    """Set ``d["a"]["b"] = value`` for ``dotted = "a.b"`` (creating tables).
+    """Set ``d["a"]["b"] = value`` for ``dotted = "a.b"`` (creating tables); a part
+    ``name[n]`` is entry n of the array ``name`` (``stages[2].duration``).
 
     Raises:
-        SceneError: the key is not a dotted name, or a part of it is not a table.
+        SceneError: the key is not a dotted name, a part of it is not a table, or an index is
+            beyond its array.
     """
     parts = dotted.split(".") if isinstance(dotted, str) else []
     if not parts or not all(parts):
         raise SceneError([f"{_show(dotted)}: expected a dotted scene key such as "
-                          "'walls.top.load_kg'"])
-    for n, p in enumerate(parts[:-1]):
-        d = d.setdefault(p, {})
+                          "'walls.top.load_kg' or 'stages[2].duration'"])
+    for n, p in enumerate(parts):
+        last = n == len(parts) - 1
+        m = _INDEXED.match(p)
+        if m:
+            name, idx = m.group(1), int(m.group(2))
+            arr = d.get(name)
+            where = ".".join(parts[:n] + [name])
+            if not isinstance(arr, list):
+                raise SceneError([f"{dotted}: {where} is not an array (got {_show(arr)}), so "
+                                  f"it has no entry [{idx}]"])
+            if idx >= len(arr):
+                raise SceneError([f"{dotted}: {where} has {len(arr)} entries (indices 0 to "
+                                  f"{len(arr) - 1}); got index {idx}"])
+            if last:
+                arr[idx] = value
+                return
+            d = arr[idx]
+        elif last:
+            d[p] = value
+            return
+        else:
+            d = d.setdefault(p, {})
         if not isinstance(d, dict):
             raise SceneError([f"{dotted}: {'.'.join(parts[:n + 1])} is not a table (got "
                               f"{_show(d)}), so it has no key {parts[n + 1]!r}"])
-    d[parts[-1]] = value
+
+
+def parse_value(text: str):
+    """A ``--set KEY=VALUE`` value: TOML (``3``, ``2.5e-3``, ``true``, ``"line"``,
+    ``[1, 2]``, ``{kind = "hex"}``); text that is not a TOML value is taken as a string, so
+    ``contact.normal=line`` needs no quotes."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except (tomllib.TOMLDecodeError, ValueError):
+        return text
+
+
+def parse_assignment(text: str) -> tuple[str, Any]:
+    """``"walls.top.load_kg=30"`` -> ``("walls.top.load_kg", 30)`` (the value by
+    :func:`parse_value`).
+
+    Raises:
+        ValueError: no ``=`` or an empty key.
+    """
+    key, eq, value = text.partition("=")
+    if not eq or not key.strip():
+        raise ValueError(f"expected KEY=VALUE (a dotted scene key and a TOML value, e.g. "
+                         f"walls.top.load_kg=30), got {text!r}")
+    return key.strip(), parse_value(value.strip())
 
 
 def load_scene(path: str | os.PathLike) -> Scene:
@@ -917,8 +1032,15 @@ def reference_markdown() -> str:
 
 def _preset_table() -> str:
     keys = [k for k in MATERIAL_KEYS if k != "preset"]
-    rows = ["| preset | " + " | ".join(keys) + " |", "|" + "---|" * (len(keys) + 1)]
+    units = [MATERIAL_KEYS[k].unit for k in keys]
+    rows = ["Room-temperature values. density, youngs_modulus, poisson_ratio, conductivity and "
+            "heat_capacity are handbook values (source in the last column); **friction and "
+            "restitution are typical values for dry contacts, not measured**: set them from "
+            "experiments where they matter. Any key given next to `preset` overrides it.", "",
+            "| preset | " + " | ".join(f"{k} ({u})" for k, u in zip(keys, units)) +
+            " | source |", "|" + "---|" * (len(keys) + 2)]
     for name, vals in PRESETS.items():
-        rows.append(f"| `{name}` | " + " | ".join(f"{vals[k]:g}" for k in keys) + " |")
+        rows.append(f"| `{name}` | " + " | ".join(f"{vals[k]:g}" for k in keys) +
+                    f" | {PRESET_SOURCES[name]} |")
     return "\n".join(rows) + "\n"
 
