@@ -292,7 +292,8 @@ def cmd_validate(a) -> int:
     except SceneError as e:
         _err(str(e))
         return EXIT_INPUT
-    print(f"{a.scene}: ok ({len(bed.r)} particles, box {bed.width:.4g} x {bed.height:.4g} m, "
+    box = " x ".join(f"{e:.4g}" for e in bed.extent)
+    print(f"{a.scene}: ok ({len(bed.r)} particles, box {box} m, "
           f"dt_mech {dt:.3g} s = {dt / dt_r:.2f} of the Rayleigh time, "
           f"stages {', '.join(s.name for s in scene.stages)})")
     return EXIT_OK

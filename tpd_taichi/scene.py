@@ -811,7 +811,7 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
                        f"kind = {kind!r}")
     if not _absent(graw, "nz") and kind not in ("fcc", "hcp"):
         ck.err("particles.generate.nz", "only used with kind = 'fcc' or 'hcp' (3-D layers)")
-    if not _absent(graw, "layers") and kind != "fcc":
+    if not _absent(graw, "layers") and kind != "fcc" and gvals.get("layers") != "close":
         ck.err("particles.generate.layers", "only used with kind = 'fcc'")
     if kind == "random" and _absent(graw, "count"):
         ck.err("particles.generate.count", "missing; expected an integer >= 1 for kind = 'random'")
