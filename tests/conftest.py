@@ -27,10 +27,14 @@ R0 = 1.5875e-3   # m, d = 1/8 in
 L0 = 6.35e-3     # m
 
 
-@pytest.fixture(scope="session", autouse=True)
+@pytest.fixture(scope="module", autouse=True)
 def taichi_cpu():
-    """Initialise Taichi once per test session (CPU, f64)."""
-    return runtime.init("cpu")
+    """Initialise Taichi for each test module (CPU, f64) and drop its state afterwards: a
+    process holds a limited number of Taichi SNode trees, and the whole suite in one process
+    builds hundreds of Simulations (compiled kernels come back from the offline cache)."""
+    arch = runtime.init("cpu")
+    yield arch
+    runtime.reset()
 
 
 def deep_update(d: dict, changes: dict) -> dict:

@@ -56,6 +56,18 @@ def init(arch: str = "cpu", threads: int | None = None, offline_cache: bool = Tr
     return real
 
 
+def reset() -> None:
+    """Drop Taichi's whole state (every field, kernel and SNode tree; Simulations built before
+    are invalid) so that the next :func:`init` starts fresh. The test suite calls it between
+    test modules: Taichi's LLVM backend holds a limited number of SNode trees per process, and
+    hundreds of Simulations in one process would otherwise exhaust it."""
+    import taichi as ti
+
+    if _state["arch"] is not None:
+        ti.reset()
+    _state.update(arch=None, threads=None, key=None)
+
+
 def current_arch() -> str | None:
     """The arch Taichi runs on, or None when not initialised."""
     return _state["arch"]
