@@ -723,21 +723,24 @@ def build_parser() -> argparse.ArgumentParser:
     _quiet(rd, "no progress bar or timing")
     rd.set_defaults(func=cmd_render)
 
-    ex = sub.add_parser("export", help="write a run file for other tools: XDMF (ParaView, "
-                        "VisIt), VTK, a LAMMPS dump (OVITO) or CSV",
-                        description="Export the saved frames of a run file. xdmf: one .xdmf "
-                        "that reads the run file's datasets in place; vtk: a .vtu per frame "
-                        "(particles, contacts) and .pvd collections; lammps-dump: one LAMMPS "
-                        "text dump; csv: CSV tables per frame with units in the header. "
-                        "Example: tpd export outputs/quickstart/run.h5 --format vtk")
-    ex.add_argument("run", help="run file (run.h5)")
+    ex = _verb(sub, "export", "write a run file for other tools: XDMF (ParaView, VisIt), VTK, "
+               "a LAMMPS dump (OVITO) or CSV",
+               "Export the saved frames of a run file. xdmf: one .xdmf that reads the run "
+               "file's datasets in place; vtk: a .vtu per frame (particles, contacts) and .pvd "
+               "collections; lammps-dump: one LAMMPS text dump; csv: CSV tables per frame with "
+               "units in the header.",
+               ("tpd export outputs/quickstart/run.h5 --format vtk --force",
+                "tpd export outputs/quickstart/run.h5 --format lammps-dump --frames -1 --force"))
+    ex.add_argument("run", help="run file, e.g. outputs/quickstart/run.h5")
     ex.add_argument("--format", required=True, metavar="FORMAT",
-                    help="xdmf, vtk, lammps-dump or csv")
+                    help="xdmf, vtk, lammps-dump or csv, e.g. --format vtk")
     ex.add_argument("--frames", default=":", metavar="START:STOP:STEP",
-                    help="frame selection (Python slice over the saved frames; default all)")
+                    help="frame selection, a Python slice over the saved frames (default all), "
+                    "e.g. --frames -1")
     ex.add_argument("-o", "--output", metavar="DIR", help="output folder (default: export/ "
-                    "next to the run file)")
-    ex.add_argument("--force", action="store_true", help="overwrite existing output files")
+                    "next to the run file), e.g. -o outputs/quickstart/vtk")
+    ex.add_argument("--force", action="store_true", help="overwrite existing output files, "
+                    "e.g. --force")
     ex.set_defaults(func=cmd_export)
 
     an = _verb(sub, "analyze", "width-averaged profiles and the 1-D EMA fit (Fig. 4)",
