@@ -388,13 +388,47 @@ def _hex(scene: Scene, rng) -> Bed:
     return Bed(x, r, T, float(width), float(height))
 
 
+def _lattice_box(scene: Scene, need, s: float, what: str) -> tuple[float, float, float]:
+    """(width, depth, height) in m of the box of a 3-D lattice: the scene's, or else what the
+    lattice spans (need: width, depth, height in m), the height with 10 % room above.
+    SceneError when it is not finite, or naming every box key too small to hold it (s: the
+    centre spacing in m, what: the lattice's name)."""
+    g, box = scene.particles.generate, scene.box
+    need_w, need_d, top = need
+    width = box["width"] if box["width"] is not None else need_w
+    depth = box["depth"] if box.get("depth") is not None else need_d
+    height = box["height"] if box["height"] is not None else top + 0.1 * top
+    if not all(math.isfinite(v) for v in (width, depth, height, top)):
+        raise SceneError([f"{scene.source}: particles.generate.spacing: an {what} lattice of "
+                          f"{g.nx} x {g.ny} x {g.nz} at spacing {s:.4g} m is not a finite box"])
+    problems = []
+    for key, got, lim, held in (("box.width", width, need_w, f"{g.nx} spheres per row"),
+                                ("box.depth", depth, need_d, f"{g.ny} rows per layer"),
+                                ("box.height", height, top, f"{g.nz} layers")):
+        if not got >= lim * (1 - 1e-12):
+            problems.append(f"{scene.source}: {key}: got {got!r}; expected >= {lim:.6g} m to "
+                            f"hold {held} of the {what} lattice at spacing {g.spacing}")
+    if problems:
+        raise SceneError(problems)
+    return width, depth, height
+
+
+def _jitter_ball(x: np.ndarray, amp: float, rng) -> None:
+    """Move each 3-D centre (in place) by a random vector uniform in a ball of radius amp (m):
+    a uniform direction and a radius amp u^(1/3)."""
+    if amp > 0:
+        v = rng.normal(size=x.shape)
+        v /= np.linalg.norm(v, axis=1)[:, None]
+        x += v * (amp * np.cbrt(rng.uniform(0, 1, len(x))))[:, None]
+
+
 def _close_packed(scene: Scene, rng) -> Bed:
     """A 3-D close-packed lattice of spheres: nz layers of triangular (hexagonal) layers of
     ny rows of nx spheres, stacked ABC (fcc) or ABAB (hcp); the centre spacing is s =
     spacing * the largest diameter, rows sqrt(3)/2 s apart, layers sqrt(2/3) s apart. The
     jitter moves each centre by at most jitter * (s - 2 r_max) / 2 (a uniform ball), so no two
     spheres overlap and none touches a wall."""
-    p, g, box = scene.particles, scene.particles.generate, scene.box
+    p, g = scene.particles, scene.particles.generate
     if g.kind == "fcc" and g.layers == "square":
         return _fcc_square(scene, rng)
     nx, ny, nz = g.nx, g.ny, g.nz
@@ -405,21 +439,7 @@ def _close_packed(scene: Scene, rng) -> Bed:
     need_w = (nx + 1.0) * s                                   # row and layer offsets
     need_d = s + (ny - 1) * dy + s / math.sqrt(3.0)
     top = s + (nz - 1) * dz
-    width = box["width"] if box["width"] is not None else need_w
-    depth = box["depth"] if box.get("depth") is not None else need_d
-    height = box["height"] if box["height"] is not None else top + 0.1 * top
-    if not all(math.isfinite(v) for v in (width, depth, height, top)):
-        raise SceneError([f"{scene.source}: particles.generate.spacing: an {g.kind} lattice of "
-                          f"{nx} x {ny} x {nz} at spacing {s:.4g} m is not a finite box"])
-    problems = []
-    for key, got, need, what in (("box.width", width, need_w, f"{nx} spheres per row"),
-                                 ("box.depth", depth, need_d, f"{ny} rows per layer"),
-                                 ("box.height", height, top, f"{nz} layers")):
-        if got < need * (1 - 1e-12):
-            problems.append(f"{scene.source}: {key}: got {got!r}; expected >= {need:.6g} m to "
-                            f"hold {what} of the {g.kind} lattice at spacing {g.spacing}")
-    if problems:
-        raise SceneError(problems)
+    width, depth, height = _lattice_box(scene, (need_w, need_d, top), s, g.kind)
     check_memory(scene, n, width, height, r_max, p.radius, "particles.generate.nx",
                  depth=depth)
     r = _radii(scene, n, rng)
@@ -431,11 +451,7 @@ def _close_packed(scene: Scene, rng) -> Bed:
     x = np.stack([s / 2 + i * s + (j % 2) * s / 2 + (layer == 1) * s / 2,
                   s / 2 + j * dy + layer * dy / 3.0,
                   s / 2 + k * dz], axis=1)
-    amp = g.jitter * max(s - 2.0 * r_max, 0.0) / 2.0
-    if amp > 0:
-        v = rng.normal(size=(n, 3))
-        v /= np.linalg.norm(v, axis=1)[:, None]
-        x += v * (amp * np.cbrt(rng.uniform(0, 1, n)))[:, None]
+    _jitter_ball(x, g.jitter * max(s - 2.0 * r_max, 0.0) / 2.0, rng)
     T = np.full(n, p.initial_temperature)
     return Bed(x, r, T, float(width), float(height), float(depth))
 
@@ -445,24 +461,13 @@ def _fcc_square(scene: Scene, rng) -> Bed:
     (nx - 1) x (ny - 1) spheres offset by (s/2, s/2), in turn, s / sqrt(2) apart; every sphere
     of an offset layer sits in the hollow of four below, and the box of nx s x ny s fits the
     full layers exactly, so the crystal cannot slide sideways (12 neighbours at s)."""
-    p, g, box = scene.particles, scene.particles.generate, scene.box
+    p, g = scene.particles, scene.particles.generate
     nx, ny, nz = g.nx, g.ny, g.nz
     r_max = p.radius * (1.0 + p.radius_spread)
     s = g.spacing * 2.0 * r_max
     dz = s / math.sqrt(2.0)
-    need_w, need_d, top = nx * s, ny * s, s + (nz - 1) * dz
-    width = box["width"] if box["width"] is not None else need_w
-    depth = box["depth"] if box.get("depth") is not None else need_d
-    height = box["height"] if box["height"] is not None else top + 0.1 * top
-    problems = []
-    for key, got, need, what in (("box.width", width, need_w, f"{nx} spheres per row"),
-                                 ("box.depth", depth, need_d, f"{ny} rows per layer"),
-                                 ("box.height", height, top, f"{nz} layers")):
-        if not got >= need * (1 - 1e-12):
-            problems.append(f"{scene.source}: {key}: got {got!r}; expected >= {need:.6g} m to "
-                            f"hold {what} of the square-layer fcc lattice at spacing {g.spacing}")
-    if problems:
-        raise SceneError(problems)
+    width, depth, height = _lattice_box(scene, (nx * s, ny * s, s + (nz - 1) * dz), s,
+                                        "square-layer fcc")
     full, offset = nx * ny, max(nx - 1, 0) * max(ny - 1, 0)
     n = sum(full if k % 2 == 0 else offset for k in range(nz))
     check_memory(scene, n, width, height, r_max, p.radius, "particles.generate.nx", depth=depth)
@@ -474,11 +479,7 @@ def _fcc_square(scene: Scene, rng) -> Bed:
                              np.full(i.size, s / 2 + k * dz)], axis=1))
     x = np.concatenate(pts)
     r = _radii(scene, n, rng)
-    amp = g.jitter * max(s - 2.0 * r_max, 0.0) / 2.0
-    if amp > 0:
-        v = rng.normal(size=(n, 3))
-        v /= np.linalg.norm(v, axis=1)[:, None]
-        x += v * (amp * np.cbrt(rng.uniform(0, 1, n)))[:, None]
+    _jitter_ball(x, g.jitter * max(s - 2.0 * r_max, 0.0) / 2.0, rng)
     return Bed(x, r, np.full(n, p.initial_temperature), float(width), float(height),
                float(depth))
 

@@ -136,6 +136,15 @@ def tangential_mindlin(xi, v_t, dt, c, m_eff, g_eff, a_geo, mu, fn):
 
 
 @ti.func
+def zero_tangent(dim: ti.template()):
+    """A zero tangential spring or force: a scalar (along t) in 2-D, a 3-vector in 3-D."""
+    if ti.static(dim == 2):
+        return 0.0
+    else:
+        return ti.Vector([0.0, 0.0, 0.0])
+
+
+@ti.func
 def tangential_mindlin_3d(xi, n, v_t, dt, c, m_eff, g_eff, a_geo, mu, fn):
     """The 3-D Mindlin spring + dashpot with a Coulomb cap, for spheres.
 

@@ -34,13 +34,9 @@ import taichi as ti
 from .conduction import conductance_line, conductance_power, conductance_radius
 from .contact import (contact_radius_hertz, contact_radius_scaled, damping_restitution,
                       dashpot_linear, hertz_from_radius, line_half_width, normal_line,
-                      tangential_mindlin, tangential_mindlin_3d)
+                      tangential_mindlin, tangential_mindlin_3d, zero_tangent)
 from .neighbors import NeighborList
 from .thermal import FrozenNetwork
-
-WALL_NORMALS = ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))  # left, right, bottom, top
-TOP = 3  # the top wall of a 2-D box (in general: 2 * dim - 1)
-
 
 def wall_normal(dim: int, w: int) -> tuple:
     """Inward unit normal of wall w of a box in dim dimensions (wall 2a: +e_a, 2a + 1: -e_a)."""
@@ -332,10 +328,7 @@ class Engine:
     @ti.func
     def zero_t(self):
         """A zero tangential quantity: a scalar along t in 2-D, a 3-vector in 3-D."""
-        if ti.static(self.dim == 2):
-            return 0.0
-        else:
-            return ti.Vector([0.0, 0.0, 0.0])
+        return zero_tangent(self.dim)
 
     @ti.func
     def wall_spring(self, i, w: ti.template()):

@@ -467,7 +467,7 @@ class RunWriter:
         if self.xdmf is not None:
             return bool(self.xdmf)
         try:
-            return bool(_toml(self.f["scene"][()]).get("output", {}).get("xdmf", True))
+            return bool(toml_dict(self.f["scene"][()]).get("output", {}).get("xdmf", True))
         except Exception:  # noqa: BLE001 - no scene (a header that failed): no sidecar
             return False
 
@@ -611,7 +611,8 @@ def frame_count(path: str | Path) -> int:
         return len(f["frames"])
 
 
-def _toml(text) -> dict:
+def toml_dict(text) -> dict:
+    """The stored scene (TOML text or bytes) as a dict."""
     try:
         import tomllib
     except ModuleNotFoundError:  # pragma: no cover
@@ -684,7 +685,7 @@ class RunFile:
     def scene(self) -> dict:
         """The resolved scene the run was made from (TOML parsed to a dict)."""
         if self._scene is None:
-            self._scene = _toml(self.scene_text)
+            self._scene = toml_dict(self.scene_text)
         return self._scene
 
     @property

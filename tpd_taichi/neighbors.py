@@ -19,6 +19,8 @@ import itertools
 import numpy as np
 import taichi as ti
 
+from .contact import zero_tangent
+
 
 @ti.data_oriented
 class NeighborList:
@@ -68,13 +70,6 @@ class NeighborList:
         """Integer cell coordinates of position p (m), clamped to the grid."""
         return ti.Vector([ti.min(ti.max(ti.cast(ti.floor(p[a] * self.inv_c[a]), ti.i32), 0),
                                  self.nc[a] - 1) for a in ti.static(range(self.dim))])
-
-    @ti.func
-    def _zero_spring(self):
-        if ti.static(self.dim == 2):
-            return 0.0
-        else:
-            return ti.Vector([0.0, 0.0, 0.0])
 
     @ti.func
     def cell_index(self, c):
@@ -154,7 +149,7 @@ class NeighborList:
                     j = self.new_nbr[i, a]
                     while o < old_n and self.nbr[i, o] < j:
                         o += 1
-                    h = self._zero_spring()
+                    h = zero_tangent(self.dim)
                     if o < old_n and self.nbr[i, o] == j:
                         h = self.xi[i, o]
                     self.new_xi[i, a] = h

@@ -458,20 +458,16 @@ class Simulation:
             FileNotFoundError: no such run; ValueError: not a run file, already complete,
             or no checkpoint; SceneError: its scene no longer validates.
         """
-        from .io import READABLE_FORMATS, RunWriter, read_checkpoint, resume_source
         import h5py
 
-        try:
-            import tomllib
-        except ModuleNotFoundError:  # pragma: no cover
-            import tomli as tomllib
+        from .io import RunWriter, check_format, read_checkpoint, resume_source, toml_dict
+
         path = Path(path)
         final = path.with_name(path.name[:-5]) if path.name.endswith(".part") else path
         src = resume_source(path)
         try:
             with h5py.File(src, "r") as f:
-                if f.attrs.get("format") not in READABLE_FORMATS:
-                    raise ValueError(f"{src}: not a tpd run file")
+                check_format(f, src)
                 status = str(f.attrs.get("status"))
                 text = f["scene"][()]
         except OSError as e:
@@ -479,8 +475,7 @@ class Simulation:
         if status == "complete" and src == final:
             raise ValueError(f"{final}: the run is complete; nothing to resume")
         state, meta = read_checkpoint(src)
-        d = tomllib.loads(text.decode() if isinstance(text, bytes) else str(text))
-        scene = Scene.from_dict(d, source=str(final))
+        scene = Scene.from_dict(toml_dict(text), source=str(final))
         sim = cls(scene, arch=arch, threads=threads, output=None, max_steps=max_steps,
                   progress=progress)
         sim._restore(state, meta)
