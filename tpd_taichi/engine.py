@@ -37,6 +37,7 @@ from .contact import (contact_radius_hertz, contact_radius_scaled, damping_resti
                       tangential_mindlin, tangential_mindlin_3d, zero_tangent)
 from .neighbors import NeighborList
 from .thermal import FrozenNetwork
+from .transfer import Bundle
 
 def wall_normal(dim: int, w: int) -> tuple:
     """Inward unit normal of wall w of a box in dim dimensions (wall 2a: +e_a, 2a + 1: -e_a)."""
@@ -199,28 +200,38 @@ class Engine:
         self.nl = NeighborList(max(n, 1), capacity, extent, cell, self.skin, self.friction)
         # frozen network (CSR) and its integrators, built by freeze()
         self.network = None
-        self._contact_buf = None
-        self._wall_buf = None
 
+        # host copies go through a few bundles (one kernel each way per bundle, instead of
+        # one per field: see tpd_taichi.transfer)
+        self.io = dict(
+            particles=Bundle(dict(x=self.x, v=self.v, f=self.f, omega=self.omega, tau=self.tau,
+                                  T=self.T, Q=self.Q)),
+            walls=Bundle(dict(wall_pos=self.wall_pos, v_top=self.v_top, piston_on=self.piston_on,
+                              piston_target=self.piston_target, piston_vmax=self.piston_vmax,
+                              wall_force=self.wall_force, piston_fe=self.piston_fe,
+                              piston_dsum=self.piston_dsum, piston_cnt=self.piston_cnt,
+                              wall_T=self.wall_T, wall_on=self.wall_on, wall_q=self.wall_q,
+                              wall_energy=self.wall_energy, step_no=self.step_no,
+                              damping=self.damping)),
+            history=Bundle(self._history_fields()),
+            setup=Bundle(dict(r=self.r, m=self.m, inv_m=self.inv_m, inv_I=self.inv_I,
+                              inv_C=self.inv_C, mat=self.mat, pE=self.pE, pEr=self.pEr,
+                              pAs=self.pAs, pG=self.pG, pmu=self.pmu, pc=self.pc, pkh=self.pkh,
+                              wE=self.wE, wEr=self.wEr, wAs=self.wAs, wG=self.wG, wmu=self.wmu,
+                              wc=self.wc, wkh=self.wkh)))
+
+        fdt = self.fdt = np.float32 if real == ti.f32 else np.float64  # x, v, f storage
         if n == 0:
             return
-        fdt = np.float32 if real == ti.f32 else np.float64
-        self.x.from_numpy(np.asarray(x, fdt))
-        self.r.from_numpy(np.asarray(r, np.float64))
-        self.T.from_numpy(np.asarray(T, np.float64))
-        self.m.from_numpy(np.asarray(mass, np.float64))
-        self.inv_m.from_numpy(1.0 / np.asarray(mass, np.float64))
-        self.inv_I.from_numpy(1.0 / np.asarray(inertia, np.float64))
-        self.inv_C.from_numpy(1.0 / np.asarray(heat_cap, np.float64))
-        self.mat.from_numpy(np.asarray(mat, np.int32))
-        for name, fld in (("E", self.pE), ("Er", self.pEr), ("As", self.pAs), ("G", self.pG),
-                          ("mu", self.pmu), ("c", self.pc), ("kh", self.pkh)):
-            fld.from_numpy(np.asarray(pair[name], np.float64))
-        for name, fld in (("E", self.wE), ("Er", self.wEr), ("As", self.wAs), ("G", self.wG),
-                          ("mu", self.wmu), ("c", self.wc), ("kh", self.wkh)):
-            fld.from_numpy(np.asarray(wall[name], np.float64))
-        self.wall_pos.from_numpy(np.array([0.0, width, 0.0, height] if D == 2 else
-                                          [0.0, width, 0.0, self.depth, 0.0, height]))
+        setup = dict(r=r, m=mass, inv_m=1.0 / np.asarray(mass, np.float64),
+                     inv_I=1.0 / np.asarray(inertia, np.float64),
+                     inv_C=1.0 / np.asarray(heat_cap, np.float64), mat=mat)
+        for name in ("E", "Er", "As", "G", "mu", "c", "kh"):
+            setup["p" + name], setup["w" + name] = pair[name], wall[name]
+        self.push("setup", setup)
+        self.push("particles", dict(x=np.asarray(x, fdt), T=T))
+        self.push("walls", dict(wall_pos=[0.0, width, 0.0, height] if D == 2 else
+                                [0.0, width, 0.0, self.depth, 0.0, height]))
         self.nl.build(self.x, self.r)
 
     # ------------------------------------------------------------------ contact geometry
@@ -669,7 +680,7 @@ class Engine:
 
     # ------------------------------------------------------------------ frozen network
     @ti.kernel
-    def _count_contacts(self, cnt: ti.template()):
+    def _count_contacts(self, cnt: ti.types.ndarray()):
         for i in range(self.n):
             c = 0
             xi_, ri = self.xf(i), self.r[i]
@@ -680,8 +691,8 @@ class Engine:
             cnt[i] = c
 
     @ti.kernel
-    def _fill_network(self, off: ti.template(), fj: ti.template(), fH: ti.template(),
-                      wH: ti.template()):
+    def _fill_network(self, off: ti.types.ndarray(), fj: ti.types.ndarray(),
+                      fH: ti.types.ndarray(), wH: ti.types.ndarray()):
         for i in range(self.n):
             c = off[i]
             xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
@@ -711,27 +722,25 @@ class Engine:
         """
         n = self.n
         self.nl.build(self.x, self.r)
-        cnt = ti.field(ti.i32, n)
+        cnt = np.zeros(n, np.int32)
         self._count_contacts(cnt)
-        c = cnt.to_numpy()
         off = np.zeros(n + 1, np.int32)
-        np.cumsum(c, out=off[1:])
+        np.cumsum(cnt, out=off[1:])
         nnz = max(int(off[-1]), 1)
-        f_off = ti.field(ti.i32, n + 1)
-        f_off.from_numpy(off)
-        fj = ti.field(ti.i32, nnz)
-        fH = ti.field(ti.f64, nnz)
-        wH = ti.field(ti.f64, (n, self.nw))
-        self._fill_network(f_off, fj, fH, wH)
-        wall_H = wH.to_numpy()
-        self.network = FrozenNetwork(self, f_off, fj, fH, wH, self.frozen_parallel)
-        self.set_wall_heating(self.wall_on.to_numpy())
-        return dict(offsets=off, j=fj.to_numpy()[:off[-1]], H=fH.to_numpy()[:off[-1]],
-                    wall_H=wall_H)
+        j, H = np.zeros(nnz, np.int32), np.zeros(nnz, np.float64)
+        wall_H = np.zeros((n, self.nw), np.float64)
+        self._fill_network(off, j, H, wall_H)
+        fields = dict(off=ti.field(ti.i32, n + 1), j=ti.field(ti.i32, nnz),
+                      H=ti.field(ti.f64, nnz), wall_H=ti.field(ti.f64, (n, self.nw)))
+        Bundle(fields).push(dict(off=off, j=j, H=H, wall_H=wall_H))
+        self.network = FrozenNetwork(self, fields["off"], fields["j"], fields["H"],
+                                     fields["wall_H"], self.frozen_parallel, wall_H=wall_H)
+        self.set_wall_heating(self.pull("walls")["wall_on"])
+        return dict(offsets=off, j=j[:off[-1]], H=H[:off[-1]], wall_H=wall_H)
 
     def set_wall_heating(self, active) -> None:
         """Switch walls' heat flow on (active: 4 bools); updates the frozen wall sums."""
-        self.wall_on.from_numpy(np.asarray(active, np.int32))
+        self.push("walls", dict(wall_on=np.asarray(active, np.int32)))
         if self.network is not None:
             self.network.set_wall_heating(active)
 
@@ -742,7 +751,7 @@ class Engine:
     def frozen_wall_flow(self) -> np.ndarray:
         """Instantaneous heat flow (W) from each wall into the bed for the current T."""
         if self.network is None:
-            return self.wall_q.to_numpy()
+            return self.pull("walls")["wall_q"]
         return self.network.wall_flow()
 
     # ------------------------------------------------------------------ diagnostics
@@ -758,10 +767,20 @@ class Engine:
             e += 0.5 * self.m[i] * self.v[i].dot(self.v[i]) + 0.5 * w2 / self.inv_I[i]
         return e
 
+    @ti.func
+    def _put_t(self, arr: ti.template(), s, val):
+        """Row s of a tangential column: a scalar in 2-D, 3 components in 3-D."""
+        if ti.static(self.dim == 2):
+            arr[s] = val
+        else:
+            for q in ti.static(range(3)):
+                arr[s, q] = val[q]
+
     @ti.kernel
-    def _contacts(self, cnt: ti.template(), ci: ti.template(), cj: ti.template(),
-                  cfn: ti.template(), cfd: ti.template(), cft: ti.template(), cxi: ti.template(),
-                  ca: ti.template(), cH: ti.template(), cq: ti.template()):
+    def _contacts(self, cnt: ti.types.ndarray(), ci: ti.types.ndarray(),
+                  cj: ti.types.ndarray(), cfn: ti.types.ndarray(), cfd: ti.types.ndarray(),
+                  cft: ti.types.ndarray(), cxi: ti.types.ndarray(), ca: ti.types.ndarray(),
+                  cH: ti.types.ndarray(), cq: ti.types.ndarray()):
         for i in range(self.n):
             xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
             ri, mi, ma = self.r[i], self.m[i], self.mat[i]
@@ -772,30 +791,25 @@ class Engine:
                     if dist2 < rsum * rsum:
                         sp = self.spring(i, k)
                         c = self.pair_contact(ri, mi, ma, vi, wi, j, d, dist2, sp, 0.0, True)
-                        s = ti.atomic_add(cnt[None], 1)
-                        ci[s], cj[s], cfn[s], cfd[s], cft[s] = i, j, c.fe, c.fd, c.ft
-                        cxi[s], ca[s], cH[s] = sp, c.a, c.H
+                        s = ti.atomic_add(cnt[0], 1)
+                        ci[s], cj[s], cfn[s], cfd[s] = i, j, c.fe, c.fd
+                        self._put_t(cft, s, c.ft)
+                        self._put_t(cxi, s, sp)
+                        ca[s], cH[s] = c.a, c.H
                         cq[s] = c.H * (self.T[j] - self.T[i])  # heat from j into i (W)
 
-    def _collect(self, attr: str, kernel, keys, cap: int) -> dict:
-        """Run a contact-listing kernel into buffers (allocated once per attr: new fields
-        would recompile the kernel) and return its rows, sorted by its first two keys. The
-        first two keys are integer columns, the others f64 (ft and xi: 3-vectors in 3-D)."""
-        buf = getattr(self, attr)
-        if buf is None:
-            def col(k):
-                if self.dim == 3 and k in ("ft", "xi"):
-                    return ti.Vector.field(3, ti.f64, cap)
-                return ti.field(ti.f64, cap)
-            buf = (ti.field(ti.i32, ()), [ti.field(ti.i32, cap) for _ in range(2)]
-                   + [col(k) for k in keys[2:]])
-            setattr(self, attr, buf)
-        cnt, arrs = buf
-        cnt[None] = 0
+    def _collect(self, kernel, keys, cap: int) -> dict:
+        """Run a contact-listing kernel into NumPy columns and return its rows, sorted by its
+        first two keys. The first two keys are integer columns, the others f64 (ft and xi:
+        3-vectors in 3-D)."""
+        cnt = np.zeros(1, np.int32)
+        arrs = [np.empty(cap, np.int32) for _ in range(2)] + [
+            np.empty((cap, 3) if self.dim == 3 and k in ("ft", "xi") else cap, np.float64)
+            for k in keys[2:]]
         if self.n:
             kernel(cnt, *arrs)
-        m = cnt[None]
-        out = {k: a.to_numpy()[:m] for k, a in zip(keys, arrs)}
+        m = int(cnt[0])
+        out = {k: a[:m] for k, a in zip(keys, arrs)}
         order = np.lexsort((out[keys[1]], out[keys[0]]))
         return {k: v[order] for k, v in out.items()}
 
@@ -814,14 +828,15 @@ class Engine:
         spring (a scalar or (M, 3), like ft); a (m): contact radius (line law: strip
         half-width); H (W/K); q (W, from j into i).
         """
-        return self._collect("_contact_buf", self._contacts,
+        return self._collect(self._contacts,
                              ("i", "j", "fn", "fd", "ft", "xi", "a", "H", "q"),
                              max(self.n * self.nl.capacity // 2 + 1, 1))
 
     @ti.kernel
-    def _wall_contacts(self, cnt: ti.template(), ci: ti.template(), cw: ti.template(),
-                       cfn: ti.template(), cfd: ti.template(), cft: ti.template(),
-                       cxi: ti.template(), ca: ti.template(), cH: ti.template()):
+    def _wall_contacts(self, cnt: ti.types.ndarray(), ci: ti.types.ndarray(),
+                       cw: ti.types.ndarray(), cfn: ti.types.ndarray(), cfd: ti.types.ndarray(),
+                       cft: ti.types.ndarray(), cxi: ti.types.ndarray(), ca: ti.types.ndarray(),
+                       cH: ti.types.ndarray()):
         for i in range(self.n):
             xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
             ri, mi, ma = self.r[i], self.m[i], self.mat[i]
@@ -830,9 +845,11 @@ class Engine:
                 if delta > 0.0:
                     sp = self.wall_spring(i, w)
                     c = self.wall_contact(w, ri, mi, ma, vi, wi, delta, sp, 0.0, True)
-                    s = ti.atomic_add(cnt[None], 1)
-                    ci[s], cw[s], cfn[s], cfd[s], cft[s] = i, w, c.fe, c.fd, c.ft
-                    cxi[s], ca[s], cH[s] = sp, c.a, c.H
+                    s = ti.atomic_add(cnt[0], 1)
+                    ci[s], cw[s], cfn[s], cfd[s] = i, w, c.fe, c.fd
+                    self._put_t(cft, s, c.ft)
+                    self._put_t(cxi, s, sp)
+                    ca[s], cH[s] = c.a, c.H
 
     def wall_contacts(self, wall_temperature: np.ndarray, wall_active: np.ndarray) -> dict:
         """Particle-wall contacts, sorted by (i, wall): i, wall (2-D: 0 left, 1 right, 2 bottom,
@@ -841,43 +858,55 @@ class Engine:
         2-D, a vector in 3-D), xi (m, spring), a (m, contact radius or line half-width),
         H (W/K), q (W, from the wall into the particle; 0 where the wall is insulated); the
         same definitions as :meth:`contacts`."""
-        out = self._collect("_wall_buf", self._wall_contacts,
+        out = self._collect(self._wall_contacts,
                             ("i", "wall", "fn", "fd", "ft", "xi", "a", "H"),
                             max(self.nw * self.n, 1))
         out["i"], out["wall"] = out["i"].astype(np.int64), out["wall"].astype(np.int64)
-        T = self.T.to_numpy()[out["i"]]
+        T = self.pull("particles")["T"][out["i"]]
         w = out["wall"]
         out["q"] = np.where(np.asarray(wall_active, bool)[w],
                             out["H"] * (np.asarray(wall_temperature, float)[w] - T), 0.0)
         return out
 
-    def state_fields(self) -> dict:
-        """The time-varying fields, by name: everything a bit-identical restart needs (particle
-        state x, v, omega, T, the forces and torques of the last force pass that the next half
-        kick uses, the Verlet list with its reference positions and tangential springs in its
-        order, wall positions and piston servo state, wall heat sums, the step counter).
-        The neighbour list's scratch arrays are rebuilt by every rebuild and are not state."""
+    def _history_fields(self) -> dict:
         nl = self.nl
-        d = dict(x=self.x, v=self.v, f=self.f, omega=self.omega, tau=self.tau, T=self.T,
-                 Q=self.Q, wall_pos=self.wall_pos, v_top=self.v_top, piston_on=self.piston_on,
-                 piston_target=self.piston_target, piston_vmax=self.piston_vmax,
-                 wall_force=self.wall_force, piston_fe=self.piston_fe,
-                 piston_dsum=self.piston_dsum, piston_cnt=self.piston_cnt, wall_T=self.wall_T,
-                 wall_on=self.wall_on, wall_q=self.wall_q, wall_energy=self.wall_energy,
-                 step_no=self.step_no, damping=self.damping, nl_nbr=nl.nbr, nl_count=nl.count,
-                 nl_x_ref=nl.x_ref, nl_rebuild=nl.rebuild, nl_builds=nl.builds_done)
+        d = dict(nl_nbr=nl.nbr, nl_count=nl.count, nl_x_ref=nl.x_ref, nl_rebuild=nl.rebuild,
+                 nl_builds=nl.builds_done)
         if self.friction:
             d.update(nl_xi=nl.xi, xi_w=self.xi_w)
         return d
 
+    STATE_GROUPS = ("particles", "walls", "history")
+
+    def pull(self, group: str) -> dict:
+        """Copies of a group of fields as NumPy arrays, by name, in one launch. Groups:
+        particles (x, v, f, omega, tau, T, Q), walls (wall_pos, v_top, piston_on,
+        piston_target, piston_vmax, wall_force, piston_fe, piston_dsum, piston_cnt, wall_T,
+        wall_on, wall_q, wall_energy, step_no, damping), history (the Verlet list: nl_nbr,
+        nl_count, nl_x_ref, nl_rebuild, nl_builds, and with friction nl_xi, xi_w), setup (r,
+        m, inv_m, inv_I, inv_C, mat and the pair / wall tables)."""
+        return self.io[group].pull()
+
+    def push(self, group: str, arrays: dict) -> None:
+        """Overwrite some or all fields of a group (see :meth:`pull`) from arrays by name."""
+        self.io[group].push(arrays)
+
     def get_state(self) -> dict:
-        """:meth:`state_fields` as NumPy arrays (copies)."""
-        return {k: f.to_numpy() for k, f in self.state_fields().items()}
+        """The time-varying fields as NumPy arrays: everything a bit-identical restart needs
+        (particle state x, v, omega, T, the forces and torques of the last force pass that the
+        next half kick uses, the Verlet list with its reference positions and tangential
+        springs in its order, wall positions and piston servo state, wall heat sums, the step
+        counter). The neighbour list's scratch arrays are rebuilt by every rebuild and are not
+        state."""
+        out = {}
+        for g in self.STATE_GROUPS:
+            out.update(self.pull(g))
+        return out
 
     def set_state(self, arrays: dict) -> None:
         """Restore :meth:`get_state` arrays (same bed, same capacity and laws)."""
-        for k, f in self.state_fields().items():
-            f.from_numpy(np.asarray(arrays[k]))
+        for g in self.STATE_GROUPS:
+            self.push(g, {k: arrays[k] for k in self.io[g].names})
         self.clear_failure()
 
     def clear_failure(self) -> None:

@@ -46,6 +46,7 @@ def init(arch: str = "cpu", threads: int | None = None, offline_cache: bool = Tr
                   debug=debug, log_level=ti.WARN, random_seed=0)
     if threads is not None:
         kwargs["cpu_max_num_threads"] = int(threads)
+    _memoise_source_positions()
     with contextlib.redirect_stdout(io.StringIO()):  # ti.init prints its arch; we report it
         ti.init(**kwargs)
     real = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
@@ -54,6 +55,39 @@ def init(arch: str = "cpu", threads: int | None = None, offline_cache: bool = Tr
                       RuntimeWarning, stacklevel=2)
     _state.update(arch=real, threads=threads, key=key)
     return real
+
+
+def _memoise_source_positions() -> None:
+    """Memoise Taichi's per-node source-position strings (a start-up cost, not a behaviour).
+
+    Taichi 1.7 formats a caret-annotated source excerpt (``textwrap``) for every AST node of
+    every kernel it translates, even when the compiled kernel then comes from the offline
+    cache: about a third of the Python-side cost of translating a kernel. The string depends
+    only on the function's source and the node's position, so it is computed once per
+    position and reused; the strings, hence Taichi's messages and cache keys, are unchanged
+    (the same fix as Genesis-Embodied-AI/quadrants#858). Skipped if Taichi's internals moved.
+    """
+    try:
+        from taichi.lang.ast.ast_transformer_utils import ASTTransformerContext
+    except ImportError:  # pragma: no cover - a Taichi without this class
+        return
+    orig = getattr(ASTTransformerContext, "get_pos_info", None)
+    if orig is None or getattr(orig, "_tpd_memo", False):
+        return
+    memo: dict = {}
+
+    def get_pos_info(self, node):
+        body = getattr(node, "body", None)
+        key = (self.file, self.lineno_offset, self.func.func.__name__, self.indent,
+               type(node).__name__, node.lineno, node.end_lineno, node.col_offset,
+               node.end_col_offset, body[0].lineno if isinstance(body, list) and body else None)
+        s = memo.get(key)
+        if s is None:
+            s = memo[key] = orig(self, node)
+        return s
+
+    get_pos_info._tpd_memo = True
+    ASTTransformerContext.get_pos_info = get_pos_info
 
 
 def reset() -> None:

@@ -172,7 +172,7 @@ class Simulation:
         self._set_bounds(bed.T if n else np.array([sc.particles.initial_temperature]))
         self.weight = float(self.mass.sum() * sc.gravity)
         wt = np.array([sc.walls[w].temperature or 0.0 for w in self.wall_names])
-        self.engine.wall_T.from_numpy(wt)
+        self.engine.push("walls", dict(wall_T=wt))
         if threads == 1:
             self.engine.parallel = self.engine.frozen_parallel = False
         if self.arch not in ("x64", "arm64"):  # a GPU: one thread per particle, never serial
@@ -260,9 +260,9 @@ class Simulation:
     def particles(self) -> dict:
         """Particle state: x (N, dim) m, v (N, dim) m/s, omega (N,) rad/s in 2-D or (N, 3) in
         3-D, r (N,) m, m (N,) kg, T (N,) K."""
-        e = self.engine
-        return dict(x=e.x.to_numpy(), v=e.v.to_numpy(), omega=e.omega.to_numpy(),
-                    r=self.bed.r.copy(), m=self.mass.copy(), T=e.T.to_numpy())
+        p = self.engine.pull("particles")
+        return dict(x=p["x"], v=p["v"], omega=p["omega"], r=self.bed.r.copy(),
+                    m=self.mass.copy(), T=p["T"])
 
     def set_state(self, x=None, v=None, omega=None, T=None) -> None:
         """Overwrite particle state (scripted experiments, tests): x (N, dim) m, v (N, dim) m/s,
@@ -270,14 +270,17 @@ class Simulation:
         next step."""
         e = self.engine
         D = self.dim
-        for arr, fld, shape in ((x, e.x, (self.n, D)), (v, e.v, (self.n, D)),
-                                (omega, e.omega, (self.n,) if D == 2 else (self.n, 3)),
-                                (T, e.T, (self.n,))):
+        new = {}
+        for name, arr, shape in (("x", x, (self.n, D)), ("v", v, (self.n, D)),
+                                 ("omega", omega, (self.n,) if D == 2 else (self.n, 3)),
+                                 ("T", T, (self.n,))):
             if arr is not None:
                 a = np.asarray(arr, np.float64)
                 if a.shape != shape:
                     raise ValueError(f"expected shape {shape}, got {a.shape}")
-                fld.from_numpy(a.astype(fld.to_numpy().dtype, copy=False))  # f32 storage
+                new[name] = a if name == "T" else a.astype(e.fdt, copy=False)  # f32 storage
+        if new:
+            e.push("particles", new)
         if T is not None:
             self._set_bounds(np.asarray(T, np.float64))
         if x is not None:  # contacts() and frames read the list: make it current now
@@ -299,26 +302,26 @@ class Simulation:
     def wall_contacts(self) -> dict:
         """Particle-wall contacts: i, wall (index into :attr:`wall_names`), fn, fd, ft (N), xi
         (m), a (m), H (W/K), q (W, from the wall into the particle)."""
-        return self.engine.wall_contacts(self.engine.wall_T.to_numpy(),
-                                         self.engine.wall_on.to_numpy().astype(bool))
+        w = self.engine.pull("walls")
+        return self.engine.wall_contacts(w["wall_T"], w["wall_on"].astype(bool))
 
     def walls(self) -> dict:
         """Walls: names (2-D: left, right, bottom, top; 3-D: left, right, front, back, bottom,
         top), position (m, along each wall's axis), force on the bed (2 dim, dim) N, temperature (K, NaN when insulated), active (bool), heat_flow (W into the bed),
         heat_energy (J since the start)."""
         e = self.engine
-        T = e.wall_T.to_numpy().copy()
+        w = e.pull("walls")
+        T = w["wall_T"]
         insulated = np.array([self.scene.walls[w].thermal == "insulated" for w in self.wall_names])
         T[insulated] = np.nan
-        return dict(names=self.wall_names, position=e.wall_pos.to_numpy(),
-                    force=e.wall_force.to_numpy(), temperature=T,
-                    active=e.wall_on.to_numpy().astype(bool),
-                    heat_flow=e.frozen_wall_flow() if self._mode == ("frozen",) else e.wall_q.to_numpy(),
-                    heat_energy=e.wall_energy.to_numpy())
+        return dict(names=self.wall_names, position=w["wall_pos"], force=w["wall_force"],
+                    temperature=T, active=w["wall_on"].astype(bool),
+                    heat_flow=e.frozen_wall_flow() if self._mode == ("frozen",) else w["wall_q"],
+                    heat_energy=w["wall_energy"])
 
     def heat_stored(self) -> float:
         """Sum of C_i T_i (J), summed exactly (math.fsum) in f64."""
-        return math.fsum(self.heat_capacity * self.engine.T.to_numpy())
+        return math.fsum(self.heat_capacity * self.engine.pull("particles")["T"])
 
     def kinetic_energy(self) -> float:
         """Translational + rotational kinetic energy (J)."""
@@ -516,7 +519,7 @@ class Simulation:
             if top.mechanics == "piston":  # park the piston at the top of the box
                 e.wall_pos[self.top] = self.bed.height
         else:
-            x, r = e.x.to_numpy(), self.bed.r
+            x, r = e.pull("particles")["x"], self.bed.r
             e.wall_pos[self.top] = float(np.max(x[:, -1] + r))
             e.v_top[None] = 0.0
             e.piston_target[None] = top.load
@@ -640,7 +643,7 @@ class Simulation:
         k = (resume or {}).get("k", 0)
         if bar and k:
             bar.update(k)
-        on = e.wall_on.to_numpy().astype(bool)
+        on = e.pull("walls")["wall_on"].astype(bool)
         for target in sorted(set(frames) | set(switch) | {nsteps}):
             if resume is not None and target <= resume["k"]:
                 continue  # done before the checkpoint
@@ -729,11 +732,11 @@ class Simulation:
     def _check_frozen_overlaps(self, owner, j) -> None:
         """A frozen network inherits its overlaps: refuse one beyond contact.max_overlap (the
         coupled stages flag it every step) with a SimulationError naming the particle."""
-        x, r = self.engine.x.to_numpy().astype(np.float64), self.bed.r
+        x, r = self.engine.pull("particles")["x"].astype(np.float64), self.bed.r
         lim = self.scene.contact["max_overlap"]
         d = pair_overlaps(x, r, owner, j)
         bad = np.flatnonzero(d > lim * np.minimum(r[owner], r[j]))
-        wd = wall_overlaps(x, r, self.engine.wall_pos.to_numpy())
+        wd = wall_overlaps(x, r, self.engine.pull("walls")["wall_pos"])
         wbad = np.argwhere(wd > lim * r[:, None])
         if len(bad) == 0 and len(wbad) == 0:
             return
@@ -766,7 +769,7 @@ class Simulation:
             if ts < dur:
                 switch.setdefault(ts, []).append(w)
         marks |= set(switch)
-        on = e.wall_on.to_numpy().astype(bool)
+        on = e.pull("walls")["wall_on"].astype(bool)
         if 0.0 in switch:
             on[switch.pop(0.0)] = True
             e.set_wall_heating(on)
@@ -906,7 +909,7 @@ class Simulation:
             return
         code, i, step = f
         k = step - s0  # step within this chunk (from 1)
-        x = e.x.to_numpy()[i]
+        x = e.pull("particles")["x"][i]
         raise SimulationError(f"{FAIL_TEXT.get(code, 'failure')} (x = {x.tolist()} m); the "
                               f"step dt_mech = {self.dt_mech:.3g} s may be too large or the "
                               "scene unstable", self.steps + k, int(i), self.time + k * dt,
@@ -914,14 +917,15 @@ class Simulation:
 
     def _sample(self, check_T: bool = False) -> dict:
         e = self.engine
-        T = e.T.to_numpy()
-        wf = e.wall_force.to_numpy()
+        T = e.pull("particles")["T"]
+        w = e.pull("walls")
+        wf = w["wall_force"]
         row = dict(time=self.time, stage=self.stage_index, step=self.steps,
                    ke=self.kinetic_energy(), heat_stored=math.fsum(self.heat_capacity * T),
-                   piston_y=float(e.wall_pos[self.top]), piston_force=float(-wf[self.top, -1]),
+                   piston_y=float(w["wall_pos"][self.top]), piston_force=float(-wf[self.top, -1]),
                    wall_force=wf,
-                   wall_q=e.frozen_wall_flow() if self._mode == ("frozen",) else e.wall_q.to_numpy(),
-                   wall_energy=e.wall_energy.to_numpy())
+                   wall_q=e.frozen_wall_flow() if self._mode == ("frozen",) else w["wall_q"],
+                   wall_energy=w["wall_energy"])
         if check_T and self.n:
             self._check_bounds(T)
         if self._writer is not None:
@@ -978,7 +982,7 @@ class Simulation:
         sc = self.scene
         e = self.engine
         p = self.particles()
-        data = dict(x=p["x"], T=p["T"], walls=e.wall_pos.to_numpy())
+        data = dict(x=p["x"], T=p["T"], walls=e.pull("walls")["wall_pos"])
         if sc.output["velocities"]:
             data.update(v=p["v"], omega=p["omega"])
         attrs = dict(time=self.time, heat_time=self.heat_time, stage=self.stage_name,

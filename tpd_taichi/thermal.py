@@ -71,15 +71,16 @@ class FrozenNetwork:
     Args:
         engine: the :class:`~tpd_taichi.engine.Engine` (its T, inv_C and wall fields are used).
         off, fj, fH: CSR rows (N+1), neighbour index, conductance H_ij (W/K) fields.
-        wH: (N, 2 dim) wall conductance field (W/K).
+        wH: (N, 2 dim) wall conductance field (W/K); wall_H: its host copy (NumPy), if at hand.
         parallel: one parallel launch per pass (large beds, GPUs) instead of serial loops.
     """
 
-    def __init__(self, engine, off, fj, fH, wH, parallel: bool):
+    def __init__(self, engine, off, fj, fH, wH, parallel: bool, wall_H=None):
         n = engine.n
         self.e = engine
         self.n = n
         self.off, self.fj, self.fH, self.wH = off, fj, fH, wH
+        self.wall_H = wH.to_numpy() if wall_H is None else np.asarray(wall_H)  # host copy
         self.parallel = parallel
         self.T2 = ti.field(ti.f64, n)          # explicit ping-pong buffer (K)
         self.Hsum = ti.field(ti.f64, n)        # sum_j H_ij (W/K)
@@ -123,7 +124,7 @@ class FrozenNetwork:
         return int(at[0]), int(at[1]), float(self.viol_T[None])
 
     def set_wall_heating(self, active) -> None:
-        wH = self.wH.to_numpy()
+        wH = self.wall_H
         self.wall_Hsum.from_numpy((wH * np.asarray(active, bool)[None, :]).sum(axis=1))
 
     # -------------------------------------------------------------- shared pieces
@@ -411,10 +412,10 @@ class FrozenNetwork:
     # -------------------------------------------------------------- output helpers
     def wall_flow(self) -> np.ndarray:
         """Instantaneous heat flow (W) from each wall into the bed for the current T."""
-        wH = self.wH.to_numpy()
-        T = self.e.T.to_numpy()
-        on = self.e.wall_on.to_numpy().astype(bool)
-        q = (wH * (self.e.wall_T.to_numpy()[None, :] - T[:, None])).sum(axis=0)
+        T = self.e.pull("particles")["T"]
+        w = self.e.pull("walls")
+        on = w["wall_on"].astype(bool)
+        q = (self.wall_H * (w["wall_T"][None, :] - T[:, None])).sum(axis=0)
         return np.where(on, q, 0.0)
 
 

@@ -1,0 +1,136 @@
+"""Host <-> device copies of many Taichi fields in one kernel launch each way.
+
+``field.to_numpy()`` / ``from_numpy()`` compile (or load from the offline cache) and link one
+small kernel per field, the first time each field is copied: about 25-30 ms each on a 2-core
+CPU with a warm cache, and a Simulation copies some 70 fields (state, walls, tables). A
+:class:`Bundle` copies a fixed group of fields through one flat f64 buffer with one kernel
+per direction, so a group costs two kernel instantiations however many fields it holds.
+
+The copies are exact: f32, i32 and i64 values round-trip through f64 unchanged (integers up
+to 2^53).
+"""
+
+import math
+
+import numpy as np
+import taichi as ti
+
+
+def _layout(fld):
+    """(shape, components, numpy dtype) of a scalar or vector/matrix field."""
+    shape = tuple(fld.shape)
+    n = getattr(fld, "n", None)
+    m = getattr(fld, "m", None)
+    if n is None:  # scalar field
+        ncomp, cshape = 1, ()
+    elif m in (None, 1) and getattr(fld, "ndim", 1) == 1:
+        ncomp, cshape = n, (n,)
+    else:
+        ncomp, cshape = n * m, (n, m)
+    return shape, ncomp, cshape, ti.lang.util.to_numpy_type(fld.dtype)
+
+
+@ti.func
+def _lin(I, shape: ti.template()):
+    """Row-major linear index of the grouped index I in a field of this shape."""
+    k = 0
+    for d in ti.static(range(len(shape))):
+        k = k * shape[d] + I[d]
+    return k
+
+
+@ti.data_oriented
+class Bundle:
+    """A fixed, named group of fields copied to and from NumPy in one launch each way.
+
+    Args:
+        fields: name -> Taichi field (scalar, vector or matrix; any shape, 0-D included).
+    """
+
+    def __init__(self, fields: dict):
+        self.names = list(fields)
+        self.fields = list(fields.values())
+        self.spec = []   # (offset, shape, components, component shape, numpy dtype)
+        off = 0
+        for f in self.fields:
+            shape, ncomp, cshape, dt = _layout(f)
+            self.spec.append((off, shape, ncomp, cshape, dt))
+            off += math.prod(shape) * ncomp
+        self.size = max(off, 1)
+
+    @ti.kernel
+    def _pack(self, buf: ti.types.ndarray(dtype=ti.f64, ndim=1)):
+        for q in ti.static(range(len(self.fields))):
+            f = ti.static(self.fields[q])
+            off, shape, ncomp, cshape, _ = ti.static(self.spec[q])
+            if ti.static(len(shape) == 0):
+                if ti.static(ncomp == 1 and len(cshape) == 0):
+                    buf[off] = ti.cast(f[None], ti.f64)
+                else:
+                    for c in ti.static(range(ncomp)):
+                        buf[off + c] = ti.cast(f[None][c], ti.f64)
+            else:
+                for I in ti.grouped(f):
+                    base = off + _lin(I, shape) * ncomp
+                    if ti.static(len(cshape) == 0):
+                        buf[base] = ti.cast(f[I], ti.f64)
+                    elif ti.static(len(cshape) == 1):
+                        for c in ti.static(range(ncomp)):
+                            buf[base + c] = ti.cast(f[I][c], ti.f64)
+                    else:
+                        for a in ti.static(range(cshape[0])):
+                            for b in ti.static(range(cshape[1])):
+                                buf[base + a * cshape[1] + b] = ti.cast(f[I][a, b], ti.f64)
+
+    @ti.kernel
+    def _unpack(self, buf: ti.types.ndarray(dtype=ti.f64, ndim=1)):
+        for q in ti.static(range(len(self.fields))):
+            f = ti.static(self.fields[q])
+            off, shape, ncomp, cshape, _ = ti.static(self.spec[q])
+            if ti.static(len(shape) == 0):
+                if ti.static(ncomp == 1 and len(cshape) == 0):
+                    f[None] = ti.cast(buf[off], f.dtype)
+                else:
+                    for c in ti.static(range(ncomp)):
+                        f[None][c] = ti.cast(buf[off + c], f.dtype)
+            else:
+                for I in ti.grouped(f):
+                    base = off + _lin(I, shape) * ncomp
+                    if ti.static(len(cshape) == 0):
+                        f[I] = ti.cast(buf[base], f.dtype)
+                    elif ti.static(len(cshape) == 1):
+                        for c in ti.static(range(ncomp)):
+                            f[I][c] = ti.cast(buf[base + c], f.dtype)
+                    else:
+                        for a in ti.static(range(cshape[0])):
+                            for b in ti.static(range(cshape[1])):
+                                f[I][a, b] = ti.cast(buf[base + a * cshape[1] + b], f.dtype)
+
+    def pull(self) -> dict:
+        """Every field as a NumPy array of its own dtype and shape (fresh copies), by name."""
+        buf = np.empty(self.size, np.float64)
+        self._pack(buf)
+        out = {}
+        for name, (off, shape, ncomp, cshape, dt) in zip(self.names, self.spec):
+            k = math.prod(shape) * ncomp
+            out[name] = buf[off:off + k].reshape(shape + cshape).astype(dt)
+        return out
+
+    def push(self, arrays: dict) -> None:
+        """Overwrite fields from NumPy arrays by name. Fields not named keep their values
+        (they are read back first), so a partial update costs one extra launch."""
+        names = set(arrays)
+        unknown = names - set(self.names)
+        if unknown:
+            raise KeyError(f"not in this bundle: {sorted(unknown)}")
+        buf = np.empty(self.size, np.float64)
+        if names != set(self.names):
+            self._pack(buf)
+        for name, (off, shape, ncomp, cshape, _) in zip(self.names, self.spec):
+            if name in arrays:
+                a = np.asarray(arrays[name])
+                want = shape + cshape
+                if a.shape != want:
+                    raise ValueError(f"{name}: expected shape {want}, got {a.shape}")
+                buf[off:off + math.prod(shape) * ncomp] = a.reshape(-1)
+        self._unpack(buf)
