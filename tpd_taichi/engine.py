@@ -192,14 +192,10 @@ class Engine:
         self.fail_step = ti.field(ti.i64, ())
         self.step_no = ti.field(ti.i64, ())         # coupled steps done (the failure clock)
         self.damping = ti.field(ti.f64, ())         # background viscous damping rate (1/s)
-        self.parallel = n >= (PARALLEL_MIN if D == 2 else PARALLEL_MIN_3D)
-        self.frozen_parallel = n >= FROZEN_PARALLEL_MIN
         self.always_rebuild = False  # benchmark: rebuild the cell list every step (no skin reuse)
         cell = 2.0 * float(np.max(r)) + self.skin if n else 1.0
         extent = (width, height) if D == 2 else (width, self.depth, height)
         self.nl = NeighborList(max(n, 1), capacity, extent, cell, self.skin, self.friction)
-        # frozen network (CSR) and its integrators, built by freeze()
-        self.network = None
 
         # host copies go through a few bundles (one kernel each way per bundle, instead of
         # one per field: see tpd_taichi.transfer)
@@ -218,9 +214,24 @@ class Engine:
                               inv_C=self.inv_C, mat=self.mat, pE=self.pE, pEr=self.pEr,
                               pAs=self.pAs, pG=self.pG, pmu=self.pmu, pc=self.pc, pkh=self.pkh,
                               wE=self.wE, wEr=self.wEr, wAs=self.wAs, wG=self.wG, wmu=self.wmu,
-                              wc=self.wc, wkh=self.wkh)))
+                              wc=self.wc, wkh=self.wkh)),
+            flags=Bundle(dict(fail=self.fail, fail_count=self.fail_count,
+                              fail_step=self.fail_step, nl_overflow=self.nl.overflow,
+                              nl_overflow_need=self.nl.overflow_need)))
+        self.fdt = np.float32 if real == ti.f32 else np.float64  # x, v, f storage
+        self._loaded = False
+        self.load(x=x, r=r, T=T, mass=mass, inertia=inertia, heat_cap=heat_cap, mat=mat,
+                  pair=pair, wall=wall)
 
-        fdt = self.fdt = np.float32 if real == ti.f32 else np.float64  # x, v, f storage
+    def load(self, *, x, r, T, mass, inertia, heat_cap, mat, pair, wall) -> None:
+        """Set every field for a bed: particles (as in the constructor) at rest, walls at the
+        box, no contact history, no failure, no frozen network. A pooled engine (see
+        :func:`engine_for`) is reused this way for a new bed of the same shape, and behaves
+        exactly like a new one."""
+        n, D = self.n, self.dim
+        self.parallel = n >= (PARALLEL_MIN if D == 2 else PARALLEL_MIN_3D)
+        self.frozen_parallel = n >= FROZEN_PARALLEL_MIN
+        self.network = None  # frozen network (CSR) and its integrators, built by freeze()
         if n == 0:
             return
         setup = dict(r=r, m=mass, inv_m=1.0 / np.asarray(mass, np.float64),
@@ -229,9 +240,15 @@ class Engine:
         for name in ("E", "Er", "As", "G", "mu", "c", "kh"):
             setup["p" + name], setup["w" + name] = pair[name], wall[name]
         self.push("setup", setup)
-        self.push("particles", dict(x=np.asarray(x, fdt), T=T))
-        self.push("walls", dict(wall_pos=[0.0, width, 0.0, height] if D == 2 else
-                                [0.0, width, 0.0, self.depth, 0.0, height]))
+        zeros = {g: {k: 0 for k in self.io[g].names} for g in ("particles", "walls")}
+        self.push("particles", {**zeros["particles"], "x": np.asarray(x, self.fdt), "T": T})
+        walls = [0.0, self.width, 0.0, self.height] if D == 2 else \
+            [0.0, self.width, 0.0, self.depth, 0.0, self.height]
+        self.push("walls", {**zeros["walls"], "wall_pos": walls})
+        if self._loaded:  # a new engine's fields start at zero; a reused one's are cleared
+            for g in ("history", "flags"):
+                self.push(g, {k: 0 for k in self.io[g].names})
+        self._loaded = True
         self.nl.build(self.x, self.r)
 
     # ------------------------------------------------------------------ contact geometry
@@ -921,3 +938,65 @@ class Engine:
         if v == 0:
             return None
         return v // (self.n + 1), v % (self.n + 1), int(self.fail_step[None]) + 1
+
+
+# ---------------------------------------------------------------------- engine pool
+# Taichi compiles every kernel of an Engine for its own fields: some 20 kernels, about 1.5 s
+# of CPU per Simulation even with the offline cache. An Engine whose bed has gone (its
+# Simulation was garbage-collected) is kept here with its fields and compiled kernels, and the
+# next Simulation of the same shape and the same compile-time constants reuses it through
+# Engine.load. Fields are never freed by Taichi before a reset, so keeping them costs no
+# memory a new Engine would not take. runtime.reset() and re-initialisation empty the pool.
+_POOL: dict = {}    # key -> idle engines
+_BUSY: dict = {}    # key -> engines handed out and not yet released
+_ARRAYS = ("x", "r", "T", "mass", "inertia", "heat_cap", "mat", "pair", "wall")
+
+
+def _pool_key(kw: dict) -> tuple:
+    """Everything an Engine bakes into its fields' shapes and its kernels: the bed's size,
+    material count, the laws and every constant its kernels read, the neighbour grid."""
+    r = np.asarray(kw["r"], np.float64)
+    skin = float(kw["skin"])
+    cell = 2.0 * float(np.max(r)) + skin if len(r) else 1.0
+    rest = tuple(sorted((k, str(v) if k == "real" else repr(v))
+                        for k, v in kw.items() if k not in _ARRAYS))
+    return (len(r), np.asarray(kw["pair"]["E"]).shape, repr(cell)) + rest
+
+
+def engine_for(**kw) -> Engine:
+    """An Engine for these arguments (those of :class:`Engine`): an idle pooled one of the
+    same key, reloaded, or a new one. Hand it back with :func:`release_engine`."""
+    import gc
+
+    key = _pool_key(kw)
+    idle = _POOL.get(key)
+    if not idle and _BUSY.get(key):
+        gc.collect()  # Simulations kept only by reference cycles release their engines
+        idle = _POOL.get(key)
+    if idle:
+        e = idle.pop()
+        e.load(**{k: kw[k] for k in _ARRAYS})
+    else:
+        e = Engine(**kw)
+        e._pool_key = key
+    _BUSY[key] = _BUSY.get(key, 0) + 1
+    return e
+
+
+def release_engine(e: Engine, generation: int) -> None:
+    """Return an engine from :func:`engine_for` to the pool (its owner is gone). An engine
+    whose compile-time switches were changed by hand (always_rebuild) is not reused."""
+    from . import runtime
+
+    key = getattr(e, "_pool_key", None)
+    if key is None or generation != runtime.generation():
+        return  # Taichi was reset since: the fields are gone
+    _BUSY[key] = max(_BUSY.get(key, 1) - 1, 0)
+    if not e.always_rebuild:
+        _POOL.setdefault(key, []).append(e)
+
+
+def clear_pool() -> None:
+    """Forget every pooled engine (Taichi is being reset)."""
+    _POOL.clear()
+    _BUSY.clear()

@@ -15,7 +15,22 @@ import warnings
 
 ARCHES = ("cpu", "cuda", "vulkan", "gpu")
 
-_state: dict = {"arch": None, "threads": None}
+_state: dict = {"arch": None, "threads": None, "generation": 0}
+
+
+def generation() -> int:
+    """A counter bumped by every (re-)initialisation and reset: objects holding Taichi fields
+    can tell whether their fields still exist."""
+    return _state["generation"]
+
+
+def _forget_fields() -> None:
+    _state["generation"] += 1
+    import sys
+
+    eng = sys.modules.get("tpd_taichi.engine")
+    if eng is not None:
+        eng.clear_pool()
 
 
 def init(arch: str = "cpu", threads: int | None = None, offline_cache: bool = True,
@@ -47,6 +62,7 @@ def init(arch: str = "cpu", threads: int | None = None, offline_cache: bool = Tr
     if threads is not None:
         kwargs["cpu_max_num_threads"] = int(threads)
     _memoise_source_positions()
+    _forget_fields()
     with contextlib.redirect_stdout(io.StringIO()):  # ti.init prints its arch; we report it
         ti.init(**kwargs)
     real = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
@@ -99,6 +115,7 @@ def reset() -> None:
 
     if _state["arch"] is not None:
         ti.reset()
+    _forget_fields()
     _state.update(arch=None, threads=None, key=None)
 
 

@@ -123,8 +123,6 @@ class Simulation:
 
     # ------------------------------------------------------------------ building
     def _build(self, threads) -> None:
-        from .engine import Engine
-
         sc = self.scene
         bed = build_bed(sc)
         self.bed = bed
@@ -165,7 +163,7 @@ class Simulation:
         r_mean = float(bed.r.mean()) if n else 1.0
         skin = sc.neighbors["skin"] * r_mean
         try:
-            self.engine = self._engine(Engine, bed, pair, wall, skin)
+            self.engine = self._engine(bed, pair, wall, skin)
         except OverflowError as ex:
             raise SceneError([f"{sc.source}: neighbors.capacity: {ex}"]) from None
         self.n = n
@@ -178,20 +176,26 @@ class Simulation:
         if self.arch not in ("x64", "arm64"):  # a GPU: one thread per particle, never serial
             self.engine.parallel = self.engine.frozen_parallel = True
 
-    def _engine(self, Engine, bed, pair, wall, skin):
+    def _engine(self, bed, pair, wall, skin):
+        import weakref
+
         import taichi as ti
 
+        from .engine import engine_for, release_engine
+
         sc, c = self.scene, self.scene.contact
-        return Engine(x=bed.x, r=bed.r, T=bed.T, mass=self.mass, inertia=self.inertia,
-                      heat_cap=self.heat_capacity, mat=self.mat, pair=pair, wall=wall,
-                      width=bed.width, height=bed.height, depth=bed.depth, dim=self.dim,
-                      gravity=sc.gravity,
-                      friction=self.friction, normal=c["normal"],
-                      conductance=c["conductance"], length=sc.particles.length or 1.0,
-                      power_C=c["power_C"] or 0.0, power_N=c["power_N"] or 1.0,
-                      skin=skin, capacity=sc.neighbors["capacity"],
-                      max_overlap=c["max_overlap"],
-                      real=ti.f32 if sc.precision["mechanics"] == "f32" else ti.f64)
+        e = engine_for(x=bed.x, r=bed.r, T=bed.T, mass=self.mass, inertia=self.inertia,
+                       heat_cap=self.heat_capacity, mat=self.mat, pair=pair, wall=wall,
+                       width=bed.width, height=bed.height, depth=bed.depth, dim=self.dim,
+                       gravity=sc.gravity, friction=self.friction, normal=c["normal"],
+                       conductance=c["conductance"], length=sc.particles.length or 1.0,
+                       power_C=c["power_C"] or 0.0, power_N=c["power_N"] or 1.0,
+                       skin=skin, capacity=sc.neighbors["capacity"],
+                       max_overlap=c["max_overlap"],
+                       real=ti.f32 if sc.precision["mechanics"] == "f32" else ti.f64)
+        # the engine goes back to the pool (fields and compiled kernels kept) with this object
+        weakref.finalize(self, release_engine, e, runtime.generation())
+        return e
 
     def _set_bounds(self, T0) -> None:
         """Bounds of the maximum principle: no temperature may leave [min, max] of the initial

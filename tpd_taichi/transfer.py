@@ -117,8 +117,9 @@ class Bundle:
         return out
 
     def push(self, arrays: dict) -> None:
-        """Overwrite fields from NumPy arrays by name. Fields not named keep their values
-        (they are read back first), so a partial update costs one extra launch."""
+        """Overwrite fields from NumPy arrays (or scalars, which fill a field) by name. Fields
+        not named keep their values (they are read back first), so a partial update costs one
+        extra launch."""
         names = set(arrays)
         unknown = names - set(self.names)
         if unknown:
@@ -130,6 +131,8 @@ class Bundle:
             if name in arrays:
                 a = np.asarray(arrays[name])
                 want = shape + cshape
+                if a.ndim == 0:  # a scalar fills the field
+                    a = np.broadcast_to(a, want)
                 if a.shape != want:
                     raise ValueError(f"{name}: expected shape {want}, got {a.shape}")
                 buf[off:off + math.prod(shape) * ncomp] = a.reshape(-1)
