@@ -252,17 +252,61 @@ def _restitution_of(c: np.ndarray, h: float = 2e-3) -> np.ndarray:
     return out
 
 
+def _cache_file():
+    """The per-user cache of solved damping coefficients (JSON: repr(e) -> c), or None.
+    ``TPD_CACHE_DIR`` overrides the folder (default ``$XDG_CACHE_HOME/tpd_taichi`` or
+    ``~/.cache/tpd_taichi``); ``TPD_CACHE_DIR=off`` disables it."""
+    import os
+    from pathlib import Path
+
+    d = os.environ.get("TPD_CACHE_DIR")
+    if d == "off":
+        return None
+    if not d:
+        d = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "tpd_taichi"
+    return Path(d) / "damping_coefficient.json"
+
+
 @functools.lru_cache(maxsize=64)
 def damping_coefficient(e: float) -> float:
     """Dimensionless dashpot coefficient c that gives restitution e for the Hertz contact.
 
     Solves the contact ODE numerically (independent of impact speed and material, see module
-    docstring). e = 1 gives 0.
+    docstring). e = 1 gives 0. The solve costs about 0.5 s of CPU; its results are kept in a
+    per-user cache file (see :func:`_cache_file`) so that later processes read the same float
+    instead of solving again.
     """
     if not 0.0 < e <= 1.0:
         raise ValueError(f"restitution must be in (0, 1], got {e}")
     if e >= 1.0:
         return 0.0
+    import json
+    import os
+
+    path, key = _cache_file(), repr(float(e))
+    table: dict = {}
+    try:
+        table = json.loads(path.read_text()) if path is not None else {}
+        if isinstance(table.get(key), float):
+            return table[key]
+    except (OSError, ValueError, AttributeError):
+        table = {}
+    c = _solve_damping(e)
+    if path is not None:
+        try:  # written whole then renamed: concurrent processes never read half a file
+            path.parent.mkdir(parents=True, exist_ok=True)
+            table = table if isinstance(table, dict) else {}
+            table[key] = c
+            tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+            tmp.write_text(json.dumps(table))
+            os.replace(tmp, path)
+        except OSError:
+            pass  # a read-only home: solve again next time
+    return c
+
+
+def _solve_damping(e: float) -> float:
+    """The solve behind :func:`damping_coefficient` (0 < e < 1): bracket, then refine."""
     lo, hi = 0.0, 1.0
     while _restitution_of(np.array([hi]))[0] > e:
         lo, hi = hi, hi * 2.0

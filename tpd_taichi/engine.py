@@ -707,29 +707,76 @@ class Engine:
                     c += 1
             cnt[i] = c
 
+    @ti.func
+    def _put_t(self, arr: ti.template(), s: ti.template(), val):
+        """Entry s of a tangential column: a scalar in 2-D, 3 components in 3-D."""
+        if ti.static(self.dim == 2):
+            arr[s] = val
+        else:
+            for q in ti.static(range(3)):
+                arr[s + (q,)] = val[q]
+
     @ti.kernel
-    def _fill_network(self, off: ti.types.ndarray(), fj: ti.types.ndarray(),
-                      fH: ti.types.ndarray(), wH: ti.types.ndarray()):
+    def _list_contacts(self, off: ti.types.ndarray(), pj: ti.types.ndarray(),
+                       pfn: ti.types.ndarray(), pfd: ti.types.ndarray(),
+                       pft: ti.types.ndarray(), pxi: ti.types.ndarray(),
+                       pa: ti.types.ndarray(), pH: ti.types.ndarray(), pq: ti.types.ndarray(),
+                       wt: ti.types.ndarray(), wfn: ti.types.ndarray(),
+                       wfd: ti.types.ndarray(), wft: ti.types.ndarray(),
+                       wxi: ti.types.ndarray(), wa: ti.types.ndarray(),
+                       wH: ti.types.ndarray()):
+        # every touching pair in both directions, particle i's rows at off[i]..off[i+1] in
+        # its neighbour-list order (sorted by j); every wall at (i, w), wt = 1 if touching
         for i in range(self.n):
-            c = off[i]
+            s = off[i]
             xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
             ri, mi, ma = self.r[i], self.m[i], self.mat[i]
             for k in range(self.nl.count[i]):
                 j = self.nl.nbr[i, k]
                 d, dist2, rsum = self.touching(xi_, ri, j)
                 if dist2 < rsum * rsum:
-                    ct = self.pair_contact(ri, mi, ma, vi, wi, j, d, dist2, self.spring(i, k),
-                                           0.0, True)
-                    fj[c] = j
-                    fH[c] = ct.H
-                    c += 1
+                    sp = self.spring(i, k)
+                    c = self.pair_contact(ri, mi, ma, vi, wi, j, d, dist2, sp, 0.0, True)
+                    pj[s], pfn[s], pfd[s], pa[s], pH[s] = j, c.fe, c.fd, c.a, c.H
+                    self._put_t(pft, (s,), c.ft)
+                    self._put_t(pxi, (s,), sp)
+                    pq[s] = c.H * (self.T[j] - self.T[i])  # heat from j into i (W)
+                    s += 1
             for w in ti.static(range(self.nw)):
                 delta = ri - self.wall_gap(w, xi_)
-                h = 0.0
                 if delta > 0.0:
-                    h = self.wall_contact(w, ri, mi, ma, vi, wi, delta, self.wall_spring(i, w),
-                                          0.0, True).H
-                wH[i, w] = h
+                    sp = self.wall_spring(i, w)
+                    c = self.wall_contact(w, ri, mi, ma, vi, wi, delta, sp, 0.0, True)
+                    wt[i, w], wfn[i, w], wfd[i, w], wa[i, w], wH[i, w] = 1, c.fe, c.fd, c.a, c.H
+                    self._put_t(wft, (i, w), c.ft)
+                    self._put_t(wxi, (i, w), sp)
+
+    def _listing(self) -> dict:
+        """Run :meth:`_list_contacts` on the current neighbour list: NumPy columns of the
+        pair rows (off: CSR offsets, owner i, j, fn, fd, ft, xi, a, H, q) and the dense
+        (N, 2 dim) wall arrays (touch, fn, fd, ft, xi, a, H; zero where not touching)."""
+        n, nw, D = self.n, self.nw, self.dim
+        cnt = np.zeros(n, np.int32)
+        if n:
+            self._count_contacts(cnt)
+        off = np.zeros(n + 1, np.int32)
+        np.cumsum(cnt, out=off[1:])
+        m = max(int(off[-1]), 1)
+        tshape = (lambda *s: s + (3,)) if D == 3 else (lambda *s: s)
+        p = dict(j=np.zeros(m, np.int32), fn=np.zeros(m), fd=np.zeros(m),
+                 ft=np.zeros(tshape(m)), xi=np.zeros(tshape(m)), a=np.zeros(m),
+                 H=np.zeros(m), q=np.zeros(m))
+        w = dict(touch=np.zeros((n, nw), np.int32), fn=np.zeros((n, nw)),
+                 fd=np.zeros((n, nw)), ft=np.zeros(tshape(n, nw)), xi=np.zeros(tshape(n, nw)),
+                 a=np.zeros((n, nw)), H=np.zeros((n, nw)))
+        if n:
+            self._list_contacts(off, p["j"], p["fn"], p["fd"], p["ft"], p["xi"], p["a"],
+                                p["H"], p["q"], w["touch"], w["fn"], w["fd"], w["ft"],
+                                w["xi"], w["a"], w["H"])
+        k = int(off[-1])
+        p = {key: v[:k] for key, v in p.items()}
+        p["i"] = np.repeat(np.arange(n, dtype=np.int32), cnt)
+        return dict(off=off, pairs=p, walls=w)
 
     def freeze(self) -> dict:
         """Compile the touching pairs into a fixed network of conductances (CSR).
@@ -739,21 +786,17 @@ class Engine:
         """
         n = self.n
         self.nl.build(self.x, self.r)
-        cnt = np.zeros(n, np.int32)
-        self._count_contacts(cnt)
-        off = np.zeros(n + 1, np.int32)
-        np.cumsum(cnt, out=off[1:])
-        nnz = max(int(off[-1]), 1)
-        j, H = np.zeros(nnz, np.int32), np.zeros(nnz, np.float64)
-        wall_H = np.zeros((n, self.nw), np.float64)
-        self._fill_network(off, j, H, wall_H)
+        lst = self._listing()
+        off, j, H, wall_H = lst["off"], lst["pairs"]["j"], lst["pairs"]["H"], lst["walls"]["H"]
+        nnz = max(len(j), 1)
         fields = dict(off=ti.field(ti.i32, n + 1), j=ti.field(ti.i32, nnz),
                       H=ti.field(ti.f64, nnz), wall_H=ti.field(ti.f64, (n, self.nw)))
-        Bundle(fields).push(dict(off=off, j=j, H=H, wall_H=wall_H))
+        Bundle(fields).push(dict(off=off, j=np.resize(j, nnz), H=np.resize(H, nnz),
+                                 wall_H=wall_H))
         self.network = FrozenNetwork(self, fields["off"], fields["j"], fields["H"],
                                      fields["wall_H"], self.frozen_parallel, wall_H=wall_H)
         self.set_wall_heating(self.pull("walls")["wall_on"])
-        return dict(offsets=off, j=j[:off[-1]], H=H[:off[-1]], wall_H=wall_H)
+        return dict(offsets=off, j=j, H=H, wall_H=wall_H)
 
     def set_wall_heating(self, active) -> None:
         """Switch walls' heat flow on (active: 4 bools); updates the frozen wall sums."""
@@ -784,52 +827,6 @@ class Engine:
             e += 0.5 * self.m[i] * self.v[i].dot(self.v[i]) + 0.5 * w2 / self.inv_I[i]
         return e
 
-    @ti.func
-    def _put_t(self, arr: ti.template(), s, val):
-        """Row s of a tangential column: a scalar in 2-D, 3 components in 3-D."""
-        if ti.static(self.dim == 2):
-            arr[s] = val
-        else:
-            for q in ti.static(range(3)):
-                arr[s, q] = val[q]
-
-    @ti.kernel
-    def _contacts(self, cnt: ti.types.ndarray(), ci: ti.types.ndarray(),
-                  cj: ti.types.ndarray(), cfn: ti.types.ndarray(), cfd: ti.types.ndarray(),
-                  cft: ti.types.ndarray(), cxi: ti.types.ndarray(), ca: ti.types.ndarray(),
-                  cH: ti.types.ndarray(), cq: ti.types.ndarray()):
-        for i in range(self.n):
-            xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
-            ri, mi, ma = self.r[i], self.m[i], self.mat[i]
-            for k in range(self.nl.count[i]):
-                j = self.nl.nbr[i, k]
-                if j > i:
-                    d, dist2, rsum = self.touching(xi_, ri, j)
-                    if dist2 < rsum * rsum:
-                        sp = self.spring(i, k)
-                        c = self.pair_contact(ri, mi, ma, vi, wi, j, d, dist2, sp, 0.0, True)
-                        s = ti.atomic_add(cnt[0], 1)
-                        ci[s], cj[s], cfn[s], cfd[s] = i, j, c.fe, c.fd
-                        self._put_t(cft, s, c.ft)
-                        self._put_t(cxi, s, sp)
-                        ca[s], cH[s] = c.a, c.H
-                        cq[s] = c.H * (self.T[j] - self.T[i])  # heat from j into i (W)
-
-    def _collect(self, kernel, keys, cap: int) -> dict:
-        """Run a contact-listing kernel into NumPy columns and return its rows, sorted by its
-        first two keys. The first two keys are integer columns, the others f64 (ft and xi:
-        3-vectors in 3-D)."""
-        cnt = np.zeros(1, np.int32)
-        arrs = [np.empty(cap, np.int32) for _ in range(2)] + [
-            np.empty((cap, 3) if self.dim == 3 and k in ("ft", "xi") else cap, np.float64)
-            for k in keys[2:]]
-        if self.n:
-            kernel(cnt, *arrs)
-        m = int(cnt[0])
-        out = {k: a[:m] for k, a in zip(keys, arrs)}
-        order = np.lexsort((out[keys[1]], out[keys[0]]))
-        return {k: v[order] for k, v in out.items()}
-
     def contacts(self) -> dict:
         """Touching particle pairs, each once (i < j), sorted by (i, j).
 
@@ -845,28 +842,9 @@ class Engine:
         spring (a scalar or (M, 3), like ft); a (m): contact radius (line law: strip
         half-width); H (W/K); q (W, from j into i).
         """
-        return self._collect(self._contacts,
-                             ("i", "j", "fn", "fd", "ft", "xi", "a", "H", "q"),
-                             max(self.n * self.nl.capacity // 2 + 1, 1))
-
-    @ti.kernel
-    def _wall_contacts(self, cnt: ti.types.ndarray(), ci: ti.types.ndarray(),
-                       cw: ti.types.ndarray(), cfn: ti.types.ndarray(), cfd: ti.types.ndarray(),
-                       cft: ti.types.ndarray(), cxi: ti.types.ndarray(), ca: ti.types.ndarray(),
-                       cH: ti.types.ndarray()):
-        for i in range(self.n):
-            xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
-            ri, mi, ma = self.r[i], self.m[i], self.mat[i]
-            for w in ti.static(range(self.nw)):
-                delta = ri - self.wall_gap(w, xi_)
-                if delta > 0.0:
-                    sp = self.wall_spring(i, w)
-                    c = self.wall_contact(w, ri, mi, ma, vi, wi, delta, sp, 0.0, True)
-                    s = ti.atomic_add(cnt[0], 1)
-                    ci[s], cw[s], cfn[s], cfd[s] = i, w, c.fe, c.fd
-                    self._put_t(cft, s, c.ft)
-                    self._put_t(cxi, s, sp)
-                    ca[s], cH[s] = c.a, c.H
+        p = self._listing()["pairs"]
+        keep = p["j"] > p["i"]   # rows are sorted by (i, j) already
+        return {k: p[k][keep] for k in ("i", "j", "fn", "fd", "ft", "xi", "a", "H", "q")}
 
     def wall_contacts(self, wall_temperature: np.ndarray, wall_active: np.ndarray) -> dict:
         """Particle-wall contacts, sorted by (i, wall): i, wall (2-D: 0 left, 1 right, 2 bottom,
@@ -875,14 +853,13 @@ class Engine:
         2-D, a vector in 3-D), xi (m, spring), a (m, contact radius or line half-width),
         H (W/K), q (W, from the wall into the particle; 0 where the wall is insulated); the
         same definitions as :meth:`contacts`."""
-        out = self._collect(self._wall_contacts,
-                            ("i", "wall", "fn", "fd", "ft", "xi", "a", "H"),
-                            max(self.nw * self.n, 1))
-        out["i"], out["wall"] = out["i"].astype(np.int64), out["wall"].astype(np.int64)
-        T = self.pull("particles")["T"][out["i"]]
-        w = out["wall"]
-        out["q"] = np.where(np.asarray(wall_active, bool)[w],
-                            out["H"] * (np.asarray(wall_temperature, float)[w] - T), 0.0)
+        w = self._listing()["walls"]
+        i, wall = np.nonzero(w["touch"])  # row-major: sorted by (i, wall)
+        out = dict(i=i.astype(np.int64), wall=wall.astype(np.int64))
+        out.update({k: w[k][i, wall] for k in ("fn", "fd", "ft", "xi", "a", "H")})
+        T = self.pull("particles")["T"][i]
+        out["q"] = np.where(np.asarray(wall_active, bool)[wall],
+                            out["H"] * (np.asarray(wall_temperature, float)[wall] - T), 0.0)
         return out
 
     def _history_fields(self) -> dict:
