@@ -124,3 +124,8 @@ def hertz_F(delta, R, E):
 
 def harmonic_k(k1, k2):
     return 2.0 * k1 * k2 / (k1 + k2)
+
+
+def engine_of(sim):
+    """The engine behind a Simulation (only to tell whether two Simulations share one)."""
+    return sim.engine

@@ -136,3 +136,23 @@ def test_hertz_elastic_bounce_duration_constant():
             break
     assert t == pytest.approx(tc, rel=1e-4)
     assert tc == pytest.approx(3.2181, abs=2e-4)
+
+
+def test_damping_coefficient_cache_file_gives_the_solved_value(tmp_path, monkeypatch):
+    # the per-user cache returns exactly the solved float, survives a damaged file, and is
+    # not used when switched off
+    monkeypatch.setenv("TPD_CACHE_DIR", str(tmp_path))
+    contact.damping_coefficient.cache_clear()
+    c = contact.damping_coefficient(0.45)
+    f = tmp_path / "damping_coefficient.json"
+    assert f.exists() and c == contact._solve_damping(0.45)
+    contact.damping_coefficient.cache_clear()
+    assert contact.damping_coefficient(0.45) == c          # read back, bit for bit
+    f.write_text('{"0.45": "not a number"')                 # damaged: solved again
+    contact.damping_coefficient.cache_clear()
+    assert contact.damping_coefficient(0.45) == c
+    monkeypatch.setenv("TPD_CACHE_DIR", "off")
+    f.unlink()
+    contact.damping_coefficient.cache_clear()
+    assert contact.damping_coefficient(0.45) == c and not f.exists()
+    contact.damping_coefficient.cache_clear()
