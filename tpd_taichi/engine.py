@@ -39,11 +39,6 @@ from .neighbors import NeighborList
 from .thermal import FrozenNetwork
 from .transfer import Bundle
 
-def wall_normal(dim: int, w: int) -> tuple:
-    """Inward unit normal of wall w of a box in dim dimensions (wall 2a: +e_a, 2a + 1: -e_a)."""
-    n = [0.0] * dim
-    n[w // 2] = 1.0 if w % 2 == 0 else -1.0
-    return tuple(n)
 # A parallel Taichi launch costs about 100 us on the 2-core CI machine (thread wake-up), more
 # than a whole serial step of a 20k bed's frozen heat pass; measured in bench/throughput.py.
 # Beds below these sizes run many steps per launch in one serial loop, larger ones one parallel
@@ -253,14 +248,37 @@ class Engine:
 
     # ------------------------------------------------------------------ contact geometry
     @ti.func
-    def wall_gap(self, w: ti.template(), p):
-        """Distance (m) from the centre p to wall w along the wall's inward normal."""
+    def wall_gap(self, w, p):
+        """Distance (m) from the centre p to wall w along the wall's inward normal (wall 2a:
+        the low side of axis a, 2a + 1: the high side). w may be a run-time index: the walls
+        are looped over, not unrolled, which keeps the kernels small to compile."""
+        pa = self.wall_axis_component(w, p)
         g = 0.0
-        if ti.static(w % 2 == 0):
-            g = p[w // 2] - self.wall_pos[w]
+        if w % 2 == 0:
+            g = pa - self.wall_pos[w]
         else:
-            g = self.wall_pos[w] - p[w // 2]
+            g = self.wall_pos[w] - pa
         return g
+
+    @ti.func
+    def wall_axis_component(self, w, p):
+        """p's component along wall w's axis (w // 2)."""
+        a = w // 2
+        pa = p[0]
+        for b in ti.static(range(1, self.dim)):
+            if a == b:
+                pa = p[b]
+        return pa
+
+    @ti.func
+    def wall_nrm(self, w):
+        """Inward unit normal of wall w of the box: wall 2a is +e_a, wall 2a + 1 is -e_a."""
+        nrm = ti.Vector([0.0] * self.dim)
+        sgn = 1.0 if w % 2 == 0 else -1.0
+        for b in ti.static(range(self.dim)):
+            if w // 2 == b:
+                nrm[b] = sgn
+        return nrm
 
     # ------------------------------------------------------------------ contact laws
     @ti.func
@@ -327,14 +345,14 @@ class Engine:
         return sz, self.conductance(sz, self.pkh[ma, mb], fe, ri, rj, reff, er)
 
     @ti.func
-    def wall_law(self, w: ti.template(), ri, ma, delta):
+    def wall_law(self, w, ri, ma, delta):
         """(a_geo m, elastic force N, stiffness N/m) of particle-wall contact (R* = r_i)."""
         a_geo = ti.sqrt(ri * delta)
         fe, kn = self.elastic(delta, a_geo, self.wE[w, ma], 4.0 * ri)
         return a_geo, fe, kn
 
     @ti.func
-    def wall_heat(self, w: ti.template(), ri, ma, a_geo, fe):
+    def wall_heat(self, w, ri, ma, a_geo, fe):
         """(contact size m, H W/K) of a particle-wall contact: the pair law with R_j = R_i."""
         er = self.wEr[w, ma]
         sz = self.size(a_geo, self.wAs[w, ma], fe, ri, er)
@@ -359,7 +377,7 @@ class Engine:
         return zero_tangent(self.dim)
 
     @ti.func
-    def wall_spring(self, i, w: ti.template()):
+    def wall_spring(self, i, w):
         """Tangential spring (m) of particle i against wall w (0 without friction)."""
         s = self.zero_t()
         if ti.static(self.friction):
@@ -417,14 +435,13 @@ class Engine:
                             H=h)
 
     @ti.func
-    def wall_contact(self, w: ti.template(), ri, mi, ma, vi, wi, delta, spring, dt,
-                     heat: ti.template()):
+    def wall_contact(self, w, ri, mi, ma, vi, wi, delta, spring, dt, heat: ti.template()):
         """The wall twin of :meth:`pair_contact` for particle i touching wall w with overlap
         delta = r_i - gap > 0 (m): the same laws with R* = r_i and m* = m_i; the wall moves
         with the piston speed when it is the top wall."""
-        nrm = ti.Vector(ti.static(wall_normal(self.dim, w)))
+        nrm = self.wall_nrm(w)
         vw = ti.Vector([0.0] * self.dim)
-        if ti.static(w == self.top):
+        if w == self.top:
             vw = ti.Vector([0.0] * (self.dim - 1) + [self.v_top[None]])
         a_geo, fe, kn = self.wall_law(w, ri, ma, delta)
         vrel = vi - vw
@@ -556,6 +573,37 @@ class Engine:
             return c.n.cross(c.ft)
 
     @ti.func
+    def _wall_term(self, i, w, xi_, ri, mi, ma, vi, wi, Ti, dt, F, tq, q, heat: ti.template()):
+        """Wall w's contribution to particle i in the force pass: returns F (N), tq (N m) and
+        q (W) with it added; records the wall's force, heat, piston sums and spring."""
+        delta = ri - self.wall_gap(w, xi_)
+        if delta > 0.0:
+            # walls are few and touched by few particles: their float atomics are cheap
+            c = self.wall_contact(w, ri, mi, ma, vi, wi, delta, self.wall_spring(i, w), dt,
+                                  heat)
+            Fw = c.fn * c.n
+            if ti.static(self.friction):
+                self.xi_w[i, w] = c.xi
+                Fw += self.tangent_force(c)
+                tq -= ri * self.lever(c)
+            F += Fw
+            self.wall_force[w] += Fw
+            if w == self.top:
+                self.piston_fe[None] += c.fe
+                self.piston_dsum[None] += delta
+                self.piston_cnt[None] += 1
+            if ti.static(heat):
+                if self.wall_on[w]:
+                    qw = c.H * (self.wall_T[w] - Ti)
+                    q += qw
+                    self.wall_q[w] += qw
+            if delta > self.max_overlap * ri:
+                self.flag(FAIL_OVERLAP, i)
+        elif ti.static(self.friction):
+            self.xi_w[i, w] = self.zero_t()
+        return F, tq, q
+
+    @ti.func
     def interact(self, dt, heat: ti.template()):
         for w in ti.static(range(self.nw)):
             self.wall_force[w] = ti.Vector([0.0] * self.dim)
@@ -588,32 +636,14 @@ class Engine:
                         self.flag(FAIL_OVERLAP, i)
                 elif ti.static(self.friction):
                     self.nl.xi[i, k] = self.zero_t()
-            for w in ti.static(range(self.nw)):
-                delta = ri - self.wall_gap(w, xi_)
-                if delta > 0.0:
-                    # walls are few and touched by few particles: their float atomics are cheap
-                    c = self.wall_contact(w, ri, mi, ma, vi, wi, delta, self.wall_spring(i, w), dt,
-                                          heat)
-                    Fw = c.fn * c.n
-                    if ti.static(self.friction):
-                        self.xi_w[i, w] = c.xi
-                        Fw += self.tangent_force(c)
-                        tq -= ri * self.lever(c)
-                    F += Fw
-                    self.wall_force[w] += Fw
-                    if ti.static(w == self.top):
-                        self.piston_fe[None] += c.fe
-                        self.piston_dsum[None] += delta
-                        self.piston_cnt[None] += 1
-                    if ti.static(heat):
-                        if self.wall_on[w]:
-                            qw = c.H * (self.wall_T[w] - Ti)
-                            q += qw
-                            self.wall_q[w] += qw
-                    if delta > self.max_overlap * ri:
-                        self.flag(FAIL_OVERLAP, i)
-                elif ti.static(self.friction):
-                    self.xi_w[i, w] = self.zero_t()
+            if ti.static(self.dim == 2):  # unrolled: the arithmetic of the shipped 2-D results
+                for w in ti.static(range(self.nw)):
+                    F, tq, q = self._wall_term(i, w, xi_, ri, mi, ma, vi, wi, Ti, dt, F, tq, q,
+                                               heat)
+            else:  # a run-time loop over the six walls: the 3-D kernels compile 30 % faster
+                for w in range(self.nw):
+                    F, tq, q = self._wall_term(i, w, xi_, ri, mi, ma, vi, wi, Ti, dt, F, tq, q,
+                                               heat)
             self.f[i] = ti.cast(F, self.real)
             self.tau[i] = ti.cast(tq, self.real)
             if ti.static(heat):
@@ -742,14 +772,24 @@ class Engine:
                     self._put_t(pxi, (s,), sp)
                     pq[s] = c.H * (self.T[j] - self.T[i])  # heat from j into i (W)
                     s += 1
-            for w in ti.static(range(self.nw)):
-                delta = ri - self.wall_gap(w, xi_)
-                if delta > 0.0:
-                    sp = self.wall_spring(i, w)
-                    c = self.wall_contact(w, ri, mi, ma, vi, wi, delta, sp, 0.0, True)
-                    wt[i, w], wfn[i, w], wfd[i, w], wa[i, w], wH[i, w] = 1, c.fe, c.fd, c.a, c.H
-                    self._put_t(wft, (i, w), c.ft)
-                    self._put_t(wxi, (i, w), sp)
+            if ti.static(self.dim == 2):  # the walls as in the force pass (interact)
+                for w in ti.static(range(self.nw)):
+                    self._list_wall(i, w, xi_, ri, mi, ma, vi, wi, wt, wfn, wfd, wft, wxi, wa, wH)
+            else:
+                for w in range(self.nw):
+                    self._list_wall(i, w, xi_, ri, mi, ma, vi, wi, wt, wfn, wfd, wft, wxi, wa, wH)
+
+    @ti.func
+    def _list_wall(self, i, w, xi_, ri, mi, ma, vi, wi, wt: ti.template(), wfn: ti.template(),
+                   wfd: ti.template(), wft: ti.template(), wxi: ti.template(), wa: ti.template(),
+                   wH: ti.template()):
+        delta = ri - self.wall_gap(w, xi_)
+        if delta > 0.0:
+            sp = self.wall_spring(i, w)
+            c = self.wall_contact(w, ri, mi, ma, vi, wi, delta, sp, 0.0, True)
+            wt[i, w], wfn[i, w], wfd[i, w], wa[i, w], wH[i, w] = 1, c.fe, c.fd, c.a, c.H
+            self._put_t(wft, (i, w), c.ft)
+            self._put_t(wxi, (i, w), sp)
 
     def _listing(self) -> dict:
         """Run :meth:`_list_contacts` on the current neighbour list: NumPy columns of the
