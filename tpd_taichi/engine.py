@@ -651,19 +651,26 @@ class Engine:
 
     @ti.kernel
     def _steps_serial(self, dt: ti.f64, nsteps: ti.i32, heat: ti.template()) -> ti.i32:
-        # small beds: one launch runs many steps (the loops are serial inside the while)
-        self.drift(dt)
+        # small beds: one launch runs many steps (the loops are serial inside the while);
+        # nsteps < 0 is the force pass alone (prime), so that no second kernel compiles it
         s = 0
-        while s < nsteps and self.fail[None] == 0 and self.nl.overflow[None] == 0:
-            if ti.static(self.always_rebuild):
-                self.nl.rebuild[None] = 1
-            if self.nl.rebuild[None]:
-                self.nl.update(self.x, self.r)
+        todo = nsteps
+        if nsteps < 0:
+            todo = 1
+        else:
+            self.drift(dt)
+        while s < todo and self.fail[None] == 0 and self.nl.overflow[None] == 0:
+            if nsteps >= 0:
+                if ti.static(self.always_rebuild):
+                    self.nl.rebuild[None] = 1
+                if self.nl.rebuild[None]:
+                    self.nl.update(self.x, self.r)
             self.interact(dt, heat)
-            if s < nsteps - 1:
-                self.kick_drift(dt, heat)
-            else:
-                self.kick(dt, heat)
+            if nsteps >= 0:
+                if s < nsteps - 1:
+                    self.kick_drift(dt, heat)
+                else:
+                    self.kick(dt, heat)
             s += 1
         return s
 
@@ -714,7 +721,10 @@ class Engine:
         """Compute forces for the current state before stepping (dt is not used: a zero step
         leaves the tangential springs as they are)."""
         self.nl.build(self.x, self.r)
-        self._interact_kernel(0.0, heat)
+        if self.parallel:
+            self._interact_kernel(0.0, heat)
+        else:
+            self._steps_serial(0.0, -1, heat)
 
     @ti.kernel
     def reset_history(self):
