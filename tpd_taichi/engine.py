@@ -1002,7 +1002,11 @@ def engine_for(**kw) -> Engine:
         idle = _POOL.get(key)
     if idle:
         e = idle.pop()
-        e.load(**{k: kw[k] for k in _ARRAYS})
+        try:
+            e.load(**{k: kw[k] for k in _ARRAYS})
+        except BaseException:  # e.g. a neighbour-list overflow: the next load resets it all
+            idle.append(e)
+            raise
     else:
         e = Engine(**kw)
         e._pool_key = key

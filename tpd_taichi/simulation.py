@@ -94,6 +94,12 @@ class Simulation:
 
     Raises:
         SceneError: the scene cannot be built (packing, time step above its stability limit).
+
+    Start-up: Taichi compiles the engine's kernels for its own fields (about 1-2 s of CPU).
+    When a Simulation is garbage-collected its engine (fields and compiled kernels) is kept,
+    and the next Simulation in the process with the same bed size, laws, box and constants
+    reuses it, reset field by field (scripted sweeps and test suites start in a fraction of
+    the time). Two live Simulations never share an engine.
     """
 
     def __init__(self, scene: Scene, arch: str = "cpu", threads: int | None = None,
