@@ -37,16 +37,22 @@ def _run(d):
     return sim, _result(sim)
 
 
+def _first(d):
+    """Run d once and drop the Simulation: its engine is left idle in the pool."""
+    sim, first = _run(d)
+    eng = engine_of(sim)
+    del sim
+    gc.collect()
+    return first, eng
+
+
 def _same(a, b):
     return all(np.array_equal(a[k], b[k]) for k in a)
 
 
 def test_a_reused_engine_gives_the_result_of_a_new_one():
     d = _scene()
-    sim, first = _run(d)
-    eng = engine_of(sim)
-    del sim
-    gc.collect()
+    first, eng = _first(d)
     # same shape, other state: a heavier load, hotter wall, longer heat
     other = _scene(**{"walls.top.load_kg": 5.0, "walls.bottom.temperature": 400.0})
     other["stages"][2]["duration"] = 0.004
@@ -62,10 +68,7 @@ def test_a_reused_engine_gives_the_result_of_a_new_one():
 
 def test_an_engine_reused_after_a_failure_runs_clean():
     d = _scene()
-    sim, first = _run(d)
-    eng = engine_of(sim)
-    del sim
-    gc.collect()
+    first, eng = _first(d)
     bad = _scene()
     bad["time"] = {"dt_mech": 3e-5, "force": True}  # about 50 Rayleigh times: blows up
     sim2 = simulation(bad)
