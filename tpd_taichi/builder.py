@@ -15,6 +15,7 @@ file against the free space of the output folder. A random fill denser than
 from __future__ import annotations
 
 import csv
+import itertools
 import math
 import os
 import shutil
@@ -487,6 +488,58 @@ def _fcc_square(scene: Scene, rng) -> Bed:
 RSA_MAX_FRACTION_3D = 0.35  # random sequential addition of spheres jams near 0.38
 
 
+def _rsa(r, widths, fh: float, rng) -> tuple[np.ndarray, int]:
+    """Random sequential addition (Widom 1966) of non-overlapping disks or spheres of radii r
+    (m) into [0, widths...] x [0, fh] (the vertical last), in the order of r: candidate centres
+    are drawn uniformly and the first that overlaps no placed particle is kept. Candidates are
+    drawn and tested in batches (a cell grid of edge 2 r_max, tested with NumPy), the batch
+    growing while a particle finds no room; at most 200 n + 1000 candidates in all. Returns
+    (positions (n, dim) m, how many were placed)."""
+    n, d = len(r), len(widths) + 1
+    r = np.asarray(r, np.float64)
+    cs = 2.0 * float(r.max())
+    nc = np.array([max(int(w / cs), 1) for w in (*widths, fh)])
+    stride = np.cumprod(np.concatenate(([1], nc[:-1])))
+    cap = 4
+    members = np.full((int(np.prod(nc)), cap), -1, np.int64)  # particle ids per cell
+    fill = np.zeros(len(members), np.int64)
+    offs = np.array(list(itertools.product((-1, 0, 1), repeat=d)))      # (3^d, d)
+    x = np.zeros((n + 1, d))       # row n: a far-away dummy for empty member slots
+    x[n] = np.inf
+    lo = np.zeros(d)
+    placed, drawn, budget, batch = 0, 0, 200 * n + 1000, 8
+    while placed < n and drawn < budget:
+        ri = r[placed]
+        k = int(min(batch, budget - drawn))
+        hi = np.array([w - ri for w in widths] + [max(fh - ri, ri)])
+        lo[:] = ri
+        c = lo + (hi - lo) * rng.random((k, d))                         # (k, d)
+        drawn += k
+        cell = np.minimum((c / cs).astype(np.int64), nc - 1)
+        nb = cell[:, None, :] + offs[None, :, :]                         # (k, 3^d, d)
+        inside = np.all((nb >= 0) & (nb < nc), axis=2)
+        ids = np.where(inside, (nb * stride).sum(axis=2), 0)
+        m = np.where(inside[:, :, None], members[ids], -1).reshape(k, -1)  # (k, 3^d cap)
+        m = np.where(m < 0, n, m)
+        dx = x[m] - c[:, None, :]
+        rs = ri + np.where(m < n, r[np.minimum(m, n - 1)], 0.0)
+        free = ~np.any(np.einsum("kmd,kmd->km", dx, dx) < rs * rs, axis=1)
+        if not free.any():
+            batch = min(2 * batch, 1024)
+            continue
+        q = int(np.argmax(free))
+        drawn -= k - q - 1          # the candidates after the kept one were not needed
+        x[placed] = c[q]
+        cid = int((cell[q] * stride).sum())
+        if fill[cid] == members.shape[1]:
+            members = np.concatenate([members, np.full_like(members, -1)], axis=1)
+        members[cid, fill[cid]] = placed
+        fill[cid] += 1
+        placed += 1
+        batch = int(min(max(8, 2 * (q + 1)), 1024))  # about twice what this one needed
+    return x[:n].copy(), placed
+
+
 def _random_fill_3d(scene: Scene, rng) -> Bed:
     """Random sequential addition of non-overlapping spheres into
     [0, W] x [0, D] x [0, fill_height]."""
@@ -505,30 +558,7 @@ def _random_fill_3d(scene: Scene, rng) -> Bed:
                           f"{W:.4g} x {D:.4g} x {fh:.4g} m; expected <= {RSA_MAX_FRACTION_3D}: "
                           "random sequential addition jams near 0.38 in 3-D, so use fewer "
                           "particles, a larger box or fill_height, or kind = 'fcc'"])
-    cs = 2.0 * float(r.max())
-    nc = (max(int(W / cs), 1), max(int(D / cs), 1), max(int(fh / cs), 1))
-    grid: dict[tuple, list[int]] = {}
-    x = np.zeros((n, 3))
-    placed, attempts, max_attempts = 0, 0, 200 * n + 1000
-    offs = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)]
-    while placed < n and attempts < max_attempts:
-        attempts += 1
-        ri = r[placed]
-        c = np.array([rng.uniform(ri, W - ri), rng.uniform(ri, D - ri),
-                      rng.uniform(ri, max(fh - ri, ri))])
-        cell = tuple(min(int(c[a] / cs), nc[a] - 1) for a in range(3))
-        ok = True
-        for o in offs:
-            for jj in grid.get((cell[0] + o[0], cell[1] + o[1], cell[2] + o[2]), ()):
-                if np.sum((x[jj] - c) ** 2) < (ri + r[jj]) ** 2:
-                    ok = False
-                    break
-            if not ok:
-                break
-        if ok:
-            x[placed] = c
-            grid.setdefault(cell, []).append(placed)
-            placed += 1
+    x, placed = _rsa(r, (W, D), fh, rng)
     if placed < n:
         raise SceneError([f"{scene.source}: particles.generate.count: could only place {placed} of "
                           f"{n} spheres in {W:g} x {D:g} x {fh:g} m; enlarge the box or fill_height"])
@@ -553,34 +583,7 @@ def _random_fill(scene: Scene, rng) -> Bed:
                           f"expected <= {RSA_MAX_FRACTION}: random sequential addition jams "
                           "near 0.547 in 2-D, so use fewer particles, a larger box.width or "
                           "fill_height, or kind = 'hex'"])
-    r_max = float(r.max())
-    cs = 2.0 * r_max
-    ncx, ncy = max(int(W / cs), 1), max(int(fh / cs), 1)
-    grid: dict[tuple[int, int], list[int]] = {}
-    x = np.zeros((n, 2))
-    placed = 0
-    attempts = 0
-    max_attempts = 200 * n + 1000
-    while placed < n and attempts < max_attempts:
-        attempts += 1
-        ri = r[placed]
-        c = np.array([rng.uniform(ri, W - ri), rng.uniform(ri, max(fh - ri, ri))])
-        cx, cy = min(int(c[0] / cs), ncx - 1), min(int(c[1] / cs), ncy - 1)
-        ok = True
-        for ox in (-1, 0, 1):
-            for oy in (-1, 0, 1):
-                for j in grid.get((cx + ox, cy + oy), ()):
-                    if np.sum((x[j] - c) ** 2) < (ri + r[j]) ** 2:
-                        ok = False
-                        break
-                if not ok:
-                    break
-            if not ok:
-                break
-        if ok:
-            x[placed] = c
-            grid.setdefault((cx, cy), []).append(placed)
-            placed += 1
+    x, placed = _rsa(r, (W,), fh, rng)
     if placed < n:
         raise SceneError([f"{scene.source}: particles.generate.count: could only place {placed} of "
                           f"{n} particles in {W:g} x {fh:g} m; enlarge the box or fill_height"])
