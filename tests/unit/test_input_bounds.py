@@ -221,3 +221,30 @@ def test_near_miss_key_keeps_its_units(tmp_path):
     probs = _problems(load_scene, _write(tmp_path, d))
     _one(probs, "walls.top.load_KG", "unknown key", "did you mean 'load_kg'?")
     _one(probs, "materials.steel.youngs_Modulus", "unknown key", "did you mean 'youngs_modulus'?")
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_random_fill_places_every_particle_without_overlap(dim):
+    # random sequential addition near its limit: checked pair by pair (brute force), inside
+    # the fill region, and the same bed again for the same seed
+    from tpd_taichi.neighbors import brute_force_pairs
+
+    over = {"particles.generate": {"kind": "random", "count": 70 if dim == 2 else 200,
+                                   "fill_height": 0.03},
+            "particles.radius_spread": 0.2, "box": {"width": 0.05, "height": 0.05}}
+    if dim == 3:
+        over.update({"dimension": 3, "box": {"width": 0.02, "depth": 0.02, "height": 0.05}})
+    d = make_scene(over)
+    if dim == 3:
+        d["particles"].pop("length", None)
+    sc = Scene.from_dict(d)
+    bed = build_bed(sc)
+    assert bed.x.shape == (len(bed.r), dim) and len(bed.r) == over["particles.generate"]["count"]
+    i, j = brute_force_pairs(bed.x, bed.r, 0.0)
+    assert len(i) == 0, "overlapping particles"
+    assert np.all(bed.x - bed.r[:, None] >= 0.0)
+    sides = [sc.box["width"]] + ([sc.box["depth"]] if dim == 3 else [])
+    assert np.all(bed.x[:, :-1] + bed.r[:, None] <= np.array(sides))
+    assert np.all(bed.x[:, -1] + bed.r <= 0.03 + 1e-15)
+    again = build_bed(Scene.from_dict(d))
+    assert np.array_equal(again.x, bed.x)
