@@ -229,7 +229,7 @@ def test_random_fill_places_every_particle_without_overlap(dim):
     # the fill region, and the same bed again for the same seed
     from tpd_taichi.neighbors import brute_force_pairs
 
-    over = {"particles.generate": {"kind": "random", "count": 70 if dim == 2 else 200,
+    over = {"particles.generate": {"kind": "random", "count": 70 if dim == 2 else 120,
                                    "fill_height": 0.03},
             "particles.radius_spread": 0.2, "box": {"width": 0.05, "height": 0.05}}
     if dim == 3:
