@@ -5,12 +5,15 @@ by its own weight), with 1 and 2 CPU threads, it measures:
 
 * coupled: full DEM (Hertz + Mindlin friction + walls) with heat conduction every step;
 * frozen: the frozen-network heat stage (temperatures only);
-* the first-step JIT time with a cold and with a warm Taichi offline cache.
+* the first-step JIT time with a cold and with a warm Taichi offline cache;
+* the peak resident memory per particle (the whole process, so small beds carry Taichi's and
+  Python's fixed ~0.3 GB) and the coupled cost per particle-step in ns.
 
 Each configuration runs in its own process (Taichi's thread count is fixed at init). Usage:
 
     python bench/throughput.py                 # the full table (several minutes)
     python bench/throughput.py --sizes 20000 --threads 2
+    python bench/throughput.py --sizes 20000 100000 1000000   # the scale study (issue 12)
 """
 
 from __future__ import annotations
@@ -70,10 +73,13 @@ def worker(n: int, threads: int, mode: str, steps: int, frozen_steps: int) -> di
     t_frozen = time.perf_counter() - t0
     label = ("par" if e.parallel else "ser") + "/" + ("par" if e.frozen_parallel else "ser") \
         + ("+cells" if e.always_rebuild else "")
+    import resource
+
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024.0  # bytes (Linux: KiB)
     return dict(n=sim.n, threads=threads, mode=label,
                 build_s=t_build, first_step_s=t_jit,
                 coupled=sim.n * steps / t_coupled, frozen=sim.n * frozen_steps / t_frozen,
-                rebuilds=e.nl.builds)
+                rebuilds=e.nl.builds, peak_rss_per_particle=rss / sim.n)
 
 
 def run_worker(args, cache_dir: str | None) -> dict:
@@ -101,7 +107,8 @@ def main() -> None:
         print(json.dumps(worker(int(n), int(threads), mode, int(steps), int(fsteps))))
         return
     print(f"{'N':>7} {'thr':>3} {'mode':>15} {'coupled p-steps/s':>18} {'frozen p-steps/s':>17} "
-          f"{'JIT cold s':>10} {'JIT warm s':>10}")
+          f"{'JIT cold s':>10} {'JIT warm s':>10} {'peak RSS B/particle':>19} "
+          f"{'ns/particle-step':>16}")
     for n in a.sizes:
         steps = max(int(2e7 / n), 100)
         fsteps = max(int(2e8 / n), 160)
@@ -112,7 +119,8 @@ def main() -> None:
                 warm = run_worker(args, cache)   # same cache: loads compiled kernels
             print(f"{warm['n']:>7} {thr:>3} {warm['mode']:>15} {warm['coupled']:>18.3g} "
                   f"{warm['frozen']:>17.3g} {cold['first_step_s']:>10.2f} "
-                  f"{warm['first_step_s']:>10.2f}", flush=True)
+                  f"{warm['first_step_s']:>10.2f} {warm['peak_rss_per_particle']:>19.0f} "
+                  f"{1e9 / warm['coupled']:>16.1f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -250,8 +250,8 @@ class Engine:
     @ti.func
     def wall_gap(self, w, p):
         """Distance (m) from the centre p to wall w along the wall's inward normal (wall 2a:
-        the low side of axis a, 2a + 1: the high side). w may be a run-time index: the walls
-        are looped over, not unrolled, which keeps the kernels small to compile."""
+        the low side of axis a, 2a + 1: the high side). w may be a run-time index (3-D loops
+        over its walls, which keeps its kernels quicker to compile) or a static one (2-D)."""
         pa = self.wall_axis_component(w, p)
         g = 0.0
         if w % 2 == 0:

@@ -320,14 +320,14 @@ class Simulation:
         top), position (m, along each wall's axis), force on the bed (2 dim, dim) N, temperature (K, NaN when insulated), active (bool), heat_flow (W into the bed),
         heat_energy (J since the start)."""
         e = self.engine
-        w = e.pull("walls")
-        T = w["wall_T"]
+        st = e.pull("walls")
+        T = st["wall_T"]
         insulated = np.array([self.scene.walls[w].thermal == "insulated" for w in self.wall_names])
         T[insulated] = np.nan
-        return dict(names=self.wall_names, position=w["wall_pos"], force=w["wall_force"],
-                    temperature=T, active=w["wall_on"].astype(bool),
-                    heat_flow=e.frozen_wall_flow() if self._mode == ("frozen",) else w["wall_q"],
-                    heat_energy=w["wall_energy"])
+        return dict(names=self.wall_names, position=st["wall_pos"], force=st["wall_force"],
+                    temperature=T, active=st["wall_on"].astype(bool),
+                    heat_flow=e.frozen_wall_flow() if self._mode == ("frozen",) else st["wall_q"],
+                    heat_energy=st["wall_energy"])
 
     def heat_stored(self) -> float:
         """Sum of C_i T_i (J), summed exactly (math.fsum) in f64."""
