@@ -269,15 +269,25 @@ STAGE_KEYS = {
                       "explicit (the paper's; constant step <= its stability limit), rkl2 = "
                       "stabilised explicit super-time-stepping (second order, stages adapt to the "
                       "step), implicit_euler / crank_nicolson = implicit, solved by conjugate "
-                      "gradients (any step); see docs/speed-accuracy.md", "euler",
-                      choices=("euler", "rkl2", "implicit_euler", "crank_nicolson")),
+                      "gradients (any step), exponential = exact in time at every output "
+                      "(frames, switch-ons, the end, dt_max points): shift-and-invert Krylov "
+                      "for the matrix exponential on one sparse factorisation (Moret & Novati, "
+                      "BIT 44:595, 2004, doi:10.1023/B:BITN.0000046805.27551.3b); see "
+                      "docs/speed-accuracy.md", "euler",
+                      choices=("euler", "rkl2", "implicit_euler", "crank_nicolson",
+                               "exponential")),
     "dt_growth": _f("heat, rkl2 / implicit: each step is dt_growth times the previous one, "
                     "starting from time.dt_heat, up to dt_max (diffusion from a step slows "
                     "down, so steps can grow); 1 = constant steps", 1.2, "-", ge=1, le=10),
     "dt_max": _f("heat, rkl2 / implicit: largest step (default: no cap but the frame and stage "
-                 "times)", None, "s", gt=0),
+                 "times); exponential: output points at most this far apart between the "
+                 "frames (a finer time series; no effect on accuracy)", None, "s", gt=0),
     "cg_tolerance": _f("heat, implicit: conjugate-gradient stop, relative preconditioned "
                        "residual", 1e-8, "-", gt=0, le=0.01),
+    "krylov_tolerance": _f("heat, exponential: Krylov stop, relative change of T(t) - T(t0) "
+                           "and of its time integral (heat-capacity-weighted 2-norm) between "
+                           "successive dimensions, at every output time", 1e-8, "-", gt=0,
+                           le=0.01),
     "cg_max_iterations": Key("int", "heat, implicit: iteration cap per step (reaching it is a "
                              "SimulationError)", 5000, ge=1),
     "frames": Key("int", "frames written over the stage (evenly spaced; the stage end is "
@@ -401,6 +411,7 @@ class Stage:
     dt_growth: float
     dt_max: float | None
     cg_tolerance: float
+    krylov_tolerance: float
     cg_max_iterations: int
     frames: int
     series_every: int

@@ -432,7 +432,10 @@ class Simulation:
                     T_bounds=list(self.T_bounds),
                     frozen_passes=int(self.engine.network.passes[None])
                     if self.engine.network is not None else None)
-        self._writer.checkpoint(self.engine.get_state(), meta)
+        state = self.engine.get_state()
+        if progress is not None and getattr(self, "_heat_arrays", None):
+            state.update(self._heat_arrays)  # the exponential window's start (resume rebuilds it)
+        self._writer.checkpoint(state, meta)
 
     @classmethod
     def resume(cls, path: str | Path, output: str | Path | None = None, force: bool = False,
@@ -497,6 +500,7 @@ class Simulation:
         self._mode = tuple(m) if isinstance(m, list) else m
         self.T_bounds = tuple(meta["T_bounds"])
         self._frozen_passes = meta.get("frozen_passes")
+        self._resume_arrays = {k: v for k, v in state.items() if k.startswith("heat_window_")}
 
     # ------------------------------------------------------------------ stages
     def _ke_threshold(self, st) -> float:
@@ -724,6 +728,8 @@ class Simulation:
         if explicit:
             e.network.set_bounds(*self._allowed_bounds(BOUND_TOL_MONOTONE))
             return self._run_heat(st, self._advance_frozen, plan, resume)
+        if st.integrator == "exponential":
+            return self._run_heat_exponential(st, resume)
         return self._run_heat_adaptive(st, dt, limit, resume)
 
     def _check_frozen_overlaps(self, owner, j) -> None:
@@ -850,6 +856,131 @@ class Simulation:
         return dict(converged=True, dt=dt0, integrator=st.integrator, **stats,
                     reason="stopped at --max-steps" if capped else "duration reached")
 
+    def _run_heat_exponential(self, st, resume: dict | None = None) -> dict:
+        """A frozen heat stage solved exactly in time (tpd_taichi.thermal.KrylovExponential):
+        output times are the frames, the wall switch-on times and the stage end, and points at
+        most dt_max apart in between (a finer time series); each is one "step". One Krylov
+        space (a window) serves the output times from its start up to KRYLOV_SPAN times its
+        first one or the next switch-on; the next window starts from the state reached. A
+        checkpoint inside a window stores the window's start state, so that a resume rebuilds
+        the same space (bit-identical)."""
+        from .thermal import KRYLOV_SPAN, KrylovExponential
+
+        e = self.engine
+        dur = st.duration
+        frames = {k * dur / st.frames for k in range(1, st.frames)} if st.frames else set()
+        switch: dict[float, list[int]] = {}
+        for w, t_on in self._switch_on_times():
+            ts = max(t_on, 0.0)
+            if ts < dur:
+                switch.setdefault(ts, []).append(w)
+        on = e.wall_on.to_numpy().astype(bool)
+        if 0.0 in switch:
+            on[switch.pop(0.0)] = True
+            e.set_wall_heating(on)
+        marks = sorted(frames | set(switch) | {dur})
+        points, prev = [], 0.0
+        for mark in marks:  # dt_max subdivides each interval between marks evenly
+            n = max(int(math.ceil((mark - prev) / st.dt_max * (1 - 1e-12))), 1) \
+                if st.dt_max is not None else 1
+            points += [prev + (mark - prev) * k / n for k in range(1, n)] + [mark]
+            prev = mark
+        solver = KrylovExponential(self.frozen_network, self.heat_capacity)
+        wall_T = e.wall_T.to_numpy()
+        stats = dict(steps=0, krylov_windows=0, krylov_solves=0, krylov_dimension_max=0,
+                     krylov_estimate_max=0.0, dt_largest=0.0)
+        bar = self._bar(st, dur, unit="s")
+        cap = self.max_steps
+        t, win, ia = 0.0, None, 0   # time, window, index of its first point
+        if resume is None:
+            self._overshoot = 0.0
+            self._h_last = 0.0
+        else:
+            t, stats = resume["t"], dict(resume["stats"])
+            if bar:
+                bar.update(t)
+        i = next((k for k, p in enumerate(points) if p > t * (1.0 + 1e-12)), len(points))
+        arrays = getattr(self, "_resume_arrays", None) if resume is not None else None
+        self._resume_arrays = None
+        if resume is not None and resume.get("window_t") is not None and arrays:
+            ta, Ta, Ea = resume["window_t"], arrays["heat_window_T"], arrays["heat_window_E"]
+            ia = next(k for k, p in enumerate(points) if p > ta * (1.0 + 1e-12))
+            win = self._krylov_window(st, solver, Ta, on, wall_T, points, ia, ta, switch,
+                                      KRYLOV_SPAN)
+        while i < len(points) and (cap is None or stats["steps"] < cap):
+            if win is None or i - ia >= len(win.times):
+                ta, Ta, Ea, ia = t, e.T.to_numpy(), e.wall_energy.to_numpy(), i
+                win = self._krylov_window(st, solver, Ta, on, wall_T, points, ia, ta, switch,
+                                          KRYLOV_SPAN)
+                stats["krylov_windows"] += 1
+                stats["krylov_solves"] += win.dimension
+                stats["krylov_dimension_max"] = max(stats["krylov_dimension_max"],
+                                                    win.dimension)
+                stats["krylov_estimate_max"] = max(stats["krylov_estimate_max"],
+                                                   win.estimate)
+            self._heat_arrays = dict(heat_window_T=Ta, heat_window_E=Ea)
+            T, E = win.state(i - ia)
+            e.T.from_numpy(T)
+            e.wall_energy.from_numpy(Ea + E)
+            p = points[i]
+            h = p - t
+            t = p
+            i += 1
+            stats["steps"] += 1
+            stats["dt_largest"] = max(stats["dt_largest"], h)
+            self._h_last = h
+            self.steps += 1
+            self.time += h
+            self.heat_time += h
+            if bar:
+                bar.update(h)
+                bar.set_postfix_str(f"window {stats['krylov_windows']} dim {win.dimension}",
+                                    refresh=False)
+            self._sample(check_T=True)
+            self._tick(st)
+            if p in switch:
+                on[switch[p]] = True
+                e.set_wall_heating(on)
+                win = None
+            if p in frames:
+                self._frame(progress=dict(t=t, stats=stats,
+                                          window_t=None if win is None or
+                                          i - ia >= len(win.times) else ta))
+        self._heat_arrays = None
+        if bar:
+            bar.close()
+        self.checks.update({f"heat_{k}": v for k, v in stats.items()})
+        self.checks["heat_overshoot_max"] = self._overshoot
+        dt0 = self.checks.get("dt_heat", 0.0)
+        if dt0 > 0:  # Eq. 7 (quasi-steady contacts) over the longest interval between outputs
+            self.checks["eq7_ratio_max"] *= stats["dt_largest"] / dt0
+        self._h_last = 0.0
+        capped = cap is not None and stats["steps"] >= cap
+        return dict(converged=True, dt=stats["dt_largest"], integrator=st.integrator, **stats,
+                    factor_time=solver.factor_time,  # this process's factorisations (s)
+                    reason="stopped at --max-steps" if capped else "duration reached")
+
+    def _krylov_window(self, st, solver, Ta, on, wall_T, points, ia, ta, switch, span):
+        """The Krylov window from the state Ta (K) at stage time ta (s) over points[ia:] up to
+        the next switch-on and span times the first interval; a SimulationError when not even
+        the first output time converges."""
+        first = points[ia] - ta
+        ts = []
+        for p in points[ia:]:
+            if ts and p - ta > span * first * (1 + 1e-12):
+                break
+            ts.append(p - ta)
+            if p in switch:
+                break
+        win = solver.window(Ta, on, wall_T, ts, st.krylov_tolerance)
+        if not len(win.times):
+            raise SimulationError(
+                f"the Krylov exponential did not reach krylov_tolerance = "
+                f"{st.krylov_tolerance:g} within {win.dimension} dimensions (estimate "
+                f"{win.estimate:.2g}) for the interval {first:.4g} s; set a smaller dt_max",
+                self.steps + 1, None, self.time + first, self.stage_name)
+        return win
+
     def _run_coupled_heat(self, st, resume: dict | None = None) -> dict:
         e = self.engine
         top = self.scene.walls["top"]
@@ -962,7 +1093,7 @@ class Simulation:
             else "euler"
         over = max(float(np.max(T - hi, initial=0.0)), float(np.max(lo - T, initial=0.0))) / span
         tol = BOUND_TOL_MONOTONE
-        if integ in ("rkl2", "crank_nicolson"):
+        if integ in ("rkl2", "crank_nicolson", "exponential"):  # exponential: Krylov error
             self._overshoot = max(self._overshoot, over)
             tol = BOUND_TOL_OVERSHOOT
         a, b = self._allowed_bounds(tol)

@@ -1,5 +1,6 @@
-"""Heat on a frozen contact network: explicit Euler, RKL2 super-time-stepping, and implicit
-backward Euler / Crank-Nicolson solved by matrix-free preconditioned conjugate gradients.
+"""Heat on a frozen contact network: explicit Euler, RKL2 super-time-stepping, implicit
+backward Euler / Crank-Nicolson solved by matrix-free preconditioned conjugate gradients, and
+an exponential integrator exact in time (shift-and-invert Krylov on a sparse factorisation).
 
 A static bed's contacts are compiled once (compressed rows: per particle i its neighbours j
 and conductances H_ij, plus its conductance H_iw to each wall). The temperatures then obey the
@@ -26,6 +27,11 @@ Integrators (``[[stages]] integrator``), all conserving sum C_i T_i against the 
   L-stable: modes much faster than the step ring (factor -> -1) instead of decaying, so start
   with small steps (the stage's step growth does that).
 
+* ``exponential``: no time step: T(t) = T0 + t phi_1(-t C^-1 A) C^-1 Q(T0) at every output time
+  by shift-and-invert Krylov on one sparse factorisation of C + gamma A
+  (:class:`KrylovExponential`), exact in time up to the Krylov tolerance; unconditionally
+  stable and monotone up to that tolerance. Host-side (NumPy/SciPy SuperLU).
+
 The implicit systems are solved matrix-free by conjugate gradients with a Jacobi (diagonal)
 preconditioner (Hestenes & Stiefel 1952; Saad, *Iterative Methods for Sparse Linear Systems*,
 2003, ch. 9) to ``||r||_{D^-1} <= tol ||Q(T)||_{D^-1}``. The stored wall heat uses the same
@@ -41,7 +47,7 @@ import math
 import numpy as np
 import taichi as ti
 
-INTEGRATORS = ("euler", "rkl2", "implicit_euler", "crank_nicolson")
+INTEGRATORS = ("euler", "rkl2", "implicit_euler", "crank_nicolson", "exponential")
 THETA = {"implicit_euler": 1.0, "crank_nicolson": 0.5}
 FROZEN_UNROLL = 16  # explicit passes per parallel launch (even)
 
@@ -485,3 +491,205 @@ def slowest_mode_time(net: dict, heat_capacity, wall_active) -> float:
     else:
         lam = float(eigsh(M.tocsc(), k=1, sigma=0.0, which="LM", return_eigenvectors=False)[0])
     return 1.0 / lam if lam > 0 else math.inf
+
+
+# ------------------------------------------------------------------------------ exponential
+KRYLOV_SHIFT = 0.4     # shift gamma of (C + gamma A) / the first output time of a window
+KRYLOV_SPAN = 20.0     # a window serves output times up to this multiple of its first one
+KRYLOV_MAX = 80        # largest Krylov dimension of one window (it is then cut short)
+
+
+def phi_integrals(lam, t: float):
+    """(g1, g2) for decay rates lam (1/s, >= 0) and a time t (s):
+
+        g1 = int_0^t exp(-lam s) ds  = (1 - exp(-lam t)) / lam  = t phi_1(-lam t)   (s)
+        g2 = int_0^t g1(s) ds        = (t - g1) / lam           = t^2 phi_2(-lam t) (s^2)
+
+    with the phi functions of exponential integrators (Hochbruck & Ostermann, Acta Numer.
+    19:209, 2010, doi:10.1017/S0962492910000048, Eq. 2.10). Finite at lam = 0 (g1 = t,
+    g2 = t^2/2): a mode that does not decay (an insulated cluster) drifts linearly."""
+    lam = np.asarray(lam, float)
+    z = lam * t
+    small = z < 1e-3
+    safe = np.where(small, 1.0, lam)
+    g1 = np.where(small, t * (1.0 - z / 2.0 + z * z / 6.0 - z ** 3 / 24.0),
+                  -np.expm1(-z) / safe)
+    g2 = np.where(small, t * t * (0.5 - z / 6.0 + z * z / 24.0 - z ** 3 / 120.0),
+                  (t - g1) / safe)
+    return g1, g2
+
+
+class KrylovWindow:
+    """The solution of one window of :class:`KrylovExponential` at its output times."""
+
+    def __init__(self, T0, s, V, coef1, coef2, times, qw0, wH_act, act, dim, estimate):
+        self.T0, self._s, self._V = T0, s, V
+        self._c1, self._c2 = coef1, coef2
+        self.times = times            # output times served, relative to the window start (s)
+        self._qw0, self._wH, self._act = qw0, wH_act, act
+        self.dimension = dim          # Krylov dimension used (= sparse solves)
+        self.estimate = estimate      # the error estimate reached (relative)
+
+    def state(self, k: int):
+        """(T in K, wall energies in J gained since the window start) at output time k."""
+        T = self.T0 + (self._V.T @ self._c1[k]) / self._s
+        E = np.zeros(len(self._act))
+        iT = (self._V.T @ self._c2[k]) / self._s     # int_0^t (T - T0) dt (K s)
+        E[self._act] = self.times[k] * self._qw0 - iT @ self._wH
+        return T, E
+
+
+class KrylovExponential:
+    """Heat on a frozen network, exact in time: shift-and-invert Lanczos for the matrix
+    exponential, one sparse factorisation reused by every window.
+
+    For constant wall temperatures C dT/dt = b - A T (SI: T in K, C in J/K, A in W/K) has the
+    solution T(t) = T0 + t phi_1(-t M) C^-1 Q(T0), M = C^-1 A, Q(T0) = b - A T0 (W): no time
+    step, no stability limit, exact at every output time up to the Krylov error. In the
+    symmetric variables y = C^(1/2) T the operator K = C^(-1/2) A C^(-1/2) is symmetric positive
+    (semi-)definite, and functions of it are approximated in the Krylov space of the shifted
+    inverse Z = (I + gamma K)^-1 = C^(1/2) (C + gamma A)^-1 C^(1/2) started from
+    w = C^(-1/2) Q(T0): Lanczos gives Z V_m = V_m T_m + ..., and f(K) w ~ |w| V_m f(K_m) e_1
+    with K_m = (T_m^-1 - I) / gamma (the rational "RD" Krylov method of Moret & Novati, BIT
+    44:595, 2004, doi:10.1023/B:BITN.0000046805.27551.3b, and van den Eshof & Hochbruck, SIAM
+    J. Sci. Comput. 27:1438, 2006, doi:10.1137/040605461). Its convergence does not depend on
+    the stiffness (the largest conductance over the smallest capacity): about 20-30 dimensions
+    for 1e-8 on beds of 10^3 to 10^4 particles with gamma = 0.4 of the first output time.
+
+    Each application of Z is one solve with the sparse factorisation of C + gamma A (SPD; a
+    SuperLU LU with a minimum-degree ordering on A + A^T and no pivoting, computed once per
+    shift and set of active walls and kept). The wall heat uses g_2 = t^2 phi_2(-t M), so that
+    int_0^t T dt comes from the same space: E_w(t) = sum_i H_iw (T_w t - int_0^t T_i dt); the
+    balance sum C_i (T_i(t) - T_i(0)) = sum_w E_w(t) then holds to the Krylov tolerance.
+
+    Stopping: the change of the coefficients of T(t) - T0 and of int (T - T0) between two
+    successive dimensions, relative to their size (the C-weighted 2-norm), below ``tol`` at
+    every output time twice in a row (the estimate of Saad, SIAM J. Numer. Anal. 29:209, 1992,
+    doi:10.1137/0729014). Full reorthogonalisation. Assumptions: a frozen network, constant wall
+    temperatures and active walls over a window, C_i > 0.
+    """
+
+    def __init__(self, net: dict, heat_capacity):
+        import scipy.sparse as sp
+
+        off, j, H = net["offsets"], net["j"], net["H"]
+        n = len(off) - 1
+        rows = np.repeat(np.arange(n), np.diff(off))
+        self.n = n
+        self._rows, self._j, self._H = rows, np.asarray(j), np.asarray(H, float)
+        self.L = sp.csr_matrix((np.asarray(H, float), (rows, j)), shape=(n, n))
+        self.Hsum = np.bincount(rows, weights=H, minlength=n).astype(float)
+        self.wH = np.asarray(net["wall_H"], float)
+        self.C = np.asarray(heat_capacity, float)
+        self.s = np.sqrt(self.C)
+        self._lu: dict = {}
+        self.factorizations = 0
+        self.factor_time = 0.0     # s of wall time spent factorising
+        self.solves = 0
+
+    def _matrix(self, act):
+        import scipy.sparse as sp
+
+        return (sp.diags(self.Hsum + self.wH[:, act].sum(axis=1)) - self.L).tocsr()
+
+    def _factor(self, A, gamma: float, act):
+        """The kept factorisation of C + gamma A (a SuperLU object)."""
+        import time
+
+        import scipy.sparse as sp
+        from scipy.sparse.linalg import splu
+
+        key = (float(gamma), tuple(bool(a) for a in act))
+        if key not in self._lu:
+            t0 = time.perf_counter()
+            P = (sp.diags(self.C) + gamma * A).tocsc()
+            self._lu.clear()  # one at a time: the windows of a stage share their shift
+            self._lu[key] = splu(P, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                                 options=dict(SymmetricMode=True))
+            self.factorizations += 1
+            self.factor_time += time.perf_counter() - t0
+        return self._lu[key]
+
+    def window(self, T0, active, wall_T, times, tol: float, max_dim: int = KRYLOV_MAX,
+               shift: float | None = None) -> KrylovWindow:
+        """Build the Krylov space from the state T0 (K) for the walls ``active`` at ``wall_T``
+        (K) and solve at ``times`` (s after T0, increasing, > 0). The returned window serves
+        the longest prefix of ``times`` that converged to ``tol`` (at least the first output
+        time, unless even that failed: then ``window.times`` is empty)."""
+        from scipy.linalg import eigh_tridiagonal
+
+        times = np.asarray(times, float)
+        act = np.asarray(active, bool)
+        T0 = np.asarray(T0, float).copy()
+        A = self._matrix(act)
+        wH_act = self.wH[:, act]
+        Tw = np.asarray(wall_T, float)[act]
+        qwi = wH_act * (Tw[None, :] - T0[:, None])       # wall flows into each particle, W
+        qw0 = qwi.sum(axis=0)                            # per wall at T0, W
+        q0 = np.bincount(self._rows, weights=self._H * (T0[self._j] - T0[self._rows]),
+                         minlength=self.n) + qwi.sum(axis=1)    # Q(T0), W: 0 when uniform
+        w = q0 / self.s
+        beta0 = float(np.linalg.norm(w))
+        nt = len(times)
+        if beta0 == 0.0 or not math.isfinite(beta0):   # at rest (or broken): nothing to build
+            z = np.zeros((nt, 1))
+            return KrylovWindow(T0, self.s, np.zeros((1, self.n)), z, z, times, qw0, wH_act,
+                                act, 0, 0.0 if beta0 == 0.0 else math.inf)
+        gamma = shift if shift is not None else KRYLOV_SHIFT * float(times[0])
+        lu = self._factor(A, gamma, act)
+        s = self.s
+        V = np.empty((min(max_dim, 32) + 1, self.n))
+        V[0] = w / beta0
+        alpha, beta = [], []
+        prev = None
+        hits = np.zeros(nt, int)     # consecutive dimensions below tol, per output time
+        est = np.full(nt, math.inf)
+        c1 = c2 = np.zeros((nt, 1))
+        m = 0
+        while m < max_dim:
+            u = s * lu.solve(s * V[m])
+            self.solves += 1
+            a = float(V[m] @ u)
+            u -= a * V[m]
+            if m:
+                u -= beta[-1] * V[m - 1]
+            for _ in range(2):   # full reorthogonalisation (classical Gram-Schmidt, twice)
+                u -= V[:m + 1].T @ (V[:m + 1] @ u)
+            b = float(np.linalg.norm(u))
+            alpha.append(a)
+            beta.append(b)
+            m += 1
+            th, Q = eigh_tridiagonal(np.array(alpha), np.array(beta[:-1])) if m > 1 else \
+                (np.array(alpha), np.ones((1, 1)))
+            th = np.clip(th, 1e-300, 1.0)   # Z's spectrum is in (0, 1]
+            lam = (1.0 / th - 1.0) / gamma  # Ritz decay rates (1/s)
+            q = beta0 * Q[0]
+            c1 = np.empty((nt, m))
+            c2 = np.empty((nt, m))
+            for k, t in enumerate(times):
+                g1, g2 = phi_integrals(lam, float(t))
+                c1[k] = Q @ (g1 * q)
+                c2[k] = Q @ (g2 * q)
+            invariant = b <= 1e-12 * max(abs(a), beta[-2] if m > 1 else 0.0, 1e-300)
+            if prev is not None:
+                p1, p2 = prev
+                d1 = np.linalg.norm(c1[:, :m - 1] - p1, axis=1) + np.abs(c1[:, -1])
+                d2 = np.linalg.norm(c2[:, :m - 1] - p2, axis=1) + np.abs(c2[:, -1])
+                n1 = np.linalg.norm(c1, axis=1)
+                n2 = np.linalg.norm(c2, axis=1)
+                est = np.maximum(d1 / np.where(n1 > 0, n1, 1.0), d2 / np.where(n2 > 0, n2, 1.0))
+                hits = np.where(est <= tol, hits + 1, 0)
+            if invariant:  # the space is invariant: the projection is exact
+                hits[:] = 2
+                est[:] = 0.0
+            if np.all(hits >= 2):
+                break
+            prev = (c1, c2)
+            if m + 1 > V.shape[0]:
+                V = np.concatenate([V, np.empty((min(V.shape[0], max_dim + 1 - V.shape[0]),
+                                                 self.n))])
+            V[m] = u / b
+        ok = hits >= 2
+        k = nt if ok.all() else int(np.argmin(ok))   # the converged prefix
+        return KrylovWindow(T0, s, V[:m], c1[:k], c2[:k], times[:k], qw0, wH_act, act, m,
+                            float(est[:k].max()) if k else float(est[0]))

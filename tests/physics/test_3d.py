@@ -338,6 +338,7 @@ def _frozen(tmp_path, stage):
     ({"integrator": "rkl2", "dt_growth": 1.05}, 2e-3),
     ({"integrator": "implicit_euler", "dt_growth": 1.02}, 2e-2),
     ({"integrator": "crank_nicolson", "dt_growth": 1.05}, 2e-3),
+    ({"integrator": "exponential"}, 1e-8),   # exact in time: only the Krylov error
 ])
 def test_frozen_integrators_against_the_exact_solution_in_3d(tmp_path, stage, bound):
     """Errors in units of the wall step against the eigen-decomposition oracle

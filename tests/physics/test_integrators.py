@@ -65,7 +65,8 @@ def _balance(sim):
 # measured on this bed (see docs/speed-accuracy.md for the full table); the bounds are about
 # twice the measured errors, and all are far below what a wrong scheme gives (a missing
 # factor or a wrong coefficient gives errors of order 1e-1)
-CASES = {"euler": 2e-3, "rkl2": 2e-3, "implicit_euler": 4e-2, "crank_nicolson": 1.2e-3}
+CASES = {"euler": 2e-3, "rkl2": 2e-3, "implicit_euler": 4e-2, "crank_nicolson": 1.2e-3,
+         "exponential": 1e-8}  # exponential: exact in time; 1.2e-10 measured at tol 1e-8
 
 
 @pytest.mark.parametrize("integrator", list(CASES))
@@ -179,3 +180,52 @@ def test_rkl2_second_order_at_a_fixed_stage_count(tmp_path):
         errs.append(float(np.abs(sim.engine.T.to_numpy() - ref).max()))
     p = math.log2(errs[0] / errs[1])
     assert 1.7 < p < 2.5, (errs, p)
+
+
+# ------------------------------------------------------------------ exponential (Krylov)
+@pytest.mark.parametrize("tol", [1e-4, 1e-6, 1e-8])
+def test_exponential_error_follows_its_tolerance(tmp_path, tol):
+    """Exact in time: the only error is the Krylov one, below the requested tolerance (the
+    estimate is relative to the temperature rise, which here is about the wall step)."""
+    sim, frames = _sim(tmp_path, {"integrator": "exponential", "krylov_tolerance": tol})
+    err = _error(sim, frames)
+    assert err < tol, err
+    assert _balance(sim) < max(tol, 1e-10)
+    log = sim.stage_log["heat"]
+    assert log["steps"] == 8 and log["krylov_windows"] == 1   # one space for all 8 frames
+    assert log["krylov_dimension_max"] < 40 and sim.checks["heat_krylov_estimate_max"] <= tol
+
+
+def test_exponential_restarts_its_space_over_a_long_stage(tmp_path):
+    """50 frames over 10 slowest-mode times: a space serves up to 20 times its first output
+    time, so the stage takes several windows, each started from the state reached; every
+    frame matches the exact solution and the bed ends at the wall temperature."""
+    sim, frames = _sim(tmp_path, {"integrator": "exponential", "duration": 10 * DUR,
+                                  "frames": 50})
+    assert len(frames) == 50 and sim.stage_log["heat"]["krylov_windows"] >= 3
+    assert _error(sim, frames) < 1e-7
+    assert _balance(sim) < 1e-8
+    assert np.abs(sim.engine.T.to_numpy() - TW).max() < 1e-3 * (TW - T0)
+
+
+def test_exponential_dt_max_adds_output_points(tmp_path):
+    sim, frames = _sim(tmp_path, {"integrator": "exponential", "dt_max": 10.0,
+                                  "series_every": 1})
+    # 8 frame intervals of 62.5 s, each cut into 7 equal pieces of at most 10 s
+    assert sim.stage_log["heat"]["steps"] == 8 * 7
+    assert _error(sim, frames) < 1e-8
+
+
+def test_exponential_wall_switched_on_mid_stage(tmp_path):
+    """The bottom wall switches on half-way: nothing changes before, and after it the
+    solution is exact from the switch-on state (a new window, the wall now in A)."""
+    on = 250.0
+    sim, frames = _sim(tmp_path, {"integrator": "exponential"}, **{"walls.bottom.on_at": on})
+    late = [(t - on, T) for t, T in frames if t > on]
+    assert len(late) >= 3 and all(np.array_equal(T, np.full(sim.n, T0))
+                                  for t, T in frames if t <= on)
+    ref = reference_solution(sim.frozen_network, sim.heat_capacity, np.full(sim.n, T0),
+                             [0, 0, 1, 0], [0, 0, TW, 0], [t for t, _ in late])
+    err = max(float(np.abs(T - R).max()) for (_, T), R in zip(late, ref)) / (TW - T0)
+    assert err < 1e-8, err
+    assert _balance(sim) < 1e-8

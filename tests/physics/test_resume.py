@@ -31,6 +31,8 @@ STAGES = [
      "frames": 4, "dt_growth": 1.05},
     {"kind": "heat", "name": "cn", "integrator": "crank_nicolson", "duration": 3000.0,
      "frames": 4, "dt_growth": 1.05},
+    {"kind": "heat", "name": "exponential", "integrator": "exponential", "duration": 3000.0,
+     "frames": 4, "dt_max": 300.0},   # one Krylov space over the stage: a resume rebuilds it
     {"kind": "heat", "name": "coupled", "mechanics": "coupled", "duration": 6e-4, "frames": 3,
      "series_every": 200},
 ]
@@ -84,7 +86,7 @@ def reference(tmp_path_factory):
 @pytest.mark.parametrize("stage", [
     pytest.param("pack", marks=pytest.mark.slow), "load",
     pytest.param("euler", marks=pytest.mark.slow), pytest.param("rkl2", marks=pytest.mark.slow),
-    pytest.param("implicit", marks=pytest.mark.slow), "cn", "coupled"])
+    pytest.param("implicit", marks=pytest.mark.slow), "cn", "exponential", "coupled"])
 def test_killed_run_resumes_bit_identically(reference, tmp_path, stage):
     from tpd_taichi.simulation import Simulation
 
