@@ -7,8 +7,9 @@ Two parts, each printing a Markdown table and writing JSON (and a plot) to --out
   with 20 frames evenly spaced in time. Each integrator setting is compared at the frame times
   with the reference: max and rms temperature error (in units of the wall step), k_eff error
   (EMA slab fit of the frames), and the stage's wall time. Reference: the exact
-  eigen-decomposition solution (quickstart) or Crank-Nicolson with 2 % step growth and
-  cg_tolerance 1e-12 (paper bed; its own distance from a 5 % growth run is printed).
+  eigen-decomposition solution (quickstart) or the exponential integrator at krylov_tolerance
+  1e-12 (paper bed, too large for the eigen-decomposition; its distance from Crank-Nicolson
+  with 2 % step growth and cg_tolerance 1e-12, an independent scheme, is printed as a check).
 * mechanics (quickstart, --seeds seeds): pack + load with the time-step fraction, Young's-
   modulus softening, the neighbour skin and f32 storage, then a frozen heat stage. A packing
   is chaotic, so the comparison is statistical: coordination number, mean contact force and
@@ -60,9 +61,14 @@ THERMAL = [  # (label, stage keys, time keys)
     ("crank_nicolson g=1.2 tol=1e-5", {"integrator": "crank_nicolson", "dt_growth": 1.2,
                                        "cg_tolerance": 1e-5}, {}),
     ("crank_nicolson g=1.05", {"integrator": "crank_nicolson", "dt_growth": 1.05}, {}),
+    ("exponential tol=1e-4", {"integrator": "exponential", "krylov_tolerance": 1e-4}, {}),
+    ("exponential tol=1e-6", {"integrator": "exponential", "krylov_tolerance": 1e-6}, {}),
+    ("exponential tol=1e-8 (default)", {"integrator": "exponential"}, {}),
 ]
-PAPER_REFERENCE = ("crank_nicolson g=1.02 tol=1e-12",
-                   {"integrator": "crank_nicolson", "dt_growth": 1.02, "cg_tolerance": 1e-12}, {})
+PAPER_REFERENCE = ("exponential tol=1e-12",
+                   {"integrator": "exponential", "krylov_tolerance": 1e-12}, {})
+PAPER_CHECK = ("check: crank_nicolson g=1.02 tol=1e-12",  # an independent scheme's distance
+               {"integrator": "crank_nicolson", "dt_growth": 1.02, "cg_tolerance": 1e-12}, {})
 
 MECHANICS = [  # (label, dotted scene overrides)
     ("reference: mech_fraction 0.1", {"time.mech_fraction": 0.1}),
@@ -163,9 +169,7 @@ def thermal(bed: str, out: Path, only=None) -> list[dict]:
     print(f"reference: {ref_label}; k_eff = {k_eff(ref_sim, ref_frames):.4g} W/(m K)",
           flush=True)
     rows = []
-    for label, st, tk in THERMAL + ([("check: crank_nicolson g=1.05 tol=1e-12",
-                                       {"integrator": "crank_nicolson", "dt_growth": 1.05,
-                                        "cg_tolerance": 1e-12}, {})] if bed == "paper" else []):
+    for label, st, tk in THERMAL + ([PAPER_CHECK] if bed == "paper" else []):
         if only and not any(o in label for o in only):
             continue
         sim, frames, _, info = run_heat(heat_scene(scene, state, tau, st, tk))
@@ -177,12 +181,15 @@ def thermal(bed: str, out: Path, only=None) -> list[dict]:
         row = dict(bed=bed, setting=label, steps=info["steps"], wall=info["wall_time"],
                    max_err=float(err.max()), rms_err=float(np.sqrt(np.mean(err ** 2))),
                    k_eff_err=abs(k_set / k_ref - 1.0),
-                   cg=info.get("cg_iterations", 0), stages=info.get("rkl2_stages_max", 0),
+                   final_err=float(err[-1].max()),
+                   cg=info.get("cg_iterations", 0) or info.get("krylov_solves", 0),
+                   stages=info.get("rkl2_stages_max", 0),
                    overshoot=sim.checks.get("heat_overshoot_max", 0.0),
                    compared=len(pairs), tau=tau, reference=ref_label)
         rows.append(row)
         print(f"  {label:34s} steps {row['steps']:8d} wall {row['wall']:7.2f} s  max {row['max_err']:.2e}"
-              f"  rms {row['rms_err']:.2e}  k_eff {row['k_eff_err']:.1e}", flush=True)
+              f"  rms {row['rms_err']:.2e}  final {row['final_err']:.1e}  k_eff {row['k_eff_err']:.1e}",
+              flush=True)
     return rows
 
 
@@ -256,7 +263,7 @@ def plot(rows, path: Path):
     plt = analysis.pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     marks = {"euler": ("o", "C0"), "rkl2": ("s", "C1"), "implicit_euler": ("v", "C2"),
-             "crank_nicolson": ("^", "C3")}
+             "crank_nicolson": ("^", "C3"), "exponential": ("D", "C4")}
     for bed, fill, ls in (("quickstart", "none", ":"), ("paper", None, "-")):
         for fam, (m, col) in marks.items():
             rs = sorted((r for r in rows if r["bed"] == bed and r["setting"].startswith(fam + " ")),
@@ -303,7 +310,8 @@ def main(argv=None) -> int:
             ("steps", lambda r: f"{r['steps']}"), ("wall (s)", lambda r: f"{r['wall']:.2f}"),
             ("max err", lambda r: f"{r['max_err']:.1e}"), ("rms err", lambda r: f"{r['rms_err']:.1e}"),
             ("k_eff err", lambda r: f"{r['k_eff_err']:.1e}"),
-            ("CG its / RKL2 s", lambda r: f"{r['cg'] or r['stages'] or '-'}")]))
+            ("final err", lambda r: f"{r['final_err']:.1e}"),
+            ("CG its / RKL2 s / Krylov solves", lambda r: f"{r['cg'] or r['stages'] or '-'}")]))
         print("plot:", ", ".join(plot(rows, out / "thermal_tradeoff.png")))
     if "mechanics" in parts:
         rows = mechanics(out, a.seeds, a.only.split(",") if a.only else None)

@@ -19,10 +19,24 @@ on 2 MPI ranks (``<venv>/bin/mpirun -np 2``); LAMMPS's own "Loop time" is used (
 tpd runs with 2 threads; its first step (JIT) is excluded. Ratios measured in one run on the
 same machine are the figures that count on a noisy machine.
 
+``--frozen``: frozen heat of the loaded paper bed (``scenes/paper_bed.toml``, 20 000 cylinders;
+the pack + load of ``bench/tradeoff.py`` cached under its --out) through the decay time tau of
+its slowest thermal mode, 20 frames. LAMMPS: heat only (pair granular + fix heat/flow, no
+motion) with explicit Euler at 0.9 of its own stability limit min_i C_i / sum_j H_ij, H = 2 k a
+with its Hertz contact radius a = sqrt(R* delta) from the same positions (walls: R* = r), for
+ceil(tau / dt) steps; its "Loop time" (no start-up). tpd: the whole heat stage (start-up:
+network build with its kernel compilation, the slowest-mode estimate, factorisation; then the
+integration) for each setting, with its max error over the 19 interior frames and at the end
+against the exponential integrator at krylov_tolerance 1e-12 (whose distance from Crank-
+Nicolson at dt_growth 1.02, an independent scheme, is printed). LAMMPS's network differs from
+tpd's (sphere Hertz contact radius against tpd's 2-D law), so its error is taken to be that of
+tpd's explicit Euler at the same fraction of its limit: the same scheme on the same bed.
+
 Usage::
 
     python bench/vs_lammps.py --dim 3 --sizes 20000 100000
     python bench/vs_lammps.py --dim 2 --sizes 20000 --steps 2000
+    python bench/vs_lammps.py --frozen
 """
 
 from __future__ import annotations
@@ -108,6 +122,101 @@ def tpd_worker(n: int, dim: int, steps: int, threads: int, out: str) -> dict:
                 parallel=bool(e.parallel), rebuilds=e.nl.builds)
 
 
+FROZEN = [  # (label, stage keys, time keys) of the --frozen comparison
+    ("euler f=0.9", {"integrator": "euler"}, {"heat_fraction": 0.9}),
+    ("crank_nicolson g=1.05", {"integrator": "crank_nicolson", "dt_growth": 1.05}, {}),
+    ("exponential tol=1e-4", {"integrator": "exponential", "krylov_tolerance": 1e-4}, {}),
+    ("exponential tol=1e-6", {"integrator": "exponential", "krylov_tolerance": 1e-6}, {}),
+    ("exponential tol=1e-8 (default)", {"integrator": "exponential"}, {}),
+]
+FROZEN_REFERENCE = {"integrator": "exponential", "krylov_tolerance": 1e-12}
+FROZEN_CHECK = ("crank_nicolson g=1.02 tol=1e-12",
+                {"integrator": "crank_nicolson", "dt_growth": 1.02, "cg_tolerance": 1e-12}, {})
+
+
+def frozen_worker(threads: int, out: str, cache: str) -> dict:
+    """tpd's side of --frozen: every FROZEN setting on the paper bed through tau; writes the
+    bed (positions, radii, box, tau) to ``out`` for LAMMPS."""
+    import numpy as np
+
+    sys.path.insert(0, str(ROOT / "bench"))
+    import tradeoff
+    import tpd_taichi as tp
+    from tpd_taichi import runtime, thermal
+
+    runtime.init("cpu", threads=threads)
+    scene = tp.load_scene(tradeoff.SCENES["paper"])
+    state = tradeoff.loaded_state(scene, Path(cache), "paper")
+    dT = abs(scene.walls["bottom"].temperature - scene.particles.initial_temperature)
+    probe, _, _, _ = tradeoff.run_heat(tradeoff.heat_scene(scene, state, 1.0, {"frames": 0}, {}))
+    tau = probe.checks["slowest_mode_time"]
+    x = probe.particles()["x"]
+    np.savez(out, x=x, r=probe.bed.r, box=np.array(probe.bed.extent), tau=tau,
+             limit=probe.checks["dt_heat_limit"])
+
+    def run(stage, tkeys):
+        timed = {}
+        real_smt = thermal.slowest_mode_time
+
+        def smt(*a, **k):  # the slowest-mode estimate, part of the stage's start-up
+            t0 = time.perf_counter()
+            try:
+                return real_smt(*a, **k)
+            finally:
+                timed["slowest_mode"] = time.perf_counter() - t0
+        thermal.slowest_mode_time = smt
+        sim = tp.Simulation(tradeoff.heat_scene(scene, state, tau, stage, tkeys), threads=threads)
+        real_freeze = sim.engine.freeze
+
+        def freeze():
+            t0 = time.perf_counter()
+            try:
+                return real_freeze()
+            finally:
+                timed["freeze"] = time.perf_counter() - t0
+        sim.engine.freeze = freeze
+        frames = []
+        sim.on_frame(lambda s, f: frames.append((s.heat_time, f["T"].copy())))
+        info = sim.run_stage(sim.scene.stages[0].name)
+        thermal.slowest_mode_time = real_smt
+        return frames, info, timed
+
+    ref, rinfo, _ = run(FROZEN_REFERENCE, {})
+    rows = []
+    for label, st, tk in [FROZEN_CHECK] + FROZEN:
+        frames, info, timed = run(st, tk)
+        err = np.array([np.abs(T - R).max() for (_, T), (_, R) in zip(frames, ref)]) / dT
+        rows.append(dict(setting=label, wall=info["wall_time"], steps=info["steps"],
+                         max_err=float(err[:-1].max()), final_err=float(err[-1]),
+                         freeze=timed.get("freeze", 0.0), slowest_mode=timed.get("slowest_mode",
+                                                                               0.0),
+                         factor=info.get("factor_time", 0.0),
+                         solves=info.get("krylov_solves", info.get("cg_iterations", 0))))
+    return dict(n=probe.n, tau=tau, limit=probe.checks["dt_heat_limit"],
+                reference_wall=rinfo["wall_time"], rows=rows)
+
+
+def lammps_limit(x, r, dim: int) -> float:
+    """LAMMPS's explicit heat limit min_i C_i / sum_j H_ij on these positions: H = 2 k a with
+    its Hertz contact radius a = sqrt(R* delta) (the bottom wall: R* = r, delta = r - y)."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    n = len(r)
+    pairs = cKDTree(x[:, :dim]).query_pairs(2.2 * float(r.max()), output_type="ndarray")
+    i, j = pairs[:, 0], pairs[:, 1]
+    delta = r[i] + r[j] - np.linalg.norm(x[i, :dim] - x[j, :dim], axis=1)
+    on = delta > 0
+    i, j, delta = i[on], j[on], delta[on]
+    H = 2 * SS["k"] * np.sqrt(r[i] * r[j] / (r[i] + r[j]) * delta)
+    s = np.bincount(i, H, n) + np.bincount(j, H, n)
+    dw = r - x[:, 1]
+    s += np.where(dw > 0, 2 * SS["k"] * np.sqrt(r * np.maximum(dw, 0.0)), 0.0)
+    vol = math.pi * r ** 2 * L if dim == 2 else 4.0 / 3.0 * math.pi * r ** 3
+    C = SS["rho"] * vol * SS["c"]
+    return float(np.min(C[s > 0] / s[s > 0]))
+
+
 def lammps_input(data: dict, dim: int, steps: int, move: bool, path: Path) -> None:
     x, r, box, dt = data["x"], data["r"], data["box"], float(data["dt"])
     n = len(r)
@@ -145,11 +254,14 @@ def lammps_input(data: dict, dim: int, steps: int, move: bool, path: Path) -> No
         inp.append("fix e2d all enforce2d")
     if move:
         inp.insert(inp.index("fix heat all heat/flow constant 500.0"), "fix nve all nve/sphere")
-    inp += ["thermo 1000", f"run {steps}"]
+    inp += ["compute t all property/atom temperature", "compute tmax all reduce max c_t",
+            "compute tmin all reduce min c_t", "thermo_style custom step c_tmin c_tmax",
+            f"thermo {max(steps // 10, 1)}", f"run {steps}"]
     path.write_text("\n".join(inp) + "\n")
 
 
-def run_lammps(data: dict, dim: int, steps: int, move: bool, ranks: int) -> float:
+def run_lammps(data: dict, dim: int, steps: int, move: bool, ranks: int,
+               bounds: bool = False):
     lmp, mpirun, env = lammps()
     with tempfile.TemporaryDirectory() as d:
         p = Path(d) / "in.bed"
@@ -161,7 +273,12 @@ def run_lammps(data: dict, dim: int, steps: int, move: bool, ranks: int) -> floa
         m = re.search(r"Loop time of ([0-9.eE+-]+) on", out.stdout)
         if not m:
             raise RuntimeError(f"no loop time in the LAMMPS output:\n{out.stdout[-2000:]}")
-        return len(data["r"]) * steps / float(m.group(1))
+        loop = float(m.group(1))
+        if bounds:  # (loop time in s, final min and max temperature in K)
+            last = [ln.split() for ln in out.stdout[:m.start()].splitlines()
+                    if ln.split()[:1] == [str(steps)]]
+            return loop, float(last[-1][1]), float(last[-1][2])
+        return len(data["r"]) * steps / loop
 
 
 def main() -> None:
@@ -170,8 +287,21 @@ def main() -> None:
     p.add_argument("--sizes", type=int, nargs="+", default=[20000, 100000])
     p.add_argument("--steps", type=int, help="steps per measurement (default 4e7 / N)")
     p.add_argument("--threads", type=int, default=2, help="tpd threads and LAMMPS MPI ranks")
+    p.add_argument("--frozen", action="store_true", help="frozen heat of the paper bed "
+                   "through its slowest mode: LAMMPS explicit Euler at 0.9 of its limit "
+                   "against tpd's integrators (see above)")
+    p.add_argument("--cache", default=str(ROOT / "outputs" / "bench" / "tradeoff"),
+                   help="--frozen: bench/tradeoff.py's --out (the loaded paper bed is cached "
+                   "there)")
     p.add_argument("--worker", nargs=5, help=argparse.SUPPRESS)
+    p.add_argument("--frozen-worker", nargs=3, help=argparse.SUPPRESS)
     a = p.parse_args()
+    if a.frozen_worker:
+        thr, out, cache = a.frozen_worker
+        print(json.dumps(frozen_worker(int(thr), out, cache)))
+        return
+    if a.frozen:
+        return frozen_main(a)
     if a.worker:
         n, dim, steps, thr, out = a.worker
         print(json.dumps(tpd_worker(int(n), int(dim), int(steps), int(thr), out)))
@@ -197,6 +327,40 @@ def main() -> None:
               f"{t['coupled']:>11.3g} {lc:>9.3g} {t['coupled'] / lc:>5.2f} | "
               f"{t['frozen']:>10.3g} {lh:>11.3g} {t['frozen'] / lh:>6.1f}   {t['rebuilds']}",
               flush=True)
+
+
+def frozen_main(a) -> None:
+    import numpy as np
+
+    with tempfile.TemporaryDirectory() as d:
+        npz = str(Path(d) / "bed.npz")
+        r = subprocess.run([sys.executable, __file__, "--frozen-worker", str(a.threads), npz,
+                            a.cache], capture_output=True, text=True, cwd=ROOT,
+                           env=dict(os.environ, PYTHONPATH=str(ROOT)))
+        if r.returncode:
+            raise RuntimeError(r.stderr[-3000:])
+        t = json.loads(r.stdout.strip().splitlines()[-1])
+        data = dict(np.load(npz))
+    tau = float(data["tau"])
+    lim = lammps_limit(data["x"], data["r"], 2)
+    steps = int(math.ceil(tau / (0.9 * lim)))
+    data["dt"] = tau / steps
+    loop, tmin, tmax = run_lammps(data, 2, steps, False, a.threads, bounds=True)
+    print(f"paper bed: {t['n']} particles, tau = {tau:.4g} s; tpd explicit limit "
+          f"{t['limit']:.4g} s; LAMMPS limit {lim:.4g} s")
+    print(f"LAMMPS ({a.threads} ranks): explicit Euler, dt = {data['dt']:.4g} s "
+          f"({data['dt'] / lim:.3f} of its limit), {steps} steps: loop time {loop:.2f} s; "
+          f"final T in [{tmin:.6g}, {tmax:.6g}] K")
+    print(f"tpd reference: exponential krylov_tolerance 1e-12 ({t['reference_wall']:.2f} s)")
+    print("| setting | steps | wall (s) | start-up: network + compile, tau estimate, "
+          "factorisation (s) | max error | final error | LAMMPS / tpd |")
+    print("|---|---|---|---|---|---|---|")
+    for row in t["rows"]:
+        print(f"| {row['setting']} | {row['steps']} | {row['wall']:.2f} | {row['freeze']:.2f}, "
+              f"{row['slowest_mode']:.2f}, {row['factor']:.2f} | {row['max_err']:.1e} | "
+              f"{row['final_err']:.1e} | {loop / row['wall']:.1f} |", flush=True)
+    print(json.dumps(dict(lammps=dict(loop=loop, steps=steps, dt=data["dt"], limit=lim,
+                                      tmin=tmin, tmax=tmax), tpd=t)))
 
 
 if __name__ == "__main__":

@@ -532,10 +532,10 @@ class KrylovWindow:
 
     def state(self, k: int):
         """(T in K, wall energies in J gained since the window start) at output time k."""
-        T = self.T0 + (self._V.T @ self._c1[k]) / self._s
+        T = self.T0 + np.einsum("ij,i->j", self._V, self._c1[k]) / self._s
         E = np.zeros(len(self._act))
-        iT = (self._V.T @ self._c2[k]) / self._s     # int_0^t (T - T0) dt (K s)
-        E[self._act] = self.times[k] * self._qw0 - iT @ self._wH
+        iT = np.einsum("ij,i->j", self._V, self._c2[k]) / self._s   # int_0^t (T - T0) dt, K s
+        E[self._act] = self.times[k] * self._qw0 - np.einsum("i,ij->j", iT, self._wH)
         return T, E
 
 
@@ -561,6 +561,9 @@ class KrylovExponential:
     shift and set of active walls and kept). The wall heat uses g_2 = t^2 phi_2(-t M), so that
     int_0^t T dt comes from the same space: E_w(t) = sum_i H_iw (T_w t - int_0^t T_i dt); the
     balance sum C_i (T_i(t) - T_i(0)) = sum_w E_w(t) then holds to the Krylov tolerance.
+
+    The long vectors are combined with ``np.einsum`` (single-threaded loops, deterministic),
+    not BLAS: a threaded BLAS on a shared machine made these small products 10-50x slower.
 
     Stopping: the change of the coefficients of T(t) - T0 and of int (T - T0) between two
     successive dimensions, relative to their size (the C-weighted 2-norm), below ``tol`` at
@@ -629,7 +632,7 @@ class KrylovExponential:
         q0 = np.bincount(self._rows, weights=self._H * (T0[self._j] - T0[self._rows]),
                          minlength=self.n) + qwi.sum(axis=1)    # Q(T0), W: 0 when uniform
         w = q0 / self.s
-        beta0 = float(np.linalg.norm(w))
+        beta0 = math.sqrt(float(np.einsum("i,i", w, w)))
         nt = len(times)
         if beta0 == 0.0 or not math.isfinite(beta0):   # at rest (or broken): nothing to build
             z = np.zeros((nt, 1))
@@ -649,13 +652,13 @@ class KrylovExponential:
         while m < max_dim:
             u = s * lu.solve(s * V[m])
             self.solves += 1
-            a = float(V[m] @ u)
+            a = float(np.einsum("i,i", V[m], u))
             u -= a * V[m]
             if m:
                 u -= beta[-1] * V[m - 1]
             for _ in range(2):   # full reorthogonalisation (classical Gram-Schmidt, twice)
-                u -= V[:m + 1].T @ (V[:m + 1] @ u)
-            b = float(np.linalg.norm(u))
+                u -= np.einsum("ij,i->j", V[:m + 1], np.einsum("ij,j->i", V[:m + 1], u))
+            b = math.sqrt(float(np.einsum("i,i", u, u)))
             alpha.append(a)
             beta.append(b)
             m += 1
