@@ -276,7 +276,7 @@ def plot(rows, path: Path):
     ax.set_xlabel("heat stage wall time (s)")
     ax.set_ylabel("max |T - T_ref| / (T_wall - T_0)")
     ax.set_title("Frozen heat stage through the slowest mode's decay time\n(open: quickstart "
-                 "450, exact reference; filled: paper bed 20k, CN reference)", fontsize=9)
+                 "450, exact reference; filled: paper bed 20k, exponential 1e-12 reference)", fontsize=9)
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     return analysis.save_figure(fig, path)

@@ -28,9 +28,12 @@ ceil(tau / dt) steps; its "Loop time" (no start-up). tpd: the whole heat stage (
 network build with its kernel compilation, the slowest-mode estimate, factorisation; then the
 integration) for each setting, with its max error over the 19 interior frames and at the end
 against the exponential integrator at krylov_tolerance 1e-12 (whose distance from Crank-
-Nicolson at dt_growth 1.02, an independent scheme, is printed). LAMMPS's network differs from
-tpd's (sphere Hertz contact radius against tpd's 2-D law), so its error is taken to be that of
-tpd's explicit Euler at the same fraction of its limit: the same scheme on the same bed.
+Nicolson at dt_growth 1.02, an independent scheme, is printed). Both codes use H = 2 k a with
+the sphere-Hertz radius on the same overlaps (the limits agree), so LAMMPS's error is that of
+tpd's explicit Euler at the same fraction of the limit: the same scheme on the same network
+(LAMMPS's final temperature range is printed as a stability check). The second tpd wall time
+is the same stage run again in the same Simulation (its Python-side set-up done; Taichi still
+compiles the new network's kernels).
 
 Usage::
 
@@ -154,7 +157,8 @@ def frozen_worker(threads: int, out: str, cache: str) -> dict:
     np.savez(out, x=x, r=probe.bed.r, box=np.array(probe.bed.extent), tau=tau,
              limit=probe.checks["dt_heat_limit"])
 
-    def run(stage, tkeys):
+    def run(stage, tkeys, again=False):
+        """(frames, stage log, start-up timings, wall time of a second, warm run or None)"""
         timed = {}
         real_smt = thermal.slowest_mode_time
 
@@ -177,16 +181,23 @@ def frozen_worker(threads: int, out: str, cache: str) -> dict:
         sim.engine.freeze = freeze
         frames = []
         sim.on_frame(lambda s, f: frames.append((s.heat_time, f["T"].copy())))
+        T0 = sim.particles()["T"]
         info = sim.run_stage(sim.scene.stages[0].name)
+        warm, timed = None, dict(timed)   # the start-up timings of the first (cold) run
+        if again:  # the same stage again in this Simulation: its kernels are compiled now
+            sim.set_state(T=T0)
+            frames.clear()
+            warm = sim.run_stage(sim.scene.stages[0].name)["wall_time"]
         thermal.slowest_mode_time = real_smt
-        return frames, info, timed
+        return frames, info, timed, warm
 
-    ref, rinfo, _ = run(FROZEN_REFERENCE, {})
+    ref, rinfo, _, _ = run(FROZEN_REFERENCE, {})
     rows = []
     for label, st, tk in [FROZEN_CHECK] + FROZEN:
-        frames, info, timed = run(st, tk)
+        again = label != FROZEN_CHECK[0]
+        frames, info, timed, warm = run(st, tk, again)
         err = np.array([np.abs(T - R).max() for (_, T), (_, R) in zip(frames, ref)]) / dT
-        rows.append(dict(setting=label, wall=info["wall_time"], steps=info["steps"],
+        rows.append(dict(setting=label, wall=info["wall_time"], warm=warm, steps=info["steps"],
                          max_err=float(err[:-1].max()), final_err=float(err[-1]),
                          freeze=timed.get("freeze", 0.0), slowest_mode=timed.get("slowest_mode",
                                                                                0.0),
@@ -224,8 +235,8 @@ def lammps_input(data: dict, dim: int, steps: int, move: bool, path: Path) -> No
              f"0 {box[0]:.10g} xlo xhi"]
     if dim == 2:
         lines += [f"0 {box[1]:.10g} ylo yhi", "-0.5 0.5 zlo zhi"]
-        # cylinders: LAMMPS 2-D granular particles are disks of the given density per area;
-        # mass rho pi r^2 L is matched with a per-area density rho L
+        # cylinders: mass rho pi r^2 L is matched with a per-area density rho L, set with
+        # `set density/disc` below (read_data alone would give the sphere mass)
         dens = SS["rho"] * L
     else:
         lines += [f"0 {box[1]:.10g} ylo yhi", f"0 {box[2]:.10g} zlo zhi"]
@@ -241,15 +252,17 @@ def lammps_input(data: dict, dim: int, steps: int, move: bool, path: Path) -> No
              f"tangential mindlin NULL 1.0 {SS['mu']:g} heat radius {SS['k']:g}")
     inp = [f"units si", f"dimension {dim}", "boundary f f f" if dim == 3 else "boundary f f p",
            "atom_style sphere", "atom_modify map array", "comm_modify vel yes",
-           "newton off", "read_data bed.data",
-           "fix prop all property/atom temperature heatflow",
-           "set group all temperature 300.0",
-           f"pair_style granular", f"pair_coeff * * {model}",
-           f"neighbor {0.3 * float(r.mean()):.6g} bin", "neigh_modify delay 0 every 1 check yes",
-           f"timestep {dt:.10g}",
-           "fix grav all gravity 9.80665 vector " + ("0 0 -1" if dim == 3 else "0 -1 0"),
-           f"fix wall all wall/gran granular {model} {vert}plane 0.0 NULL temperature 350.0",
-           "fix heat all heat/flow constant 500.0"]
+           "newton off", "read_data bed.data"]
+    if dim == 2:  # read_data's density is per volume (m = 4/3 pi r^3 rho) even in 2-D
+        inp.append(f"set group all density/disc {dens:.10g}")   # m = pi r^2 rho L
+    inp += ["fix prop all property/atom temperature heatflow",
+            "set group all temperature 300.0",
+            "pair_style granular", f"pair_coeff * * {model}",
+            f"neighbor {0.3 * float(r.mean()):.6g} bin", "neigh_modify delay 0 every 1 check yes",
+            f"timestep {dt:.10g}",
+            "fix grav all gravity 9.80665 vector " + ("0 0 -1" if dim == 3 else "0 -1 0"),
+            f"fix wall all wall/gran granular {model} {vert}plane 0.0 NULL temperature 350.0",
+            "fix heat all heat/flow constant 500.0"]
     if dim == 2:
         inp.append("fix e2d all enforce2d")
     if move:
@@ -352,13 +365,17 @@ def frozen_main(a) -> None:
           f"({data['dt'] / lim:.3f} of its limit), {steps} steps: loop time {loop:.2f} s; "
           f"final T in [{tmin:.6g}, {tmax:.6g}] K")
     print(f"tpd reference: exponential krylov_tolerance 1e-12 ({t['reference_wall']:.2f} s)")
-    print("| setting | steps | wall (s) | start-up: network + compile, tau estimate, "
-          "factorisation (s) | max error | final error | LAMMPS / tpd |")
-    print("|---|---|---|---|---|---|---|")
+    print("| setting | steps | wall (s) | of which network build + compile, tau estimate, "
+          "factorisation (s) | wall, kernels compiled (s) | max error | final error | "
+          "LAMMPS / tpd (compiled) |")
+    print("|---|---|---|---|---|---|---|---|")
     for row in t["rows"]:
+        w2 = row["warm"]
         print(f"| {row['setting']} | {row['steps']} | {row['wall']:.2f} | {row['freeze']:.2f}, "
-              f"{row['slowest_mode']:.2f}, {row['factor']:.2f} | {row['max_err']:.1e} | "
-              f"{row['final_err']:.1e} | {loop / row['wall']:.1f} |", flush=True)
+              f"{row['slowest_mode']:.2f}, {row['factor']:.2f} | "
+              f"{'-' if w2 is None else format(w2, '.2f')} | {row['max_err']:.1e} | "
+              f"{row['final_err']:.1e} | {loop / row['wall']:.1f}"
+              f"{'' if w2 is None else f' ({loop / w2:.0f})'} |", flush=True)
     print(json.dumps(dict(lammps=dict(loop=loop, steps=steps, dt=data["dt"], limit=lim,
                                       tmin=tmin, tmax=tmax), tpd=t)))
 
