@@ -19,7 +19,7 @@ from tpd_taichi.scene import CONTACT_KEYS, SceneError
 NORMAL = CONTACT_KEYS["normal"].choices
 TANGENTIAL = CONTACT_KEYS["tangential"].choices
 CONDUCTANCE = CONTACT_KEYS["conductance"].choices
-INTEGRATORS = ("euler", "rkl2", "implicit_euler", "crank_nicolson")
+INTEGRATORS = ("euler", "rkl2", "implicit_euler", "crank_nicolson", "exponential")
 COMBOS = list(itertools.product((2, 3), NORMAL, TANGENTIAL, CONDUCTANCE))
 
 
