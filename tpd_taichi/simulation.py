@@ -951,9 +951,8 @@ class Simulation:
             bar.close()
         self.checks.update({f"heat_{k}": v for k, v in stats.items()})
         self.checks["heat_overshoot_max"] = self._overshoot
-        dt0 = self.checks.get("dt_heat", 0.0)
-        if dt0 > 0:  # Eq. 7 (quasi-steady contacts) over the longest interval between outputs
-            self.checks["eq7_ratio_max"] *= stats["dt_largest"] / dt0
+        # eq7_ratio_max stays that of time.dt_heat: no step is taken, the lumped network is
+        # solved exactly, so no step has to stay below the particles' time constant
         self._h_last = 0.0
         capped = cap is not None and stats["steps"] >= cap
         return dict(converged=True, dt=stats["dt_largest"], integrator=st.integrator, **stats,
