@@ -470,7 +470,7 @@ def slowest_mode_time(net: dict, heat_capacity, wall_active) -> float:
     Sparse shift-invert Lanczos, so it works for 20k beds."""
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
-    from scipy.sparse.linalg import eigsh
+    from scipy.sparse.linalg import LinearOperator, eigsh, splu
 
     off, j, H, wH = net["offsets"], net["j"], net["H"], net["wall_H"]
     n = len(off) - 1
@@ -488,8 +488,14 @@ def slowest_mode_time(net: dict, heat_capacity, wall_active) -> float:
     M = sp.diags(ci) @ A @ sp.diags(ci)  # symmetric C^-1/2 A C^-1/2, definite on `keep`
     if M.shape[0] < 200:
         lam = float(np.linalg.eigvalsh(M.toarray()).min())
-    else:
-        lam = float(eigsh(M.tocsc(), k=1, sigma=0.0, which="LM", return_eigenvectors=False)[0])
+    else:  # shift-invert at 0 with an SPD-friendly factorisation (minimum degree on A + A^T,
+        # no pivoting: half the fill of eigsh's own COLAMD LU, about 0.1 s less at 20k)
+        M = M.tocsc()
+        lu = splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                  options=dict(SymmetricMode=True))
+        op = LinearOperator(M.shape, matvec=lu.solve, dtype=float)
+        lam = float(eigsh(M, k=1, sigma=0.0, which="LM", OPinv=op,
+                          return_eigenvectors=False)[0])
     return 1.0 / lam if lam > 0 else math.inf
 
 

@@ -229,3 +229,31 @@ def test_exponential_wall_switched_on_mid_stage(tmp_path):
     err = max(float(np.abs(T - R).max()) for (_, T), R in zip(late, ref)) / (TW - T0)
     assert err < 1e-8, err
     assert _balance(sim) < 1e-8
+
+
+def test_slowest_mode_time_against_dense_eigenvalues():
+    """The sparse shift-invert estimate (beds of 200 or more) against the dense generalised
+    eigenproblem A v = lambda C v on the particles connected to the wall; a floating pair and
+    a rattler (no path to the wall) are left out."""
+    from scipy.linalg import eigh
+
+    from tpd_taichi.thermal import network_matrices, slowest_mode_time
+
+    rng = np.random.default_rng(3)
+    nx, ny = 20, 15
+    n = nx * ny + 3                        # the lattice, a floating pair, a rattler
+    pairs = [(q, q + 1) for q in range(nx * ny) if q % nx < nx - 1] + \
+        [(q, q + nx) for q in range(nx * (ny - 1))] + [(nx * ny, nx * ny + 1)]
+    i, j = np.array(pairs).T
+    h = rng.uniform(0.5, 2.0, len(i)) * 1e-2                  # W/K
+    rows, cols, H = np.r_[i, j], np.r_[j, i], np.r_[h, h]
+    order = np.lexsort((cols, rows))
+    off = np.r_[0, np.cumsum(np.bincount(rows, minlength=n))]
+    wall_H = np.zeros((n, 4))
+    wall_H[:nx, 2] = rng.uniform(0.5, 2.0, nx) * 1e-2
+    net = dict(offsets=off, j=cols[order], H=H[order], wall_H=wall_H)
+    C = rng.uniform(0.3, 0.5, n)                              # J/K
+    A, Cm, _ = network_matrices(net, C, [0, 0, 1, 0], [0, 0, 350.0, 0])
+    keep = slice(0, nx * ny)
+    lam = eigh(A[keep, keep], Cm[keep, keep], eigvals_only=True)[0]
+    assert slowest_mode_time(net, C, [0, 0, 1, 0]) == pytest.approx(1.0 / lam, rel=1e-10)
