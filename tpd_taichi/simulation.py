@@ -887,7 +887,7 @@ class Simulation:
             ts = max(t_on, 0.0)
             if ts < dur:
                 switch.setdefault(ts, []).append(w)
-        on = e.wall_on.to_numpy().astype(bool)
+        on = e.pull("walls")["wall_on"].astype(bool)
         if 0.0 in switch:
             on[switch.pop(0.0)] = True
             e.set_wall_heating(on)
@@ -899,7 +899,7 @@ class Simulation:
             points += [prev + (mark - prev) * k / n for k in range(1, n)] + [mark]
             prev = mark
         solver = KrylovExponential(self.frozen_network, self.heat_capacity)
-        wall_T = e.wall_T.to_numpy()
+        wall_T = e.pull("walls")["wall_T"]
         stats = dict(steps=0, krylov_windows=0, krylov_solves=0, krylov_dimension_max=0,
                      krylov_estimate_max=0.0, dt_largest=0.0)
         bar = self._bar(st, dur, unit="s")
@@ -922,7 +922,7 @@ class Simulation:
                                       KRYLOV_SPAN)
         while i < len(points) and (cap is None or stats["steps"] < cap):
             if win is None or i - ia >= len(win.times):
-                ta, Ta, Ea, ia = t, e.T.to_numpy(), e.wall_energy.to_numpy(), i
+                ta, Ta, Ea, ia = t, e.pull("particles")["T"], e.pull("walls")["wall_energy"], i
                 win = self._krylov_window(st, solver, Ta, on, wall_T, points, ia, ta, switch,
                                           KRYLOV_SPAN)
                 stats["krylov_windows"] += 1
@@ -933,8 +933,8 @@ class Simulation:
                                                    win.estimate)
             self._heat_arrays = dict(heat_window_T=Ta, heat_window_E=Ea)
             T, E = win.state(i - ia)
-            e.T.from_numpy(T)
-            e.wall_energy.from_numpy(Ea + E)
+            e.push("particles", dict(T=T))
+            e.push("walls", dict(wall_energy=Ea + E))
             p = points[i]
             h = p - t
             t = p
