@@ -236,6 +236,84 @@ def _mech_case(label, sc, seed, t0) -> dict:
                 k_eff=k_eff(sim, frames), dt_mech=sim.dt_mech)
 
 
+# ------------------------------------------------------------------------------ static stages
+STATIC = {  # label -> {stage kind: keys set on that stage}
+    "dynamic": {"pack": {"method": "dynamic"}, "load": {"method": "dynamic"}},
+    "fire": {"pack": {"method": "fire", "damping": 0.0}, "load": {"method": "fire",
+                                                                   "damping": 0.0}},
+    "fire+drop": {"pack": {"method": "fire", "damping": 0.0, "deposit": "drop"},
+                  "load": {"method": "fire", "damping": 0.0}},
+    "drop": {"pack": {"method": "dynamic", "deposit": "drop"}, "load": {"method": "dynamic"}},
+    "drop+steps": {"pack": {"method": "dynamic", "deposit": "drop", "step_fraction": 1.0},
+                   "load": {"method": "dynamic", "step_fraction": 0.6}},
+}
+
+
+def static_case(bed: str, label: str, seed: int, out: Path) -> dict:
+    """Pack + load + the scene's heat stage of one static-stage route and seed (cached JSON):
+    steps and wall time of each stage, coordination number Z, the vertical wall force balance
+    and the piston error of the loaded bed, the contact force distribution and k_eff."""
+    path = out / "static" / f"{bed}_{label}_{seed}.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    scene = tp.load_scene(SCENES[bed])
+    stages = []
+    for s in scene.resolved["stages"]:
+        s = {k: v for k, v in s.items() if v is not None}
+        s.update(STATIC[label].get(s["kind"], {}))
+        stages.append(s)
+    sc = scene.replace(seed=seed, stages=stages)
+    t0 = time.perf_counter()
+    with warnings.catch_warnings(record=True) as warned:
+        warnings.simplefilter("always")
+        sim = tp.Simulation(sc)
+        build = time.perf_counter() - t0
+        for st in ("pack", "load"):
+            sim.run_stage(st)
+        c = sim.contacts()
+        wf = sim.walls()["force"]
+        frames = []
+        sim.on_frame(lambda s, f: frames.append((s.heat_time, f["T"].copy())))
+        sim.run_stage("heat")
+    top = sc.walls["top"].load
+    fn = c["fn"]
+    mech = {s: sim.stage_log[s] for s in ("pack", "load")}
+    row = dict(bed=bed, setting=label, seed=seed, n=sim.n, build=build,
+               **{f"{s}_{k}": mech[s][k] for s in mech for k in ("steps", "wall_time",
+                                                                  "converged")},
+               steps=sum(m["steps"] for m in mech.values()),
+               wall=sum(m["wall_time"] for m in mech.values()),
+               converged=all(m["converged"] for m in mech.values()),
+               coordination=2.0 * len(fn) / sim.n,
+               balance=float((wf[:, -1].sum() - sim.weight) / (sim.weight + top)),
+               piston_err=float(-wf[-1, -1] / top - 1.0),
+               fn_mean=float(fn.mean()), fn_cv=float(fn.std() / fn.mean()),
+               fn_q=[float(q) for q in np.quantile(fn / fn.mean(), [0.1, 0.5, 0.9, 0.99])],
+               k_eff=k_eff(sim, frames), heat_wall=sim.stage_log["heat"]["wall_time"],
+               warnings=[str(w.message) for w in warned])
+    np.save(path.with_suffix(".fn.npy"), fn)
+    path.write_text(json.dumps(row, indent=1, default=float))
+    return row
+
+
+def static(out: Path, beds, labels, seeds) -> list[dict]:
+    rows = []
+    for bed in beds:
+        print(f"\n## static stages ({bed})", flush=True)
+        for label in labels:
+            for seed in seeds:
+                r = static_case(bed, label, seed, out)
+                rows.append(r)
+                print(f"  {label:10s} seed {seed}: pack {r['pack_steps']:7d} steps "
+                      f"{r['pack_wall_time']:6.1f} s, load {r['load_steps']:7d} steps "
+                      f"{r['load_wall_time']:6.1f} s, conv {r['converged']} Z "
+                      f"{r['coordination']:.3f} balance {r['balance']:+.1e} piston "
+                      f"{r['piston_err']:+.1e} <fn> {r['fn_mean']:.4g} N cv {r['fn_cv']:.3f} "
+                      f"k_eff {r['k_eff']:.4g}", flush=True)
+    return rows
+
+
 def summarise_mechanics(rows):
     ref = [r for r in rows if r["setting"] == MECHANICS[0][0]]
     k0, z0, f0 = (np.mean([r[k] for r in ref]) for k in ("k_eff", "coordination", "fn_mean"))
@@ -292,6 +370,9 @@ def main(argv=None) -> int:
     ap.add_argument("--only", default=None, help="comma-separated substrings: run only the "
                     "settings whose label contains one")
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--routes", default="dynamic,fire", help="static part: pack/load routes "
+                    f"({', '.join(STATIC)})")
+    ap.add_argument("--static-seeds", default="1,2,3", help="static part: scene seeds")
     ap.add_argument("--out", default=str(ROOT / "outputs" / "bench" / "tradeoff"))
     a = ap.parse_args(argv)
     out = Path(a.out)
@@ -328,6 +409,9 @@ def main(argv=None) -> int:
             ("converged", lambda r: r.get("converged") or "failed " + r.get("failed", "")),
             ("coordination", cell("dZ", "+.1%")), ("mean force", cell("dfn", "+.1%")),
             ("k_eff", cell("dk", "+.1%"))]))
+    if "static" in parts:
+        seeds = [int(x) for x in a.static_seeds.split(",")]
+        result["static"] = static(out, beds, a.routes.split(","), seeds)
     (out / "tradeoff.json").write_text(json.dumps(result, indent=1, default=float))
     print(f"\nresults: {out / 'tradeoff.json'}")
     return 0

@@ -52,6 +52,11 @@ PARALLEL_MIN_3D = 10000       # coupled DEM of spheres (about 12 contacts, vecto
                               # 20k frictional spheres: 3.2e6 particle-steps/s on 2 threads
                               # against 2.4e6 serial (bench/vs_lammps.py bed)
 
+# FIRE state slots (Engine.fire): step (s), mixing alpha, steps since P <= 0, stage time (s)
+# summed over the steps, restarts (P <= 0), power P (W) of the last step
+FIRE_DT, FIRE_ALPHA, FIRE_NPOS, FIRE_TIME, FIRE_RESTARTS, FIRE_POWER = range(6)
+FIRE_SLOTS = 6
+
 # failure codes written by kernels: code * (n + 1) + particle
 FAIL_NAN, FAIL_OVERLAP, FAIL_LEFT_BOX = 1, 2, 3
 FAIL_TEXT = {FAIL_NAN: "non-finite position or velocity",
@@ -187,6 +192,7 @@ class Engine:
         self.fail_step = ti.field(ti.i64, ())
         self.step_no = ti.field(ti.i64, ())         # coupled steps done (the failure clock)
         self.damping = ti.field(ti.f64, ())         # background viscous damping rate (1/s)
+        self.fire = ti.field(ti.f64, FIRE_SLOTS)    # FIRE minimiser state (see fire_steps)
         self.always_rebuild = False  # benchmark: rebuild the cell list every step (no skin reuse)
         cell = 2.0 * float(np.max(r)) + self.skin if n else 1.0
         extent = (width, height) if D == 2 else (width, self.depth, height)
@@ -715,6 +721,111 @@ class Engine:
                 self._interact_kick_drift(dt, heat)
             else:
                 self._interact_kick(dt, heat)
+        return nsteps
+
+    # ------------------------------------------------------------------ FIRE minimiser
+    @ti.func
+    def _fire_mix(self, dt_max, dt_min, n_delay, f_inc, f_dec, alpha0, f_alpha):
+        """One FIRE update after a completed step (x, v, F synchronous): the power
+        P = sum F.v + tau.omega (W) decides. P > 0: v <- (1 - a) v + a |v| F/|F| (and omega
+        with tau, each over its own dofs: m/s and rad/s do not mix), and after n_delay steps
+        downhill the step grows by f_inc up to dt_max while a shrinks by f_alpha. P <= 0: every
+        velocity and spin is zeroed, the step shrinks by f_dec (not below dt_min) and a
+        restarts at alpha0. Reductions are plain loops (serial inside a serial kernel)."""
+        P, v2, f2, w2, t2 = 0.0, 0.0, 0.0, 0.0, 0.0
+        for i in range(self.n):
+            vi, fi = ti.cast(self.v[i], ti.f64), ti.cast(self.f[i], ti.f64)
+            wi, ti_ = ti.cast(self.omega[i], ti.f64), ti.cast(self.tau[i], ti.f64)
+            if ti.static(self.dim == 2):
+                P += fi.dot(vi) + ti_ * wi
+                w2 += wi * wi
+                t2 += ti_ * ti_
+            else:
+                P += fi.dot(vi) + ti_.dot(wi)
+                w2 += wi.dot(wi)
+                t2 += ti_.dot(ti_)
+            v2 += vi.dot(vi)
+            f2 += fi.dot(fi)
+        self.fire[FIRE_POWER] = P
+        a = self.fire[FIRE_ALPHA]
+        cv, cf, cw = 1.0 - a, 0.0, 0.0
+        if P > 0.0:
+            if f2 > 0.0:
+                cf = a * ti.sqrt(v2 / f2)
+            if t2 > 0.0:
+                cw = a * ti.sqrt(w2 / t2)
+            self.fire[FIRE_NPOS] += 1.0
+            if self.fire[FIRE_NPOS] > n_delay:
+                self.fire[FIRE_DT] = ti.min(self.fire[FIRE_DT] * f_inc, dt_max)
+                self.fire[FIRE_ALPHA] = a * f_alpha
+        else:
+            cv = 0.0
+            self.fire[FIRE_NPOS] = 0.0
+            self.fire[FIRE_RESTARTS] += 1.0
+            self.fire[FIRE_DT] = ti.max(self.fire[FIRE_DT] * f_dec, dt_min)
+            self.fire[FIRE_ALPHA] = alpha0
+        for i in range(self.n):
+            self.v[i] = ti.cast(cv * ti.cast(self.v[i], ti.f64) +
+                                cf * ti.cast(self.f[i], ti.f64), self.real)
+            self.omega[i] = ti.cast(cv * ti.cast(self.omega[i], ti.f64) +
+                                    cw * ti.cast(self.tau[i], ti.f64), self.real)
+
+    @ti.kernel
+    def _fire_steps_serial(self, nsteps: ti.i32, dt_max: ti.f64, dt_min: ti.f64,
+                           n_delay: ti.f64, f_inc: ti.f64, f_dec: ti.f64, alpha0: ti.f64,
+                           f_alpha: ti.f64) -> ti.i32:
+        s = 0
+        while s < nsteps and self.fail[None] == 0 and self.nl.overflow[None] == 0:
+            dt = self.fire[FIRE_DT]
+            self.drift(dt)
+            if self.nl.rebuild[None]:
+                self.nl.update(self.x, self.r)
+            self.interact(dt, False)
+            self.kick(dt, False)
+            self.fire[FIRE_TIME] += dt
+            self._fire_mix(dt_max, dt_min, n_delay, f_inc, f_dec, alpha0, f_alpha)
+            s += 1
+        return s
+
+    @ti.kernel
+    def _fire_drift(self):
+        self.drift(self.fire[FIRE_DT])
+
+    @ti.kernel
+    def _fire_finish(self, dt_max: ti.f64, dt_min: ti.f64, n_delay: ti.f64, f_inc: ti.f64,
+                     f_dec: ti.f64, alpha0: ti.f64, f_alpha: ti.f64):
+        dt = self.fire[FIRE_DT]
+        self.interact(dt, False)
+        self.kick(dt, False)
+        self.fire[FIRE_TIME] += dt
+        self._fire_mix(dt_max, dt_min, n_delay, f_inc, f_dec, alpha0, f_alpha)
+
+    def fire_steps(self, nsteps: int, dt_max: float, dt_min: float, n_delay: int = 5,
+                   f_inc: float = 1.1, f_dec: float = 0.5, alpha0: float = 0.1,
+                   f_alpha: float = 0.99) -> int:
+        """Up to nsteps velocity-Verlet steps with FIRE velocity mixing and an adaptive step
+        (Bitzek, Koskinen, Gähler, Moseler & Gumbsch, Phys. Rev. Lett. 97, 170201 (2006),
+        doi:10.1103/PhysRevLett.97.170201; its default parameters): a minimiser of the
+        elastic energy, not a dynamics. The step, alpha and the counters live in
+        :attr:`fire` (slots FIRE_*; the caller sets FIRE_DT and FIRE_ALPHA at the start).
+        No heat. Stops early on a failure flag; returns the steps done. Forces must be
+        current (see prime())."""
+        if nsteps <= 0:
+            return 0
+        args = (float(dt_max), float(dt_min), float(n_delay), float(f_inc), float(f_dec),
+                float(alpha0), float(f_alpha))
+        if not self.parallel:
+            return int(self._fire_steps_serial(nsteps, *args))
+        nl = self.nl
+        for k in range(nsteps):
+            if self.fail[None]:
+                return k
+            self._fire_drift()
+            if self.always_rebuild or nl.rebuild[None]:
+                nl._build_kernel(self.x, self.r)
+                if nl.overflow[None]:
+                    return k
+            self._fire_finish(*args)
         return nsteps
 
     def prime(self, dt: float, heat: bool) -> None:

@@ -261,6 +261,30 @@ STAGE_KEYS = {
                    0.5, "s", gt=0),
     "damping": _f("pack/load: background viscous damping rate gamma (force -gamma m v); it "
                   "vanishes at rest, so the static force network is unchanged", 0.0, "1/s", ge=0),
+    "method": Key("str", "pack/load: how the static equilibrium is reached. dynamic = the "
+                  "real dynamics at time.dt_mech with the background damping until the "
+                  "criteria hold; fire = FIRE energy minimisation (Bitzek et al., PRL 97, "
+                  "170201, 2006): the same integrator and forces, but velocities are steered "
+                  "along the force, zeroed whenever the power F.v turns negative, and the step "
+                  "grows from time.dt_mech up to step_fraction Rayleigh times; it also needs "
+                  "the rms net force per particle below force_tolerance of its weight. The "
+                  "path to rest is not physical (with friction the tangential springs follow "
+                  "it: a different, equally valid packing); see docs/speed-accuracy.md",
+                  "dynamic", choices=("dynamic", "fire")),
+    "deposit": Key("str", "pack: none = start from the generated bed; drop = first move every "
+                   "particle straight down, lowest first, until it rests on the floor or on a "
+                   "particle already placed (a geometric deposition: the bed starts next to its "
+                   "final height, so the stage only rolls particles into their nests instead of "
+                   "letting the bed fall through its gaps at the damped terminal speed)", "none",
+                   choices=("none", "drop")),
+    "step_fraction": _f("pack/load: the mechanical step as a fraction of the Rayleigh-wave "
+                        "time of the smallest particle; dynamic: the stage's constant step "
+                        "(default: time.dt_mech; a quasi-static stage allows a larger one than "
+                        "the collisions of a heat stage), fire: the largest step (default 1)",
+                        None, "-", gt=0, le=1),
+    "force_tolerance": _f("pack/load, fire: stop only when the rms net force on a particle "
+                          "(gravity, contacts, walls) is below this fraction of the mean "
+                          "particle weight m g", 1e-3, "-", gt=0),
     "duration": _f("heat: simulated duration", None, "s", gt=0),
     "mechanics": Key("str", "heat: frozen = the contact network is fixed and only T is "
                      "integrated; coupled = full DEM every step", "frozen",
@@ -405,6 +429,10 @@ class Stage:
     tolerance: float
     max_time: float
     damping: float
+    method: str
+    deposit: str
+    step_fraction: float | None
+    force_tolerance: float
     duration: float | None
     mechanics: str
     integrator: str
@@ -969,6 +997,15 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
             ck.err(f"{sp}.integrator", f"got {_show(sv['integrator'])}; only a heat stage with "
                    "mechanics = 'frozen' has a choice of integrator (coupled heat is explicit at "
                    "dt_mech)")
+        if sv["kind"] != "pack" and not _absent(s, "deposit") and sv["deposit"] != "none":
+            ck.err(f"{sp}.deposit", f"got {_show(s['deposit'])}; only a pack stage deposits the "
+                   "bed")
+        if sv["kind"] == "heat":
+            for k in ("method", "step_fraction", "force_tolerance"):
+                if not _absent(s, k) and sv[k] != STAGE_KEYS[k].default:  # resolved scenes
+                    # (run files, bench) carry every default
+                    ck.err(f"{sp}.{k}", f"got {_show(s[k])}; only pack and load stages have "
+                           "a static method (a heat stage follows the real dynamics)")
         if sv["kind"] == "load" and walls.get("top") and walls["top"].mechanics != "piston":
             ck.err(f"{sp}.kind", "a load stage needs walls.top.mechanics = 'piston'")
         resolved_stages.append(sv)

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__, runtime
-from .builder import build_bed, pair_overlaps, wall_overlaps
+from .builder import build_bed, drop, pair_overlaps, wall_overlaps
 from .contact import (damping_coefficient, effective_modulus, effective_shear_modulus,
                       linear_damping)
 from .conduction import pair_conductivity
@@ -66,6 +66,10 @@ def _warn_biot(bi: float) -> None:
 # round-off for the monotone schemes (euler below its limit, implicit_euler), an accuracy
 # margin for the stable but non-monotone ones (rkl2, crank_nicolson; see _check_bounds)
 BOUND_TOL_MONOTONE, BOUND_TOL_OVERSHOOT = 1e-6, 0.05
+
+# FIRE parameters (Bitzek et al. 2006, their recommended values): N_min steps downhill before
+# the step grows, f_inc, f_dec, alpha_start, f_alpha; dt_min as a fraction of dt_mech
+FIRE_PARAMS = dict(n_delay=5, f_inc=1.1, f_dec=0.5, alpha0=0.1, f_alpha=0.99, dt_min=0.02)
 
 
 class SimulationError(RuntimeError):
@@ -528,6 +532,9 @@ class Simulation:
         if resume is not None:  # state, forces and servo come from the checkpoint
             self._mode = "coupled"
         elif st.kind == "pack":
+            if st.deposit == "drop":
+                x = drop(e.x.to_numpy(), self.bed.r, float(e.wall_pos[2 * self.dim - 2]))
+                self.set_state(x=x, v=np.zeros_like(x))
             e.piston_on[None] = 0
             e.v_top[None] = 0.0
             if top.mechanics == "piston":  # park the piston at the top of the box
@@ -539,10 +546,17 @@ class Simulation:
             e.piston_target[None] = top.load
             e.piston_vmax[None] = top.max_speed
             e.piston_on[None] = 1
-        dt = self.dt_mech
+        fire = st.method == "fire"
+        dt = self.dt_mech if fire or st.step_fraction is None else \
+            st.step_fraction * self.checks["dt_rayleigh"]
         if resume is None:
             e.damping[None] = st.damping
             self._prime()
+            if fire:
+                self._fire_start()
+        else:
+            if fire:
+                self._fire_restore(resume["fire"])
         thr = self._ke_threshold(st)
         max_steps = int(math.ceil(st.max_time / dt))
         if self.max_steps is not None:
@@ -553,9 +567,15 @@ class Simulation:
         chunk = st.series_every
         if bar and k:
             bar.update(k)
+        residual = math.nan
         while k < max_steps:
             nstep = min(chunk, max_steps - k)
-            self._advance_coupled(nstep, False)
+            if fire:
+                self._advance_fire(nstep, st)
+                if self._fire_state()["time"] >= st.max_time:
+                    max_steps = k + nstep  # the simulated-time limit, reached in fewer steps
+            else:
+                self._advance_coupled(nstep, False, dt)
             k += nstep
             row = self._sample()
             ke_mean = row["ke"] / self.n
@@ -563,6 +583,9 @@ class Simulation:
             carried = self.weight + (top.load or 0.0) * (st.kind == "load")
             balance = abs(wf[:, -1].sum() - self.weight) / max(carried, 1e-300)
             ok = ke_mean < thr and (carried == 0 or balance < st.tolerance)
+            if fire:
+                residual = self.residual_force()
+                ok = ok and residual < st.force_tolerance
             if st.kind == "load":
                 err = abs(row["piston_force"] - top.load) / top.load
                 ok = ok and err < st.tolerance
@@ -580,20 +603,87 @@ class Simulation:
                           f"{balance:.2g}")
                 break
             if frame_every and k % frame_every < chunk and k < max_steps:
-                self._frame(progress=dict(k=k))
+                self._frame(progress=dict(k=k, **({"fire": self._fire_state()} if fire
+                                                   else {})))
         if bar:
             bar.close()
         if not done:
             capped = self.max_steps is not None and k >= self.max_steps
+            more = f", residual force {residual:.3g} m g" if fire else ""
+            if st.kind == "load":
+                more += f", piston force {row['piston_force'] / top.load:.4g} of the target"
             reason = ("stopped at --max-steps" if capped else
                       f"not converged after {st.max_time:g} s (KE/particle {ke_mean:.3g} J, "
-                      f"threshold {thr:.3g} J, balance {balance:.3g}); raise max_time")
+                      f"threshold {thr:.3g} J, balance {balance:.3g}{more}); raise max_time")
+        if fire:
+            info = self._fire_state()
+            self.checks[f"{st.name}_fire"] = info
+            if done:
+                reason += f", residual force {residual:.2g} m g (FIRE, {info['restarts']:.0f} " \
+                    "restarts)"
+            self.time = self._base["t0"] + info["time"]
+            # the velocities are FIRE's, not a dynamics': the bed is at rest to the criteria
+            e.v.fill(0.0)
+            e.omega.fill(0.0)
         e.damping[None] = 0.0
         self._mode = None  # the forces still hold the stage's damping: recompute before stepping
         if st.kind == "load":
             self._contact_checks()
         return dict(converged=done or (self.max_steps is not None and k >= self.max_steps),
                     reason=reason, dt=dt, ke_threshold=thr)
+
+    # ------------------------------------------------------------------ FIRE
+    def _fire_start(self) -> None:
+        """A FIRE stage starts at rest at dt_mech with alpha0 (the forces are primed)."""
+        from .engine import FIRE_ALPHA, FIRE_DT
+
+        e = self.engine
+        e.v.fill(0.0)
+        e.omega.fill(0.0)
+        e.fire.fill(0.0)
+        e.fire[FIRE_DT] = self.dt_mech
+        e.fire[FIRE_ALPHA] = FIRE_PARAMS["alpha0"]
+
+    def _fire_state(self) -> dict:
+        """The FIRE minimiser's state (stored in a checkpoint's progress)."""
+        from .engine import FIRE_ALPHA, FIRE_DT, FIRE_NPOS, FIRE_POWER, FIRE_RESTARTS, FIRE_TIME
+
+        f = self.engine.fire.to_numpy()
+        return dict(dt=float(f[FIRE_DT]), alpha=float(f[FIRE_ALPHA]),
+                    npos=float(f[FIRE_NPOS]), time=float(f[FIRE_TIME]),
+                    restarts=float(f[FIRE_RESTARTS]), power=float(f[FIRE_POWER]))
+
+    def _fire_restore(self, state: dict) -> None:
+        from .engine import FIRE_ALPHA, FIRE_DT, FIRE_NPOS, FIRE_POWER, FIRE_RESTARTS, FIRE_TIME
+
+        f = np.zeros(len(self.engine.fire.to_numpy()))
+        for slot, key in ((FIRE_DT, "dt"), (FIRE_ALPHA, "alpha"), (FIRE_NPOS, "npos"),
+                          (FIRE_TIME, "time"), (FIRE_RESTARTS, "restarts"),
+                          (FIRE_POWER, "power")):
+            f[slot] = state[key]
+        self.engine.fire.from_numpy(f)
+
+    def _advance_fire(self, n: int, st) -> None:
+        """n FIRE steps (Engine.fire_steps); the run's clocks advance by the steps taken."""
+        from .engine import FIRE_DT, FIRE_TIME
+
+        e = self.engine
+        s0, t0 = int(e.step_no[None]), float(e.fire[FIRE_TIME])
+        dt_max = (st.step_fraction or 1.0) * self.checks["dt_rayleigh"]
+        done = e.fire_steps(n, dt_max=dt_max, dt_min=FIRE_PARAMS["dt_min"] * self.dt_mech,
+                            **{k: v for k, v in FIRE_PARAMS.items() if k != "dt_min"})
+        self._check_failure(s0, float(e.fire[FIRE_DT]))
+        self.steps += done
+        self.time += float(e.fire[FIRE_TIME]) - t0
+
+    def residual_force(self) -> float:
+        """rms over the particles of the net force |F_i| (gravity, contacts, walls and the
+        background damping of the last force pass), in units of the mean particle weight
+        m g: 0 in static equilibrium."""
+        f = self.engine.f.to_numpy().astype(np.float64)
+        g = self.scene.gravity if self.scene.gravity > 0 else 9.80665
+        return float(np.sqrt(np.mean(np.sum(f * f, axis=1))) / (self.mass.mean() * g)) \
+            if self.n else 0.0
 
     def _warn_biot(self, bi: float) -> None:
         # the line law already contains each cylinder's internal resistance (conduction.py)
