@@ -725,13 +725,19 @@ class Engine:
 
     # ------------------------------------------------------------------ FIRE minimiser
     @ti.func
-    def _fire_mix(self, dt_max, dt_min, n_delay, f_inc, f_dec, alpha0, f_alpha):
+    def _fire_mix(self, dt, m_piston, dt_max, dt_min, n_delay, f_inc, f_dec, alpha0, f_alpha):
         """One FIRE update after a completed step (x, v, F synchronous): the power
         P = sum F.v + tau.omega (W) decides. P > 0: v <- (1 - a) v + a |v| F/|F| (and omega
         with tau, each over its own dofs: m/s and rad/s do not mix), and after n_delay steps
         downhill the step grows by f_inc up to dt_max while a shrinks by f_alpha. P <= 0: every
         velocity and spin is zeroed, the step shrinks by f_dec (not below dt_min) and a
-        restarts at alpha0. Reductions are plain loops (serial inside a serial kernel)."""
+        restarts at alpha0. Reductions are plain loops (serial inside a serial kernel).
+
+        m_piston > 0 (kg): the top wall is one more degree of freedom of the minimisation (a
+        load stage minimises the elastic energy plus target x piston height): it is pushed by
+        the bed's force on it minus piston_target, accelerates with m_piston (a symplectic
+        Euler kick here, its drift in drift()), counts in P, is mixed and stopped like the
+        particles, and its speed is capped at piston_vmax."""
         P, v2, f2, w2, t2 = 0.0, 0.0, 0.0, 0.0, 0.0
         for i in range(self.n):
             vi, fi = ti.cast(self.v[i], ti.f64), ti.cast(self.f[i], ti.f64)
@@ -746,6 +752,11 @@ class Engine:
                 t2 += ti_.dot(ti_)
             v2 += vi.dot(vi)
             f2 += fi.dot(fi)
+        fp, vp = 0.0, 0.0
+        if m_piston > 0.0:
+            fp = -self.wall_force[self.top][self.dim - 1] - self.piston_target[None]
+            vp = self.v_top[None] + dt * fp / m_piston
+            P += fp * vp
         self.fire[FIRE_POWER] = P
         a = self.fire[FIRE_ALPHA]
         cv, cf, cw = 1.0 - a, 0.0, 0.0
@@ -764,6 +775,13 @@ class Engine:
             self.fire[FIRE_RESTARTS] += 1.0
             self.fire[FIRE_DT] = ti.max(self.fire[FIRE_DT] * f_dec, dt_min)
             self.fire[FIRE_ALPHA] = alpha0
+        if m_piston > 0.0:
+            mix = 0.0
+            if P > 0.0:
+                mix = a * ti.abs(vp) * ti.math.sign(fp)
+            vp = cv * vp + mix
+            vmax = self.piston_vmax[None]
+            self.v_top[None] = ti.min(ti.max(vp, -vmax), vmax)
         for i in range(self.n):
             self.v[i] = ti.cast(cv * ti.cast(self.v[i], ti.f64) +
                                 cf * ti.cast(self.f[i], ti.f64), self.real)
@@ -771,7 +789,7 @@ class Engine:
                                     cw * ti.cast(self.tau[i], ti.f64), self.real)
 
     @ti.kernel
-    def _fire_steps_serial(self, nsteps: ti.i32, dt_max: ti.f64, dt_min: ti.f64,
+    def _fire_steps_serial(self, nsteps: ti.i32, m_piston: ti.f64, dt_max: ti.f64, dt_min: ti.f64,
                            n_delay: ti.f64, f_inc: ti.f64, f_dec: ti.f64, alpha0: ti.f64,
                            f_alpha: ti.f64) -> ti.i32:
         s = 0
@@ -783,7 +801,7 @@ class Engine:
             self.interact(dt, False)
             self.kick(dt, False)
             self.fire[FIRE_TIME] += dt
-            self._fire_mix(dt_max, dt_min, n_delay, f_inc, f_dec, alpha0, f_alpha)
+            self._fire_mix(dt, m_piston, dt_max, dt_min, n_delay, f_inc, f_dec, alpha0, f_alpha)
             s += 1
         return s
 
@@ -792,15 +810,16 @@ class Engine:
         self.drift(self.fire[FIRE_DT])
 
     @ti.kernel
-    def _fire_finish(self, dt_max: ti.f64, dt_min: ti.f64, n_delay: ti.f64, f_inc: ti.f64,
-                     f_dec: ti.f64, alpha0: ti.f64, f_alpha: ti.f64):
+    def _fire_finish(self, m_piston: ti.f64, dt_max: ti.f64, dt_min: ti.f64, n_delay: ti.f64,
+                     f_inc: ti.f64, f_dec: ti.f64, alpha0: ti.f64, f_alpha: ti.f64):
         dt = self.fire[FIRE_DT]
         self.interact(dt, False)
         self.kick(dt, False)
         self.fire[FIRE_TIME] += dt
-        self._fire_mix(dt_max, dt_min, n_delay, f_inc, f_dec, alpha0, f_alpha)
+        self._fire_mix(dt, m_piston, dt_max, dt_min, n_delay, f_inc, f_dec, alpha0, f_alpha)
 
-    def fire_steps(self, nsteps: int, dt_max: float, dt_min: float, n_delay: int = 5,
+    def fire_steps(self, nsteps: int, dt_max: float, dt_min: float, m_piston: float = 0.0,
+                   n_delay: int = 5,
                    f_inc: float = 1.1, f_dec: float = 0.5, alpha0: float = 0.1,
                    f_alpha: float = 0.99) -> int:
         """Up to nsteps velocity-Verlet steps with FIRE velocity mixing and an adaptive step
@@ -808,12 +827,13 @@ class Engine:
         doi:10.1103/PhysRevLett.97.170201; its default parameters): a minimiser of the
         elastic energy, not a dynamics. The step, alpha and the counters live in
         :attr:`fire` (slots FIRE_*; the caller sets FIRE_DT and FIRE_ALPHA at the start).
-        No heat. Stops early on a failure flag; returns the steps done. Forces must be
-        current (see prime())."""
+        m_piston > 0: the top wall is a degree of freedom of mass m_piston (kg) under the
+        load piston_target (see _fire_mix; the servo must be off). No heat. Stops early on
+        a failure flag; returns the steps done. Forces must be current (see prime())."""
         if nsteps <= 0:
             return 0
-        args = (float(dt_max), float(dt_min), float(n_delay), float(f_inc), float(f_dec),
-                float(alpha0), float(f_alpha))
+        args = (float(m_piston), float(dt_max), float(dt_min), float(n_delay), float(f_inc),
+                float(f_dec), float(alpha0), float(f_alpha))
         if not self.parallel:
             return int(self._fire_steps_serial(nsteps, *args))
         nl = self.nl

@@ -267,7 +267,9 @@ STAGE_KEYS = {
                   "170201, 2006): the same integrator and forces, but velocities are steered "
                   "along the force, zeroed whenever the power F.v turns negative, and the step "
                   "grows from time.dt_mech up to step_fraction Rayleigh times; it also needs "
-                  "the rms net force per particle below force_tolerance of its weight. The "
+                  "the rms net force per particle below force_tolerance; in a load stage the "
+                  "piston is one more degree of freedom of the minimisation (pushed by the "
+                  "bed minus the load) instead of the servo. The "
                   "path to rest is not physical (with friction the tangential springs follow "
                   "it: a different, equally valid packing); see docs/speed-accuracy.md",
                   "dynamic", choices=("dynamic", "fire")),
@@ -283,8 +285,9 @@ STAGE_KEYS = {
                         "the collisions of a heat stage), fire: the largest step (default 1)",
                         None, "-", gt=0, le=1),
     "force_tolerance": _f("pack/load, fire: stop only when the rms net force on a particle "
-                          "(gravity, contacts, walls) is below this fraction of the mean "
-                          "particle weight m g", 1e-3, "-", gt=0),
+                          "(gravity, contacts, walls) is below this fraction of the force a "
+                          "particle carries: its mean weight m g, plus in a load stage the "
+                          "load per column of particles", 1e-3, "-", gt=0),
     "duration": _f("heat: simulated duration", None, "s", gt=0),
     "mechanics": Key("str", "heat: frozen = the contact network is fixed and only T is "
                      "integrated; coupled = full DEM every step", "frozen",

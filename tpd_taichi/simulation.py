@@ -545,7 +545,7 @@ class Simulation:
             e.v_top[None] = 0.0
             e.piston_target[None] = top.load
             e.piston_vmax[None] = top.max_speed
-            e.piston_on[None] = 1
+            e.piston_on[None] = 0 if st.method == "fire" else 1  # FIRE moves it as a dof
         fire = st.method == "fire"
         dt = self.dt_mech if fire or st.step_fraction is None else \
             st.step_fraction * self.checks["dt_rayleigh"]
@@ -568,6 +568,8 @@ class Simulation:
         if bar and k:
             bar.update(k)
         residual = math.nan
+        cap0 = max_steps
+        p_prev = max(self._fire_state()["time"] / st.max_time, k / cap0) if fire else 0.0
         while k < max_steps:
             nstep = min(chunk, max_steps - k)
             if fire:
@@ -584,7 +586,7 @@ class Simulation:
             balance = abs(wf[:, -1].sum() - self.weight) / max(carried, 1e-300)
             ok = ke_mean < thr and (carried == 0 or balance < st.tolerance)
             if fire:
-                residual = self.residual_force()
+                residual = self.residual_force(st.kind == "load")
                 ok = ok and residual < st.force_tolerance
             if st.kind == "load":
                 err = abs(row["piston_force"] - top.load) / top.load
@@ -602,14 +604,21 @@ class Simulation:
                 reason = (f"converged: KE/particle {ke_mean:.3g} J < {thr:.3g} J, force balance "
                           f"{balance:.2g}")
                 break
-            if frame_every and k % frame_every < chunk and k < max_steps:
+            if fire:  # frames evenly spaced in the stage's progress towards its limit: the
+                # larger of FIRE's time over max_time and the steps over the step cap
+                p = max(self._fire_state()["time"] / st.max_time, k / cap0)
+                due = st.frames and math.floor(p * st.frames) > math.floor(p_prev * st.frames)
+                p_prev = p
+            else:
+                due = frame_every and k % frame_every < chunk
+            if due and k < max_steps:
                 self._frame(progress=dict(k=k, **({"fire": self._fire_state()} if fire
                                                    else {})))
         if bar:
             bar.close()
         if not done:
             capped = self.max_steps is not None and k >= self.max_steps
-            more = f", residual force {residual:.3g} m g" if fire else ""
+            more = f", residual force {residual:.3g} of a particle's load" if fire else ""
             if st.kind == "load":
                 more += f", piston force {row['piston_force'] / top.load:.4g} of the target"
             reason = ("stopped at --max-steps" if capped else
@@ -617,14 +626,17 @@ class Simulation:
                       f"threshold {thr:.3g} J, balance {balance:.3g}{more}); raise max_time")
         if fire:
             info = self._fire_state()
-            self.checks[f"{st.name}_fire"] = info
+            self.checks.update({f"{st.name}_fire_{k}": info[k] for k in ("restarts", "dt", "time")})
+            self.checks[f"{st.name}_residual_force"] = residual
             if done:
-                reason += f", residual force {residual:.2g} m g (FIRE, {info['restarts']:.0f} " \
+                reason += f", residual force {residual:.2g} of a particle's load (FIRE, " \
+                    f"{info['restarts']:.0f} " \
                     "restarts)"
             self.time = self._base["t0"] + info["time"]
             # the velocities are FIRE's, not a dynamics': the bed is at rest to the criteria
             e.v.fill(0.0)
             e.omega.fill(0.0)
+            e.v_top[None] = 0.0
         e.damping[None] = 0.0
         self._mode = None  # the forces still hold the stage's damping: recompute before stepping
         if st.kind == "load":
@@ -671,19 +683,41 @@ class Simulation:
         s0, t0 = int(e.step_no[None]), float(e.fire[FIRE_TIME])
         dt_max = (st.step_fraction or 1.0) * self.checks["dt_rayleigh"]
         done = e.fire_steps(n, dt_max=dt_max, dt_min=FIRE_PARAMS["dt_min"] * self.dt_mech,
+                            m_piston=self._piston_mass() if st.kind == "load" else 0.0,
                             **{k: v for k, v in FIRE_PARAMS.items() if k != "dt_min"})
         self._check_failure(s0, float(e.fire[FIRE_DT]))
         self.steps += done
         self.time += float(e.fire[FIRE_TIME]) - t0
 
-    def residual_force(self) -> float:
-        """rms over the particles of the net force |F_i| (gravity, contacts, walls and the
-        background damping of the last force pass), in units of the mean particle weight
-        m g: 0 in static equilibrium."""
-        f = self.engine.f.to_numpy().astype(np.float64)
+    def _piston_mass(self) -> float:
+        """FIRE's inertia of the piston (kg): the mass of one layer of particles (the bed's
+        mass times a mean diameter over its height), so that the piston on the top layer
+        moves on the time scale of a particle on its neighbours."""
+        x = self.engine.x.to_numpy()[:, -1]
+        h = float(np.max(x + self.bed.r))
+        return float(self.mass.sum()) * min(2.0 * float(self.bed.r.mean()) / h, 1.0)
+
+    def force_scale(self, load: bool = False) -> float:
+        """The force one particle carries (N): its mean weight m g, plus with ``load`` the
+        piston load per column of particles (load x (2 r_mean)^(dim-1) / the box's
+        cross-section); the unit of :meth:`residual_force`."""
         g = self.scene.gravity if self.scene.gravity > 0 else 9.80665
-        return float(np.sqrt(np.mean(np.sum(f * f, axis=1))) / (self.mass.mean() * g)) \
-            if self.n else 0.0
+        f = float(self.mass.mean()) * g
+        top = self.scene.walls["top"]
+        if load and top.load:
+            d = 2.0 * float(self.bed.r.mean())
+            area = self.bed.width if self.dim == 2 else self.bed.width * self.bed.depth
+            f += top.load * d ** (self.dim - 1) / area
+        return f
+
+    def residual_force(self, load: bool = False) -> float:
+        """rms over the particles of the net force |F_i| (gravity, contacts, walls and the
+        background damping of the last force pass) in units of :meth:`force_scale`: 0 in
+        static equilibrium."""
+        if not self.n:
+            return 0.0
+        f = self.engine.f.to_numpy().astype(np.float64)
+        return float(np.sqrt(np.mean(np.sum(f * f, axis=1))) / self.force_scale(load))
 
     def _warn_biot(self, bi: float) -> None:
         # the line law already contains each cylinder's internal resistance (conduction.py)

@@ -1,6 +1,6 @@
 """A run killed with SIGKILL and resumed from its last checkpoint ends bit-identical to one that
 never stopped: every frame, every series row and the final state, for a kill inside each kind
-of stage loop (pack, load, frozen heat with each integrator, coupled heat).
+of stage loop (pack, load, their FIRE variants, frozen heat with each integrator, coupled heat).
 
 The reference run is made in-process; each killed run is a subprocess that SIGKILLs itself at
 a chosen progress tick (so it leaves its ``run.h5.part`` and a stale lock, as a real kill
@@ -24,6 +24,12 @@ from conftest import ROOT, make_scene
 STAGES = [
     {"kind": "pack", "max_time": 0.006, "damping": 200.0, "frames": 4, "series_every": 200},
     {"kind": "load", "max_time": 0.004, "damping": 200.0, "frames": 4, "series_every": 200},
+    # FIRE keeps its step, mixing and counters in the checkpoint's progress; a tolerance it
+    # cannot reach keeps it running to max_time
+    {"kind": "pack", "name": "firepack", "method": "fire", "deposit": "drop",
+     "max_time": 0.01, "force_tolerance": 1e-20, "frames": 4, "series_every": 200},
+    {"kind": "load", "name": "fireload", "method": "fire", "max_time": 0.01,
+     "force_tolerance": 1e-20, "frames": 4, "series_every": 200},
     {"kind": "heat", "name": "euler", "duration": 3000.0, "frames": 4, "series_every": 5},
     {"kind": "heat", "name": "rkl2", "integrator": "rkl2", "duration": 3000.0, "frames": 4,
      "dt_growth": 1.05},
@@ -84,7 +90,7 @@ def reference(tmp_path_factory):
 
 
 @pytest.mark.parametrize("stage", [
-    pytest.param("pack", marks=pytest.mark.slow), "load",
+    pytest.param("pack", marks=pytest.mark.slow), "load", "firepack", "fireload",
     pytest.param("euler", marks=pytest.mark.slow), pytest.param("rkl2", marks=pytest.mark.slow),
     pytest.param("implicit", marks=pytest.mark.slow), "cn", "exponential", "coupled"])
 def test_killed_run_resumes_bit_identically(reference, tmp_path, stage):

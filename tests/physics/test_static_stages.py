@@ -1,0 +1,125 @@
+"""Fast static stages (pack and load): FIRE minimisation, the geometric drop deposition and the
+stage step, against closed forms: a column of particles under gravity carries its weight
+contact by contact, the walls carry the bed, a stage that cannot converge says so, and the
+dynamic route stays what it was."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+import tpd_taichi
+from conftest import R0, L0, SS304, make_scene, particle_scene, simulation
+from tpd_taichi.builder import drop
+
+G = 9.81
+
+
+def _column(tmp_path, n=6, method="fire", **stage):
+    """n equal cylinders stacked with gaps in a box 2.4 r wide (no side contacts)."""
+    r = np.full(n, R0)
+    x = np.stack([np.full(n, 1.2 * R0), R0 * 1.001 + np.arange(n) * 2.03 * R0], axis=1)
+    st = {"kind": "pack", "method": method, "max_time": 0.2, "damping": 200.0, **stage}
+    d = particle_scene(tmp_path, x, r, width=2.4 * R0, height=2.2 * R0 * n + 4 * R0,
+                       gravity=G, material=dict(SS304, restitution=0.3), stages=[st])
+    return simulation(d, threads=1)
+
+
+@pytest.mark.parametrize("method", ["fire", pytest.param("dynamic", marks=pytest.mark.slow)])
+def test_column_carries_its_weight_contact_by_contact(tmp_path, method):
+    tol = 1e-6 if method == "fire" else None
+    sim = _column(tmp_path, method=method, **({"force_tolerance": tol} if tol else {}))
+    info = sim.run_stage("pack")
+    assert info["converged"], info["reason"]
+    mg = float(sim.mass[0]) * G
+    n = sim.n
+    walls = sim.walls()
+    assert walls["force"][2, 1] == pytest.approx(n * mg, rel=2e-3)       # the floor: N m g
+    assert abs(walls["force"][0, 0]) + abs(walls["force"][1, 0]) == 0.0  # no side contact
+    c = sim.contacts()
+    order = np.argsort(c["i"])
+    # the contact above particle k carries the n - 1 - k particles above it
+    got = (c["fn"] + c["fd"])[order]
+    want = mg * (n - 1 - np.arange(n - 1))
+    # FIRE stops at an rms net force of tol m g per particle: n tol m g along the column
+    atol = n * tol if tol else 2e-2  # the KE criterion leaves about 1 % on the lowest one
+    assert np.allclose(got, want, rtol=0, atol=atol * mg), (got / mg, want / mg)
+    if method == "fire":
+        assert sim.residual_force() < tol
+        assert sim.checks["pack_fire_restarts"] >= 1   # a falling column overshoots once
+        assert np.all(sim.particles()["v"] == 0.0)
+
+
+def test_drop_rests_every_particle_on_the_floor_or_one_below():
+    rng = np.random.default_rng(3)
+    for dim in (2, 3):
+        n = 300
+        r = rng.uniform(0.9, 1.1, n)
+        x = np.concatenate([rng.uniform(1.2, 9, (n, dim - 1)), rng.uniform(1.2, 60, (n, 1))],
+                           axis=1)
+        keep = [0]  # a non-overlapping start: greedy thinning
+        for i in range(1, n):
+            d = np.linalg.norm(x[keep] - x[i], axis=1)
+            if np.all(d > r[keep] + r[i]):
+                keep.append(i)
+        x, r = x[keep], r[keep]
+        y = drop(x, r, floor=0.0)
+        assert np.array_equal(y[:, :-1], x[:, :-1])          # straight down
+        assert np.all(y[:, -1] <= x[:, -1])                  # never up
+        d = np.linalg.norm(y[:, None] - y[None], axis=2) - (r[:, None] + r[None])
+        np.fill_diagonal(d, np.inf)
+        assert d.min() > -1e-9                               # no overlap
+        below = (d < 1e-9) & (y[None, :, -1] < y[:, None, -1])
+        on_floor = np.abs(y[:, -1] - r) < 1e-12
+        assert np.all(on_floor | below.any(axis=1))          # resting on something
+        assert y[:, -1].max() < x[:, -1].max()
+
+
+def test_fire_pack_with_drop_balances_the_walls(tmp_path):
+    d = make_scene({"particles.generate.nx": 8, "particles.generate.ny": 5,
+                    "stages": [{"kind": "pack", "method": "fire", "deposit": "drop",
+                                "max_time": 0.2}]})
+    sim = simulation(d, threads=1)
+    info = sim.run_stage("pack")
+    assert info["converged"], info["reason"]
+    wf = sim.walls()["force"]
+    assert wf[:, 1].sum() == pytest.approx(sim.weight, rel=1e-2)   # the walls carry the bed
+    assert abs(wf[:, 0].sum()) < 1e-2 * sim.weight                  # and push it sideways 0
+    assert sim.residual_force() < 1e-3
+
+
+@pytest.mark.parametrize("method", ["fire", "dynamic"])
+def test_a_load_that_cannot_be_reached_warns_with_the_stage_and_balance(method):
+    d = make_scene({"particles.generate.nx": 6, "particles.generate.ny": 4,
+                    "walls.top": {"mechanics": "piston", "load_N": 50.0, "max_speed": 1e-4},
+                    "stages": [{"kind": "pack", "max_time": 0.05, "damping": 200.0},
+                               {"kind": "load", "method": method, "max_time": 0.002}]})
+    sim = simulation(d, threads=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim.run_stage("pack")
+    with pytest.warns(RuntimeWarning, match=r"stage 'load': not converged .*balance .*piston "
+                      r"force 0\.\d+ of the target"):
+        info = sim.run_stage("load")
+    assert not info["converged"]
+
+
+def test_dynamic_is_the_default_and_explicit_dynamic_is_identical():
+    a = simulation(make_scene(), max_steps=3000, threads=1)
+    b = simulation(make_scene({"stages": [{"kind": "pack", "max_time": 0.01, "damping": 200.0,
+                                           "method": "dynamic"}]}), max_steps=3000, threads=1)
+    assert a.scene.stages[0].method == "dynamic"
+    for s in (a, b):
+        s.run_stage("pack")
+    assert np.array_equal(a.particles()["x"], b.particles()["x"])
+
+
+def test_step_fraction_sets_the_dynamic_stage_step():
+    d = make_scene({"stages": [{"kind": "pack", "max_time": 0.01, "step_fraction": 0.5}]})
+    sim = simulation(d, max_steps=100, threads=1)
+    info = sim.run_stage("pack")
+    assert info["dt"] == pytest.approx(0.5 * sim.checks["dt_rayleigh"], rel=1e-12)
+    assert sim.time == pytest.approx(100 * info["dt"], rel=1e-12)
