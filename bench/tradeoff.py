@@ -237,13 +237,15 @@ def _mech_case(label, sc, seed, t0) -> dict:
 
 
 # ------------------------------------------------------------------------------ static stages
-STATIC = {  # label -> {stage kind: keys set on that stage}
+STATIC = {  # label -> {stage kind: keys set on that stage}; "fast" is the default
     "dynamic": {"pack": {"method": "dynamic"}, "load": {"method": "dynamic"}},
+    "fast": {"pack": {"method": "fast"}, "load": {"method": "fast"}},
     "fire": {"pack": {"method": "fire", "damping": 0.0}, "load": {"method": "fire",
                                                                    "damping": 0.0}},
-    "fire+drop": {"pack": {"method": "fire", "damping": 0.0, "deposit": "drop"},
-                  "load": {"method": "fire", "damping": 0.0}},
+    "fire-nodrop": {"pack": {"method": "fire", "damping": 0.0, "deposit": "none"},
+                    "load": {"method": "fire", "damping": 0.0}},
     "drop": {"pack": {"method": "dynamic", "deposit": "drop"}, "load": {"method": "dynamic"}},
+    # = fast, spelled out (the runs of the docs were made with it before fast was named)
     "drop+steps": {"pack": {"method": "dynamic", "deposit": "drop", "step_fraction": 1.0},
                    "load": {"method": "dynamic", "step_fraction": 0.6}},
 }
@@ -255,7 +257,7 @@ def static_case(bed: str, label: str, seed: int, out: Path) -> dict:
     and the piston error of the loaded bed, the contact force distribution and k_eff."""
     path = out / "static" / f"{bed}_{label}_{seed}.json"
     if path.is_file():
-        return json.loads(path.read_text())
+        return dict(json.loads(path.read_text()), _fn=str(path.with_suffix(".fn.npy")))
     path.parent.mkdir(parents=True, exist_ok=True)
     scene = tp.load_scene(SCENES[bed])
     stages = []
@@ -294,7 +296,7 @@ def static_case(bed: str, label: str, seed: int, out: Path) -> dict:
                warnings=[str(w.message) for w in warned])
     np.save(path.with_suffix(".fn.npy"), fn)
     path.write_text(json.dumps(row, indent=1, default=float))
-    return row
+    return dict(row, _fn=str(path.with_suffix(".fn.npy")))
 
 
 def static(out: Path, beds, labels, seeds) -> list[dict]:
@@ -312,6 +314,51 @@ def static(out: Path, beds, labels, seeds) -> list[dict]:
                       f"{r['piston_err']:+.1e} <fn> {r['fn_mean']:.4g} N cv {r['fn_cv']:.3f} "
                       f"k_eff {r['k_eff']:.4g}", flush=True)
     return rows
+
+
+def summarise_static(rows) -> str:
+    """Markdown table of the static routes per bed: seed means (and spreads) against the
+    dynamic route's seed mean; the dynamic k_eff seed spread is the noise floor. fn quantiles
+    are of fn / <fn> over all contacts of the loaded bed; KS: the largest distance between the
+    pooled fn / <fn> distributions of the route and of dynamic."""
+    out = []
+    for bed in dict.fromkeys(r["bed"] for r in rows):
+        rb = [r for r in rows if r["bed"] == bed]
+        ref = [r for r in rb if r["setting"] == "dynamic"]
+        if not ref:
+            continue
+        mean = lambda rs, k: float(np.mean([r[k] for r in rs]))  # noqa: E731
+        sd = lambda rs, k: float(np.std([r[k] for r in rs], ddof=1)) if len(rs) > 1 \
+            else float("nan")  # noqa: E731
+        k0, z0 = mean(ref, "k_eff"), mean(ref, "coordination")
+        out.append(f"\n{bed}: dynamic k_eff seed spread (noise) "
+                   f"{sd(ref, 'k_eff') / k0:.1%} over {len(ref)} seeds\n")
+
+        def pooled(rs):
+            return np.sort(np.concatenate([np.load(r["_fn"]) / r["fn_mean"] for r in rs]))
+        f0 = pooled(ref)
+        out.append("| route | seeds | pack steps | load steps | pack + load wall (s) | Z | "
+                   "wall balance max | piston error max | <fn> (N) | cv fn | fn/<fn> q10 / "
+                   "q50 / q90 / q99 | KS vs dynamic | k_eff (W/(m K)) | k_eff vs dynamic |")
+        out.append("|" + "---|" * 14)
+        for label in dict.fromkeys(r["setting"] for r in rb):
+            rs = [r for r in rb if r["setting"] == label]
+            f = pooled(rs)
+            grid = np.concatenate([f, f0])
+            ks = float(np.max(np.abs(np.searchsorted(f, grid, "right") / len(f)
+                                     - np.searchsorted(f0, grid, "right") / len(f0))))
+            q = np.mean([r["fn_q"] for r in rs], axis=0)
+            out.append(
+                f"| {label} | {','.join(str(r['seed']) for r in rs)} | "
+                f"{mean(rs, 'pack_steps'):.0f} | {mean(rs, 'load_steps'):.0f} | "
+                f"{mean(rs, 'wall'):.0f} | {mean(rs, 'coordination'):.3f} "
+                f"({mean(rs, 'coordination') / z0 - 1:+.1%}) | "
+                f"{max(abs(r['balance']) for r in rs):.1e} | "
+                f"{max(abs(r['piston_err']) for r in rs):.1e} | {mean(rs, 'fn_mean'):.4g} | "
+                f"{mean(rs, 'fn_cv'):.3f} | {' / '.join(f'{v:.2f}' for v in q)} | {ks:.3f} | "
+                f"{mean(rs, 'k_eff'):.4g} +- {sd(rs, 'k_eff'):.2g} | "
+                f"{mean(rs, 'k_eff') / k0 - 1:+.1%} |")
+    return "\n".join(out)
 
 
 def summarise_mechanics(rows):
@@ -412,6 +459,7 @@ def main(argv=None) -> int:
     if "static" in parts:
         seeds = [int(x) for x in a.static_seeds.split(",")]
         result["static"] = static(out, beds, a.routes.split(","), seeds)
+        print(summarise_static(result["static"]))
     (out / "tradeoff.json").write_text(json.dumps(result, indent=1, default=float))
     print(f"\nresults: {out / 'tradeoff.json'}")
     return 0

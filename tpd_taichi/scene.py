@@ -261,28 +261,33 @@ STAGE_KEYS = {
                    0.5, "s", gt=0),
     "damping": _f("pack/load: background viscous damping rate gamma (force -gamma m v); it "
                   "vanishes at rest, so the static force network is unchanged", 0.0, "1/s", ge=0),
-    "method": Key("str", "pack/load: how the static equilibrium is reached. dynamic = the "
-                  "real dynamics at time.dt_mech with the background damping until the "
-                  "criteria hold; fire = FIRE energy minimisation (Bitzek et al., PRL 97, "
-                  "170201, 2006): the same integrator and forces, but velocities are steered "
-                  "along the force, zeroed whenever the power F.v turns negative, and the step "
-                  "grows from time.dt_mech up to step_fraction Rayleigh times; it also needs "
-                  "the rms net force per particle below force_tolerance; in a load stage the "
-                  "piston is one more degree of freedom of the minimisation (pushed by the "
-                  "bed minus the load) instead of the servo. The "
-                  "path to rest is not physical (with friction the tangential springs follow "
-                  "it: a different, equally valid packing); see docs/speed-accuracy.md",
-                  "dynamic", choices=("dynamic", "fire")),
+    "method": Key("str", "pack/load: how the static equilibrium is reached. fast = a pack first "
+                  "drops the bed geometrically (see deposit), then both stages run the real "
+                  "dynamics with the background damping at a larger step (step_fraction: a "
+                  "pack 1, a load 0.6 Rayleigh times); dynamic = the original route: the bed "
+                  "as generated, falling at time.dt_mech; both stop when the kinetic energy "
+                  "and the force balance criteria hold. fire = FIRE energy minimisation "
+                  "(Bitzek et al., PRL 97, 170201, 2006): the same forces and integrator, but "
+                  "velocities are steered along the force and zeroed whenever the power F.v "
+                  "turns negative, the step grows from time.dt_mech up to step_fraction "
+                  "(default 1) Rayleigh times, in a load stage the piston is one more degree "
+                  "of freedom (pushed by the bed minus the load) instead of the servo, and it "
+                  "also needs the rms net force below force_tolerance. The path to rest of "
+                  "fast and fire differs from dynamic (with friction the tangential springs "
+                  "follow it: another, equally valid packing); their statistics against "
+                  "dynamic are in docs/speed-accuracy.md", "fast",
+                  choices=("fast", "dynamic", "fire")),
     "deposit": Key("str", "pack: none = start from the generated bed; drop = first move every "
                    "particle straight down, lowest first, until it rests on the floor or on a "
                    "particle already placed (a geometric deposition: the bed starts next to its "
                    "final height, so the stage only rolls particles into their nests instead of "
-                   "letting the bed fall through its gaps at the damped terminal speed)", "none",
-                   choices=("none", "drop")),
+                   "letting the bed fall through its gaps at the damped terminal speed); auto = "
+                   "drop for the fast and fire methods, none for dynamic", "auto",
+                   choices=("auto", "none", "drop")),
     "step_fraction": _f("pack/load: the mechanical step as a fraction of the Rayleigh-wave "
-                        "time of the smallest particle; dynamic: the stage's constant step "
-                        "(default: time.dt_mech; a quasi-static stage allows a larger one than "
-                        "the collisions of a heat stage), fire: the largest step (default 1)",
+                        "time of the smallest particle (the stability limit); fast and "
+                        "dynamic: the stage's constant step (default fast: pack 1, load 0.6; "
+                        "dynamic: time.dt_mech), fire: its largest step (default 1)",
                         None, "-", gt=0, le=1),
     "force_tolerance": _f("pack/load, fire: stop only when the rms net force on a particle "
                           "(gravity, contacts, walls) is below this fraction of the force a "
@@ -1000,11 +1005,12 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
             ck.err(f"{sp}.integrator", f"got {_show(sv['integrator'])}; only a heat stage with "
                    "mechanics = 'frozen' has a choice of integrator (coupled heat is explicit at "
                    "dt_mech)")
-        if sv["kind"] != "pack" and not _absent(s, "deposit") and sv["deposit"] != "none":
+        if sv["kind"] != "pack" and not _absent(s, "deposit") and sv["deposit"] not in ("auto",
+                                                                                "none"):
             ck.err(f"{sp}.deposit", f"got {_show(s['deposit'])}; only a pack stage deposits the "
                    "bed")
         if sv["kind"] == "heat":
-            for k in ("method", "step_fraction", "force_tolerance"):
+            for k in ("method", "step_fraction", "force_tolerance", "deposit"):
                 if not _absent(s, k) and sv[k] != STAGE_KEYS[k].default:  # resolved scenes
                     # (run files, bench) carry every default
                     ck.err(f"{sp}.{k}", f"got {_show(s[k])}; only pack and load stages have "

@@ -72,6 +72,28 @@ BOUND_TOL_MONOTONE, BOUND_TOL_OVERSHOOT = 1e-6, 0.05
 FIRE_PARAMS = dict(n_delay=5, f_inc=1.1, f_dec=0.5, alpha0=0.1, f_alpha=0.99, dt_min=0.02)
 
 
+# the fast route's steps (fractions of the Rayleigh time): a settling pack takes the Rayleigh
+# limit; the load stage's piston servo rings above about 0.6 (docs/speed-accuracy.md)
+FAST_STEP = {"pack": 1.0, "load": 0.6}
+
+
+def stage_deposit(st) -> str:
+    """A pack stage's deposition: the scene's, or for 'auto' drop unless the method is
+    dynamic (today's route: the bed as generated)."""
+    if st.deposit != "auto":
+        return st.deposit
+    return "none" if st.method == "dynamic" or st.kind != "pack" else "drop"
+
+
+def stage_step_fraction(st) -> float | None:
+    """A pack or load stage's step as a fraction of the Rayleigh time: the scene's
+    step_fraction, else fast: FAST_STEP, fire: 1 (its largest step), dynamic: None
+    (time.dt_mech)."""
+    if st.step_fraction is not None:
+        return st.step_fraction
+    return {"fast": FAST_STEP.get(st.kind), "fire": 1.0}.get(st.method)
+
+
 class SimulationError(RuntimeError):
     """The run became unphysical. Attributes: step, particle (or None), reason, time."""
 
@@ -532,7 +554,7 @@ class Simulation:
         if resume is not None:  # state, forces and servo come from the checkpoint
             self._mode = "coupled"
         elif st.kind == "pack":
-            if st.deposit == "drop":
+            if stage_deposit(st) == "drop":
                 x = drop(e.x.to_numpy(), self.bed.r, float(e.wall_pos[2 * self.dim - 2]))
                 self.set_state(x=x, v=np.zeros_like(x))
             e.piston_on[None] = 0
@@ -547,8 +569,8 @@ class Simulation:
             e.piston_vmax[None] = top.max_speed
             e.piston_on[None] = 0 if st.method == "fire" else 1  # FIRE moves it as a dof
         fire = st.method == "fire"
-        dt = self.dt_mech if fire or st.step_fraction is None else \
-            st.step_fraction * self.checks["dt_rayleigh"]
+        frac = stage_step_fraction(st)
+        dt = self.dt_mech if fire or frac is None else frac * self.checks["dt_rayleigh"]
         if resume is None:
             e.damping[None] = st.damping
             self._prime()
@@ -681,7 +703,7 @@ class Simulation:
 
         e = self.engine
         s0, t0 = int(e.step_no[None]), float(e.fire[FIRE_TIME])
-        dt_max = (st.step_fraction or 1.0) * self.checks["dt_rayleigh"]
+        dt_max = stage_step_fraction(st) * self.checks["dt_rayleigh"]
         done = e.fire_steps(n, dt_max=dt_max, dt_min=FIRE_PARAMS["dt_min"] * self.dt_mech,
                             m_piston=self._piston_mass() if st.kind == "load" else 0.0,
                             **{k: v for k, v in FIRE_PARAMS.items() if k != "dt_min"})

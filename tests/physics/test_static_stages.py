@@ -22,7 +22,8 @@ def _column(tmp_path, n=6, method="fire", **stage):
     """n equal cylinders stacked with gaps in a box 2.4 r wide (no side contacts)."""
     r = np.full(n, R0)
     x = np.stack([np.full(n, 1.2 * R0), R0 * 1.001 + np.arange(n) * 2.03 * R0], axis=1)
-    st = {"kind": "pack", "method": method, "max_time": 0.2, "damping": 200.0, **stage}
+    st = {"kind": "pack", "method": method, "deposit": "none", "max_time": 0.2,
+          "damping": 200.0, **stage}
     d = particle_scene(tmp_path, x, r, width=2.4 * R0, height=2.2 * R0 * n + 4 * R0,
                        gravity=G, material=dict(SS304, restitution=0.3), stages=[st])
     return simulation(d, threads=1)
@@ -107,18 +108,24 @@ def test_a_load_that_cannot_be_reached_warns_with_the_stage_and_balance(method):
     assert not info["converged"]
 
 
-def test_dynamic_is_the_default_and_explicit_dynamic_is_identical():
+def test_fast_is_the_default_and_spells_out_as_drop_and_steps():
+    """method = fast is the drop deposition plus the larger steps of the real dynamics: the
+    same bed, bit for bit, as dynamic with those keys given."""
     a = simulation(make_scene(), max_steps=3000, threads=1)
     b = simulation(make_scene({"stages": [{"kind": "pack", "max_time": 0.01, "damping": 200.0,
-                                           "method": "dynamic"}]}), max_steps=3000, threads=1)
-    assert a.scene.stages[0].method == "dynamic"
+                                           "method": "dynamic", "deposit": "drop",
+                                           "step_fraction": 1.0}]}), max_steps=3000,
+                   threads=1)
+    assert a.scene.stages[0].method == "fast"
     for s in (a, b):
         s.run_stage("pack")
+    assert a.stage_log["pack"]["dt"] == pytest.approx(a.checks["dt_rayleigh"], rel=1e-12)
     assert np.array_equal(a.particles()["x"], b.particles()["x"])
 
 
 def test_step_fraction_sets_the_dynamic_stage_step():
-    d = make_scene({"stages": [{"kind": "pack", "max_time": 0.01, "step_fraction": 0.5}]})
+    d = make_scene({"stages": [{"kind": "pack", "max_time": 0.01, "step_fraction": 0.5,
+                                "method": "dynamic"}]})
     sim = simulation(d, max_steps=100, threads=1)
     info = sim.run_stage("pack")
     assert info["dt"] == pytest.approx(0.5 * sim.checks["dt_rayleigh"], rel=1e-12)
