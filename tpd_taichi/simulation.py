@@ -8,6 +8,12 @@ Stages (run in scene order):
 * ``load``: the top wall drops onto the highest particle and servos to the target force; done
   when |F_piston - target| / target < ``tolerance``, the force balance holds and the kinetic
   energy is below ``ke_threshold``. Later coupled stages keep the load.
+* pack and load reach rest by their ``method``: ``fast`` (default: a pack first drops the bed
+  geometrically, builder.drop; both then run at ``step_fraction`` Rayleigh times, FAST_STEP),
+  ``dynamic`` (the original route: the generated bed at time.dt_mech) or ``fire`` (FIRE
+  minimisation, Engine.fire_steps, which also needs the rms net force below
+  ``force_tolerance``; the piston is a degree of freedom instead of the servo). See
+  docs/speed-accuracy.md section 5.
 * ``heat``: fixed-temperature walls switch on (at their ``on_at`` on the heat clock) and heat
   flows for ``duration``. ``frozen``: the contact network is compiled once and only the
   temperatures are integrated (explicit Euler at dt_heat); ``coupled``: full DEM with explicit
