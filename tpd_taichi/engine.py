@@ -825,7 +825,11 @@ class Engine:
         """Up to nsteps velocity-Verlet steps with FIRE velocity mixing and an adaptive step
         (Bitzek, Koskinen, Gähler, Moseler & Gumbsch, Phys. Rev. Lett. 97, 170201 (2006),
         doi:10.1103/PhysRevLett.97.170201; its default parameters): a minimiser of the
-        elastic energy, not a dynamics. The step, alpha and the counters live in
+        elastic energy, not a dynamics. It assumes a conservative force field and finds a
+        local minimum near the start (the contact dashpots and the background damping only
+        dissipate more). With friction the Mindlin springs integrate the tangential slip
+        along FIRE's unphysical path, so the frictional state it ends in is one valid static
+        packing, not the one the real dynamics would reach: compare statistics, not beds. The step, alpha and the counters live in
         :attr:`fire` (slots FIRE_*; the caller sets FIRE_DT and FIRE_ALPHA at the start).
         m_piston > 0: the top wall is a degree of freedom of mass m_piston (kg) under the
         load piston_target (see _fire_mix; the servo must be off). No heat. Stops early on
