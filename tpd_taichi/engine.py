@@ -218,7 +218,7 @@ class Engine:
                               wc=self.wc, wkh=self.wkh)),
             flags=Bundle(dict(fail=self.fail, fail_count=self.fail_count,
                               fail_step=self.fail_step, nl_overflow=self.nl.overflow,
-                              nl_overflow_need=self.nl.overflow_need)))
+                              nl_overflow_need=self.nl.overflow_need, fire=self.fire)))
         self.fdt = np.float32 if real == ti.f32 else np.float64  # x, v, f storage
         self._loaded = False
         self.load(x=x, r=r, T=T, mass=mass, inertia=inertia, heat_cap=heat_cap, mat=mat,
@@ -1063,7 +1063,8 @@ class Engine:
         piston_target, piston_vmax, wall_force, piston_fe, piston_dsum, piston_cnt, wall_T,
         wall_on, wall_q, wall_energy, step_no, damping), history (the Verlet list: nl_nbr,
         nl_count, nl_x_ref, nl_rebuild, nl_builds, and with friction nl_xi, xi_w), setup (r,
-        m, inv_m, inv_I, inv_C, mat and the pair / wall tables)."""
+        m, inv_m, inv_I, inv_C, mat and the pair / wall tables), flags (the failure record,
+        the neighbour-list overflow, the FIRE minimiser's state)."""
         return self.io[group].pull()
 
     def push(self, group: str, arrays: dict) -> None:

@@ -561,7 +561,8 @@ class Simulation:
             self._mode = "coupled"
         elif st.kind == "pack":
             if stage_deposit(st) == "drop":
-                x = drop(e.x.to_numpy(), self.bed.r, float(e.wall_pos[2 * self.dim - 2]))
+                x = drop(e.pull("particles")["x"], self.bed.r,
+                         float(e.wall_pos[2 * self.dim - 2]))
                 self.set_state(x=x, v=np.zeros_like(x))
             e.piston_on[None] = 0
             e.v_top[None] = 0.0
@@ -688,7 +689,7 @@ class Simulation:
         """The FIRE minimiser's state (stored in a checkpoint's progress)."""
         from .engine import FIRE_ALPHA, FIRE_DT, FIRE_NPOS, FIRE_POWER, FIRE_RESTARTS, FIRE_TIME
 
-        f = self.engine.fire.to_numpy()
+        f = self.engine.pull("flags")["fire"]
         return dict(dt=float(f[FIRE_DT]), alpha=float(f[FIRE_ALPHA]),
                     npos=float(f[FIRE_NPOS]), time=float(f[FIRE_TIME]),
                     restarts=float(f[FIRE_RESTARTS]), power=float(f[FIRE_POWER]))
@@ -696,12 +697,12 @@ class Simulation:
     def _fire_restore(self, state: dict) -> None:
         from .engine import FIRE_ALPHA, FIRE_DT, FIRE_NPOS, FIRE_POWER, FIRE_RESTARTS, FIRE_TIME
 
-        f = np.zeros(len(self.engine.fire.to_numpy()))
+        f = np.zeros_like(self.engine.pull("flags")["fire"])
         for slot, key in ((FIRE_DT, "dt"), (FIRE_ALPHA, "alpha"), (FIRE_NPOS, "npos"),
                           (FIRE_TIME, "time"), (FIRE_RESTARTS, "restarts"),
                           (FIRE_POWER, "power")):
             f[slot] = state[key]
-        self.engine.fire.from_numpy(f)
+        self.engine.push("flags", dict(fire=f))
 
     def _advance_fire(self, n: int, st) -> None:
         """n FIRE steps (Engine.fire_steps); the run's clocks advance by the steps taken."""
@@ -721,7 +722,7 @@ class Simulation:
         """FIRE's inertia of the piston (kg): the mass of one layer of particles (the bed's
         mass times a mean diameter over its height), so that the piston on the top layer
         moves on the time scale of a particle on its neighbours."""
-        x = self.engine.x.to_numpy()[:, -1]
+        x = self.engine.pull("particles")["x"][:, -1]
         h = float(np.max(x + self.bed.r))
         return float(self.mass.sum()) * min(2.0 * float(self.bed.r.mean()) / h, 1.0)
 
@@ -744,7 +745,7 @@ class Simulation:
         static equilibrium."""
         if not self.n:
             return 0.0
-        f = self.engine.f.to_numpy().astype(np.float64)
+        f = self.engine.pull("particles")["f"].astype(np.float64)
         return float(np.sqrt(np.mean(np.sum(f * f, axis=1))) / self.force_scale(load))
 
     def _warn_biot(self, bi: float) -> None:
