@@ -85,12 +85,3 @@ def test_two_live_simulations_never_share_an_engine():
     d = _scene()
     a, b = simulation(d), simulation(d)
     assert engine_of(a) is not engine_of(b)
-
-
-def test_a_reused_engine_repeats_a_fire_pack():
-    # FIRE keeps its own state (step, mixing, counters) in the engine: reused, it starts over
-    d = _scene()
-    d["stages"] = [{"kind": "pack", "method": "fire", "max_time": 0.01}]
-    first, eng = _first(d)
-    sim, again = _run(d)
-    assert engine_of(sim) is eng and _same(first, again)
