@@ -131,23 +131,29 @@ def test_frozen_stage_with_trailing_rattler(tmp_path):
     assert T[0] > 300.0 and T[1] > 300.0 and T[2] == 300.0
 
 
-def test_adiabatic_pair_all_walls_insulated(tmp_path):
-    """Two particles, every wall insulated: sum C T constant, dT decays as explicit Euler."""
+def _insulated_pair(tmp_path, stage: dict, **over):
+    """Two touching particles at 300 and 400 K, every wall insulated, after a 101 s frozen heat
+    stage: (sim, heat stored before in J, H by hand in W/K, C by hand in J/K)."""
     r = np.array([R0, 1.3 * R0])
     x = np.array([[0.02, 0.02], [0.02 + 2.3 * R0 + 0.1 * R0, 0.02]])
     d = particle_scene(tmp_path, x, r, [300.0, 400.0], width=0.05, height=0.05,
-                       stages=[{"kind": "heat", "mechanics": "frozen", "duration": 101.0}],
-                       **{"time.dt_heat": 1.0})
+                       stages=[{"kind": "heat", "mechanics": "frozen", "duration": 101.0,
+                                **stage}], **over)
     sim = simulation(d)
-    delta = 1e-6
-    x[1, 0] = 0.02 + 2.3 * R0 - delta
+    x[1, 0] = 0.02 + 2.3 * R0 - 1e-6
     sim.set_state(x=x)
     h0 = sim.heat_stored()
     sim.run_stage("heat")
-    T = sim.particles()["T"]
     C = SS304["density"] * math.pi * r ** 2 * 6.35e-3 * SS304["heat_capacity"]
     d_real = r.sum() - abs(x[1, 0] - x[0, 0])
     H = 2 * SS304["conductivity"] * math.sqrt(r[0] * r[1] / r.sum() * d_real)
+    return sim, h0, H, C
+
+
+def test_adiabatic_pair_all_walls_insulated(tmp_path):
+    """Two particles, every wall insulated: sum C T constant, dT decays as explicit Euler."""
+    sim, h0, H, C = _insulated_pair(tmp_path, {}, **{"time.dt_heat": 1.0})
+    T = sim.particles()["T"]
     assert T[1] - T[0] == pytest.approx(100.0 * (1 - H * (1 / C[0] + 1 / C[1])) ** 101, rel=1e-12)
     assert sim.heat_stored() == pytest.approx(h0, rel=1e-13)
     assert np.all(sim.walls()["heat_energy"] == 0.0)
@@ -156,20 +162,9 @@ def test_adiabatic_pair_all_walls_insulated(tmp_path):
 def test_adiabatic_pair_exponential_is_exact(tmp_path):
     """The same insulated pair with the exponential integrator: the exact solution,
     T1 - T0 = 100 K exp(-H (1/C0 + 1/C1) t), sum C T constant (a zero mode: A is singular)."""
-    r = np.array([R0, 1.3 * R0])
-    x = np.array([[0.02, 0.02], [0.02 + 2.3 * R0 + 0.1 * R0, 0.02]])
-    d = particle_scene(tmp_path, x, r, [300.0, 400.0], width=0.05, height=0.05,
-                       stages=[{"kind": "heat", "mechanics": "frozen", "duration": 101.0,
-                                "integrator": "exponential", "krylov_tolerance": 1e-12}])
-    sim = simulation(d)
-    x[1, 0] = 0.02 + 2.3 * R0 - 1e-6
-    sim.set_state(x=x)
-    h0 = sim.heat_stored()
-    sim.run_stage("heat")
+    sim, h0, H, C = _insulated_pair(tmp_path, {"integrator": "exponential",
+                                               "krylov_tolerance": 1e-12})
     T = sim.particles()["T"]
-    C = SS304["density"] * math.pi * r ** 2 * 6.35e-3 * SS304["heat_capacity"]
-    d_real = r.sum() - abs(x[1, 0] - x[0, 0])
-    H = 2 * SS304["conductivity"] * math.sqrt(r[0] * r[1] / r.sum() * d_real)
     assert T[1] - T[0] == pytest.approx(100.0 * math.exp(-H * (1 / C[0] + 1 / C[1]) * 101.0),
                                         rel=1e-10)
     assert sim.heat_stored() == pytest.approx(h0, rel=1e-13)
