@@ -264,7 +264,7 @@ STAGE_KEYS = {
     "method": Key("str", "pack/load: how the static equilibrium is reached. fast = a pack first "
                   "drops the bed geometrically (see deposit), then both stages run the real "
                   "dynamics with the background damping at a larger step (step_fraction: a "
-                  "pack 1, a load 0.6 Rayleigh times); dynamic = the original route: the bed "
+                  "pack 1, a load 0.3 Rayleigh times); dynamic = the original route: the bed "
                   "as generated, falling at time.dt_mech; both stop when the kinetic energy "
                   "and the force balance criteria hold. fire = FIRE energy minimisation "
                   "(Bitzek et al., PRL 97, 170201, 2006): the same forces and integrator, but "
@@ -286,7 +286,7 @@ STAGE_KEYS = {
                    choices=("auto", "none", "drop")),
     "step_fraction": _f("pack/load: the mechanical step as a fraction of the Rayleigh-wave "
                         "time of the smallest particle (the stability limit); fast and "
-                        "dynamic: the stage's constant step (default fast: pack 1, load 0.6; "
+                        "dynamic: the stage's constant step (default fast: pack 1, load 0.3; "
                         "dynamic: time.dt_mech), fire: its largest step (default 1)",
                         None, "-", gt=0, le=1),
     "force_tolerance": _f("pack/load, fire: stop only when the rms net force on a particle "

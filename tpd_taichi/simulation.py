@@ -79,8 +79,10 @@ FIRE_PARAMS = dict(n_delay=5, f_inc=1.1, f_dec=0.5, alpha0=0.1, f_alpha=0.99, dt
 
 
 # the fast route's steps (fractions of the Rayleigh time): a settling pack takes the Rayleigh
-# limit; the load stage's piston servo rings above about 0.6 (docs/speed-accuracy.md)
-FAST_STEP = {"pack": 1.0, "load": 0.6}
+# limit; the load stage's piston servo rings above about 0.6 on the paper bed and a single
+# light-loaded particle between the floor and the piston (test_extremes) goes unstable from
+# 0.4 on, so a load runs at 0.3 (docs/speed-accuracy.md)
+FAST_STEP = {"pack": 1.0, "load": 0.3}
 
 
 def stage_deposit(st) -> str:
