@@ -286,8 +286,9 @@ STAGE_KEYS = {
                    choices=("auto", "none", "drop")),
     "step_fraction": _f("pack/load: the mechanical step as a fraction of the Rayleigh-wave "
                         "time of the smallest particle (the stability limit); fast and "
-                        "dynamic: the stage's constant step (default fast: pack 1, load 0.3; "
-                        "dynamic: time.dt_mech), fire: its largest step (default 1)",
+                        "dynamic: the stage's constant step (default fast: pack 1, load 0.3, "
+                        "or time.dt_mech when the scene gives it as a number; dynamic: "
+                        "time.dt_mech), fire: its largest step (default 1)",
                         None, "-", gt=0, le=1),
     "force_tolerance": _f("pack/load, fire: stop only when the rms net force on a particle "
                           "(gravity, contacts, walls) is below this fraction of the force a "

@@ -579,7 +579,10 @@ class Simulation:
             e.piston_on[None] = 0 if st.method == "fire" else 1  # FIRE moves it as a dof
         fire = st.method == "fire"
         frac = stage_step_fraction(st)
-        dt = self.dt_mech if fire or frac is None else frac * self.checks["dt_rayleigh"]
+        # a step the scene gives explicitly (time.dt_mech, not "auto") is used as given
+        explicit = self.scene.time["dt_mech"] != "auto" and st.step_fraction is None
+        dt = self.dt_mech if fire or frac is None or explicit else \
+            frac * self.checks["dt_rayleigh"]
         if resume is None:
             e.damping[None] = st.damping
             self._prime()
