@@ -48,6 +48,12 @@ def _sigterm_interrupts():
     remembered, see :func:`_check_term`)."""
     def handler(signum, frame):
         _TERM["seen"] = True
+        f = frame
+        while f is not None:  # in a finaliser or weakref callback Python would only print it
+            if f.f_code.co_name == "__del__" or \
+                    f.f_code.co_filename.endswith(("weakref.py", "_weakrefset.py")):
+                return        # _check_term raises it at the next chunk of steps
+            f = f.f_back
         raise Terminated()
 
     _TERM["seen"] = False
