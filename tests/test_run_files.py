@@ -120,6 +120,24 @@ def test_second_run_into_the_same_file_is_refused_and_sigterm_interrupts(tmp_pat
     assert not (out / "run.h5.lock").exists() and not (out / "run.h5.part").exists()
 
 
+def test_sigterm_inside_a_finaliser_still_ends_the_run(monkeypatch):
+    """A SIGTERM that lands in a finaliser (or a weakref callback) must not be printed as an
+    ignored exception and lost: the handler only flags it there and the run's tick hook
+    raises it at the next chunk of steps (the timing the test above hits now and then)."""
+    class Dying:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGTERM)  # the handler runs inside __del__
+
+    ignored = []  # what Python would print as "Exception ignored in ..."
+    monkeypatch.setattr(sys, "unraisablehook", ignored.append)
+    with cli._sigterm_interrupts():
+        d = Dying()
+        del d
+        with pytest.raises(cli.Terminated):
+            cli._check_term(None, None)
+    assert not ignored
+
+
 def test_unfinished_part_is_kept_until_resumed_or_forced(tmp_path, capsys):
     scene = _long_scene(tmp_path)
     out = tmp_path / "o"
