@@ -10,6 +10,7 @@ The copies are exact: f32, i32 and i64 values round-trip through f64 unchanged (
 to 2^53).
 """
 
+import itertools
 import math
 
 import numpy as np
@@ -39,6 +40,23 @@ def _lin(I, shape: ti.template()):
     return k
 
 
+@ti.func
+def _move(f: ti.template(), I: ti.template(), comp: ti.template(), buf: ti.template(), k,
+          out: ti.template()):
+    """One value between component comp (a static index tuple; () for a scalar field) of
+    f[I] (I None for a 0-D field) and buf[k]."""
+    if ti.static(len(comp) == 0):
+        if ti.static(out):
+            buf[k] = ti.cast(f[I], ti.f64)
+        else:
+            f[I] = ti.cast(buf[k], f.dtype)
+    else:
+        if ti.static(out):
+            buf[k] = ti.cast(f[I][comp], ti.f64)
+        else:
+            f[I][comp] = ti.cast(buf[k], f.dtype)
+
+
 @ti.data_oriented
 class Bundle:
     """A fixed, named group of fields copied to and from NumPy in one launch each way.
@@ -59,52 +77,26 @@ class Bundle:
         self.size = max(off, 1)
 
     @ti.kernel
-    def _pack(self, buf: ti.types.ndarray(dtype=ti.f64, ndim=1)):
+    def _copy(self, buf: ti.types.ndarray(dtype=ti.f64, ndim=1), out: ti.template()):
+        """Every field into buf (out = True) or from it (out = False), in one traversal."""
         for q in ti.static(range(len(self.fields))):
             f = ti.static(self.fields[q])
             off, shape, ncomp, cshape, _ = ti.static(self.spec[q])
+            comps = ti.static(list(itertools.product(*[range(c) for c in cshape])))
             if ti.static(len(shape) == 0):
-                if ti.static(ncomp == 1 and len(cshape) == 0):
-                    buf[off] = ti.cast(f[None], ti.f64)
-                else:
-                    for c in ti.static(range(ncomp)):
-                        buf[off + c] = ti.cast(f[None][c], ti.f64)
+                for c in ti.static(range(ncomp)):
+                    _move(f, None, comps[c], buf, off + c, out)
             else:
                 for I in ti.grouped(f):
                     base = off + _lin(I, shape) * ncomp
-                    if ti.static(len(cshape) == 0):
-                        buf[base] = ti.cast(f[I], ti.f64)
-                    elif ti.static(len(cshape) == 1):
-                        for c in ti.static(range(ncomp)):
-                            buf[base + c] = ti.cast(f[I][c], ti.f64)
-                    else:
-                        for a in ti.static(range(cshape[0])):
-                            for b in ti.static(range(cshape[1])):
-                                buf[base + a * cshape[1] + b] = ti.cast(f[I][a, b], ti.f64)
+                    for c in ti.static(range(ncomp)):
+                        _move(f, I, comps[c], buf, base + c, out)
 
-    @ti.kernel
-    def _unpack(self, buf: ti.types.ndarray(dtype=ti.f64, ndim=1)):
-        for q in ti.static(range(len(self.fields))):
-            f = ti.static(self.fields[q])
-            off, shape, ncomp, cshape, _ = ti.static(self.spec[q])
-            if ti.static(len(shape) == 0):
-                if ti.static(ncomp == 1 and len(cshape) == 0):
-                    f[None] = ti.cast(buf[off], f.dtype)
-                else:
-                    for c in ti.static(range(ncomp)):
-                        f[None][c] = ti.cast(buf[off + c], f.dtype)
-            else:
-                for I in ti.grouped(f):
-                    base = off + _lin(I, shape) * ncomp
-                    if ti.static(len(cshape) == 0):
-                        f[I] = ti.cast(buf[base], f.dtype)
-                    elif ti.static(len(cshape) == 1):
-                        for c in ti.static(range(ncomp)):
-                            f[I][c] = ti.cast(buf[base + c], f.dtype)
-                    else:
-                        for a in ti.static(range(cshape[0])):
-                            for b in ti.static(range(cshape[1])):
-                                f[I][a, b] = ti.cast(buf[base + a * cshape[1] + b], f.dtype)
+    def _pack(self, buf):
+        self._copy(buf, True)
+
+    def _unpack(self, buf):
+        self._copy(buf, False)
 
     def pull(self) -> dict:
         """Every field as a NumPy array of its own dtype and shape (fresh copies), by name."""
