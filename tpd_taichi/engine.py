@@ -57,6 +57,12 @@ PARALLEL_MIN_3D = 10000       # coupled DEM of spheres (about 12 contacts, vecto
 FIRE_DT, FIRE_ALPHA, FIRE_NPOS, FIRE_TIME, FIRE_RESTARTS, FIRE_POWER = range(6)
 FIRE_SLOTS = 6
 
+def cell_size(r, skin: float) -> float:
+    """Edge (m) of the neighbour grid's cells for radii r (m) and a Verlet skin (m): 2 r_max +
+    skin (1 m for an empty bed)."""
+    return 2.0 * float(np.max(r)) + skin if len(r) else 1.0
+
+
 # failure codes written by kernels: code * (n + 1) + particle
 FAIL_NAN, FAIL_OVERLAP, FAIL_LEFT_BOX = 1, 2, 3
 FAIL_TEXT = {FAIL_NAN: "non-finite position or velocity",
@@ -194,7 +200,7 @@ class Engine:
         self.damping = ti.field(ti.f64, ())         # background viscous damping rate (1/s)
         self.fire = ti.field(ti.f64, FIRE_SLOTS)    # FIRE minimiser state (see fire_steps)
         self.always_rebuild = False  # benchmark: rebuild the cell list every step (no skin reuse)
-        cell = 2.0 * float(np.max(r)) + self.skin if n else 1.0
+        cell = cell_size(r, self.skin)
         extent = (width, height) if D == 2 else (width, self.depth, height)
         self.nl = NeighborList(max(n, 1), capacity, extent, cell, self.skin, self.friction)
 
@@ -1119,8 +1125,7 @@ def _pool_key(kw: dict) -> tuple:
     """Everything an Engine bakes into its fields' shapes and its kernels: the bed's size,
     material count, the laws and every constant its kernels read, the neighbour grid."""
     r = np.asarray(kw["r"], np.float64)
-    skin = float(kw["skin"])
-    cell = 2.0 * float(np.max(r)) + skin if len(r) else 1.0
+    cell = cell_size(r, float(kw["skin"]))
     rest = tuple(sorted((k, str(v) if k == "real" else repr(v))
                         for k, v in kw.items() if k not in _ARRAYS))
     return (len(r), np.asarray(kw["pair"]["E"]).shape, repr(cell)) + rest
