@@ -207,8 +207,8 @@ class Engine:
         # host copies go through a few bundles (one kernel each way per bundle, instead of
         # one per field: see tpd_taichi.transfer)
         self.io = dict(
-            particles=Bundle(dict(x=self.x, v=self.v, f=self.f, omega=self.omega, tau=self.tau,
-                                  T=self.T, Q=self.Q)),
+            motion=Bundle(dict(x=self.x, v=self.v, f=self.f, omega=self.omega, tau=self.tau)),
+            heat=Bundle(dict(T=self.T, Q=self.Q)),  # apart: samples read T alone
             walls=Bundle(dict(wall_pos=self.wall_pos, v_top=self.v_top, piston_on=self.piston_on,
                               piston_target=self.piston_target, piston_vmax=self.piston_vmax,
                               wall_force=self.wall_force, piston_fe=self.piston_fe,
@@ -247,8 +247,9 @@ class Engine:
         for name in ("E", "Er", "As", "G", "mu", "c", "kh"):
             setup["p" + name], setup["w" + name] = pair[name], wall[name]
         self.push("setup", setup)
-        zeros = {g: {k: 0 for k in self.io[g].names} for g in ("particles", "walls")}
-        self.push("particles", {**zeros["particles"], "x": np.asarray(x, self.fdt), "T": T})
+        zeros = {g: {k: 0 for k in self.io[g].names} for g in ("motion", "walls")}
+        self.push("motion", {**zeros["motion"], "x": np.asarray(x, self.fdt)})
+        self.push("heat", dict(T=T, Q=0))
         walls = [0.0, self.width, 0.0, self.height] if D == 2 else \
             [0.0, self.width, 0.0, self.depth, 0.0, self.height]
         self.push("walls", {**zeros["walls"], "wall_pos": walls})
@@ -1048,7 +1049,7 @@ class Engine:
         i, wall = np.nonzero(w["touch"])  # row-major: sorted by (i, wall)
         out = dict(i=i.astype(np.int64), wall=wall.astype(np.int64))
         out.update({k: w[k][i, wall] for k in ("fn", "fd", "ft", "xi", "a", "H")})
-        T = self.pull("particles")["T"][i]
+        T = self.pull("heat")["T"][i]
         out["q"] = np.where(np.asarray(wall_active, bool)[wall],
                             out["H"] * (np.asarray(wall_temperature, float)[wall] - T), 0.0)
         return out
@@ -1061,11 +1062,11 @@ class Engine:
             d.update(nl_xi=nl.xi, xi_w=self.xi_w)
         return d
 
-    STATE_GROUPS = ("particles", "walls", "history")
+    STATE_GROUPS = ("motion", "heat", "walls", "history")
 
     def pull(self, group: str) -> dict:
         """Copies of a group of fields as NumPy arrays, by name, in one launch. Groups:
-        particles (x, v, f, omega, tau, T, Q), walls (wall_pos, v_top, piston_on,
+        motion (x, v, f, omega, tau), heat (T, Q), walls (wall_pos, v_top, piston_on,
         piston_target, piston_vmax, wall_force, piston_fe, piston_dsum, piston_cnt, wall_T,
         wall_on, wall_q, wall_energy, step_no, damping), history (the Verlet list: nl_nbr,
         nl_count, nl_x_ref, nl_rebuild, nl_builds, and with friction nl_xi, xi_w), setup (r,

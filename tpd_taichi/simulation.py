@@ -304,9 +304,9 @@ class Simulation:
     def particles(self) -> dict:
         """Particle state: x (N, dim) m, v (N, dim) m/s, omega (N,) rad/s in 2-D or (N, 3) in
         3-D, r (N,) m, m (N,) kg, T (N,) K."""
-        p = self.engine.pull("particles")
+        p = self.engine.pull("motion")
         return dict(x=p["x"], v=p["v"], omega=p["omega"], r=self.bed.r.copy(),
-                    m=self.mass.copy(), T=p["T"])
+                    m=self.mass.copy(), T=self.engine.pull("heat")["T"])
 
     def set_state(self, x=None, v=None, omega=None, T=None) -> None:
         """Overwrite particle state (scripted experiments, tests): x (N, dim) m, v (N, dim) m/s,
@@ -323,8 +323,10 @@ class Simulation:
                 if a.shape != shape:
                     raise ValueError(f"expected shape {shape}, got {a.shape}")
                 new[name] = a if name == "T" else a.astype(e.fdt, copy=False)  # f32 storage
+        if T is not None:
+            e.push("heat", dict(T=new.pop("T")))
         if new:
-            e.push("particles", new)
+            e.push("motion", new)
         if T is not None:
             self._set_bounds(np.asarray(T, np.float64))
         if x is not None:  # contacts() and frames read the list: make it current now
@@ -365,7 +367,7 @@ class Simulation:
 
     def heat_stored(self) -> float:
         """Sum of C_i T_i (J), summed exactly (math.fsum) in f64."""
-        return math.fsum(self.heat_capacity * self.engine.pull("particles")["T"])
+        return math.fsum(self.heat_capacity * self.engine.pull("heat")["T"])
 
     def kinetic_energy(self) -> float:
         """Translational + rotational kinetic energy (J)."""
@@ -563,7 +565,7 @@ class Simulation:
             self._mode = "coupled"
         elif st.kind == "pack":
             if stage_deposit(st) == "drop":
-                x = drop(e.pull("particles")["x"], self.bed.r,
+                x = drop(e.pull("motion")["x"], self.bed.r,
                          float(e.wall_pos[2 * self.dim - 2]))
                 self.set_state(x=x, v=np.zeros_like(x))
             e.piston_on[None] = 0
@@ -571,7 +573,7 @@ class Simulation:
             if top.mechanics == "piston":  # park the piston at the top of the box
                 e.wall_pos[self.top] = self.bed.height
         else:
-            x, r = e.pull("particles")["x"], self.bed.r
+            x, r = e.pull("motion")["x"], self.bed.r
             e.wall_pos[self.top] = float(np.max(x[:, -1] + r))
             e.v_top[None] = 0.0
             e.piston_target[None] = top.load
@@ -727,7 +729,7 @@ class Simulation:
         """FIRE's inertia of the piston (kg): the mass of one layer of particles (the bed's
         mass times a mean diameter over its height), so that the piston on the top layer
         moves on the time scale of a particle on its neighbours."""
-        x = self.engine.pull("particles")["x"][:, -1]
+        x = self.engine.pull("motion")["x"][:, -1]
         h = float(np.max(x + self.bed.r))
         return float(self.mass.sum()) * min(2.0 * float(self.bed.r.mean()) / h, 1.0)
 
@@ -750,7 +752,7 @@ class Simulation:
         static equilibrium."""
         if not self.n:
             return 0.0
-        f = self.engine.pull("particles")["f"].astype(np.float64)
+        f = self.engine.pull("motion")["f"].astype(np.float64)
         return float(np.sqrt(np.mean(np.sum(f * f, axis=1))) / self.force_scale(load))
 
     def _warn_biot(self, bi: float) -> None:
@@ -906,7 +908,7 @@ class Simulation:
     def _check_frozen_overlaps(self, owner, j) -> None:
         """A frozen network inherits its overlaps: refuse one beyond contact.max_overlap (the
         coupled stages flag it every step) with a SimulationError naming the particle."""
-        x, r = self.engine.pull("particles")["x"].astype(np.float64), self.bed.r
+        x, r = self.engine.pull("motion")["x"].astype(np.float64), self.bed.r
         lim = self.scene.contact["max_overlap"]
         d = pair_overlaps(x, r, owner, j)
         bad = np.flatnonzero(d > lim * np.minimum(r[owner], r[j]))
@@ -1080,7 +1082,7 @@ class Simulation:
                                       KRYLOV_SPAN)
         while i < len(points) and (cap is None or stats["steps"] < cap):
             if win is None or i - ia >= len(win.times):
-                ta, Ta, Ea, ia = t, e.pull("particles")["T"], e.pull("walls")["wall_energy"], i
+                ta, Ta, Ea, ia = t, e.pull("heat")["T"], e.pull("walls")["wall_energy"], i
                 win = self._krylov_window(st, solver, Ta, on, wall_T, points, ia, ta, switch,
                                           KRYLOV_SPAN)
                 stats["krylov_windows"] += 1
@@ -1091,7 +1093,7 @@ class Simulation:
                                                    win.estimate)
             self._heat_arrays = dict(heat_window_T=Ta, heat_window_E=Ea)
             T, E = win.state(i - ia)
-            e.push("particles", dict(T=T))
+            e.push("heat", dict(T=T))
             e.push("walls", dict(wall_energy=Ea + E))
             p = points[i]
             h = p - t
@@ -1207,7 +1209,7 @@ class Simulation:
             return
         code, i, step = f
         k = step - s0  # step within this chunk (from 1)
-        x = e.pull("particles")["x"][i]
+        x = e.pull("motion")["x"][i]
         raise SimulationError(f"{FAIL_TEXT.get(code, 'failure')} (x = {x.tolist()} m); the "
                               f"step dt_mech = {self.dt_mech:.3g} s may be too large or the "
                               "scene unstable", self.steps + k, int(i), self.time + k * dt,
@@ -1215,7 +1217,7 @@ class Simulation:
 
     def _sample(self, check_T: bool = False) -> dict:
         e = self.engine
-        T = e.pull("particles")["T"]
+        T = e.pull("heat")["T"]
         w = e.pull("walls")
         wf = w["wall_force"]
         row = dict(time=self.time, stage=self.stage_index, step=self.steps,

@@ -418,7 +418,7 @@ class FrozenNetwork:
     # -------------------------------------------------------------- output helpers
     def wall_flow(self) -> np.ndarray:
         """Instantaneous heat flow (W) from each wall into the bed for the current T."""
-        T = self.e.pull("particles")["T"]
+        T = self.e.pull("heat")["T"]
         w = self.e.pull("walls")
         on = w["wall_on"].astype(bool)
         q = (self.wall_H * (w["wall_T"][None, :] - T[:, None])).sum(axis=0)
