@@ -1034,9 +1034,7 @@ class Engine:
         spring (a scalar or (M, 3), like ft); a (m): contact radius (line law: strip
         half-width); H (W/K); q (W, from j into i).
         """
-        p = self._listing()["pairs"]
-        keep = p["j"] > p["i"]   # rows are sorted by (i, j) already
-        return {k: p[k][keep] for k in ("i", "j", "fn", "fd", "ft", "xi", "a", "H", "q")}
+        return self._pairs_of(self._listing())
 
     def wall_contacts(self, wall_temperature: np.ndarray, wall_active: np.ndarray) -> dict:
         """Particle-wall contacts, sorted by (i, wall): i, wall (2-D: 0 left, 1 right, 2 bottom,
@@ -1045,7 +1043,21 @@ class Engine:
         2-D, a vector in 3-D), xi (m, spring), a (m, contact radius or line half-width),
         H (W/K), q (W, from the wall into the particle; 0 where the wall is insulated); the
         same definitions as :meth:`contacts`."""
-        w = self._listing()["walls"]
+        return self._walls_of(self._listing(), wall_temperature, wall_active)
+
+    def contact_lists(self, wall_temperature, wall_active) -> tuple[dict, dict]:
+        """(:meth:`contacts`, :meth:`wall_contacts`) from one pass of the listing kernel."""
+        lst = self._listing()
+        return self._pairs_of(lst), self._walls_of(lst, wall_temperature, wall_active)
+
+    @staticmethod
+    def _pairs_of(lst: dict) -> dict:
+        p = lst["pairs"]
+        keep = p["j"] > p["i"]   # rows are sorted by (i, j) already
+        return {k: p[k][keep] for k in ("i", "j", "fn", "fd", "ft", "xi", "a", "H", "q")}
+
+    def _walls_of(self, lst: dict, wall_temperature, wall_active) -> dict:
+        w = lst["walls"]
         i, wall = np.nonzero(w["touch"])  # row-major: sorted by (i, wall)
         out = dict(i=i.astype(np.int64), wall=wall.astype(np.int64))
         out.update({k: w[k][i, wall] for k in ("fn", "fd", "ft", "xi", "a", "H")})

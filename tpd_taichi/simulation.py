@@ -351,6 +351,11 @@ class Simulation:
         w = self.engine.pull("walls")
         return self.engine.wall_contacts(w["wall_T"], w["wall_on"].astype(bool))
 
+    def _contact_lists(self) -> tuple[dict, dict]:
+        """(:meth:`contacts`, :meth:`wall_contacts`) from one pass of the listing kernel."""
+        w = self.engine.pull("walls")
+        return self.engine.contact_lists(w["wall_T"], w["wall_on"].astype(bool))
+
     def walls(self) -> dict:
         """Walls: names (2-D: left, right, bottom, top; 3-D: left, right, front, back, bottom,
         top), position (m, along each wall's axis), force on the bed (2 dim, dim) N, temperature (K, NaN when insulated), active (bool), heat_flow (W into the bed),
@@ -762,8 +767,7 @@ class Simulation:
 
     def _contact_checks(self) -> None:
         """Largest Biot number 2a/(pi r) (Eq. 6) of the loaded bed; warn above 0.1."""
-        c = self.engine.contacts()
-        w = self.wall_contacts()
+        c, w = self._contact_lists()
         if len(c["a"]) == 0 and len(w["a"]) == 0:
             return
         r = self.bed.r
@@ -778,7 +782,7 @@ class Simulation:
         """Warn when a heat stage starts on a bed where nothing touches (e.g. a heat stage
         before any pack): no heat can flow through contacts."""
         if pairs is None:
-            pairs, walls = len(self.contacts()["i"]), len(self.wall_contacts()["i"])
+            pairs, walls = (len(lst["i"]) for lst in self._contact_lists())
         if pairs == 0 and walls == 0:
             what = "nothing can conduct" if st.mechanics == "frozen" else \
                 "nothing conducts until particles touch"
@@ -1287,8 +1291,8 @@ class Simulation:
             data.update(v=p["v"], omega=p["omega"])
         attrs = dict(time=self.time, heat_time=self.heat_time, stage=self.stage_name,
                      step=self.steps)
-        contacts = self.contacts() if sc.output["contacts"] and self.n else None
-        wcontacts = self.wall_contacts() if sc.output["contacts"] and self.n else None
+        contacts, wcontacts = self._contact_lists() if sc.output["contacts"] and self.n \
+            else (None, None)
         if self._writer is not None:
             self._writer.frame(attrs, data, contacts, wcontacts)
             if not end and progress is not None:
