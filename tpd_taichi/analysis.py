@@ -117,7 +117,17 @@ def robin_eigenvalues(bi: float, n: int) -> np.ndarray:
     out = np.empty(n)
     for k in range(n):
         lo, hi = k * math.pi + 1e-12, k * math.pi + math.pi / 2 - 1e-12
-        out[k] = brentq(lambda lam: lam * math.sin(lam) - bi * math.cos(lam), lo, hi)
+
+        def f(lam):
+            return lam * math.sin(lam) - bi * math.cos(lam)
+
+        if f(lo) * f(hi) > 0.0:
+            # Bi so large (above about 1e12, e.g. a Robin fit drifting to a fixed bottom) that
+            # the root lies within 1e-12 of (k + 1/2) pi, outside the bracket: use its large-Bi
+            # expansion lambda = (k + 1/2) pi Bi / (1 + Bi) (error O(Bi^-2))
+            out[k] = (k + 0.5) * math.pi * bi / (1.0 + bi)
+        else:
+            out[k] = brentq(f, lo, hi)
     return out
 
 
@@ -285,7 +295,9 @@ def fit_run(path, frames: str = "1:", robin: bool = False, bin_height: float | N
                           float(mat["density"]) * float(mat["heat_capacity"]),
                           t0=float(bottom.get("on_at", 0.0)), robin=robin,
                           bin_height=bin_height)
-    except ValueError:
+    except ValueError as e:
+        if str(e) != "no heated frames to fit":   # a failure of the fit itself: say so
+            raise ValueError(f"{path}: the EMA fit failed: {e}") from e
         raise ValueError(f"{path}: no heated frames in the selection {frames!r}") from None
 
 

@@ -42,6 +42,21 @@ def test_fit_recovers_a_known_diffusivity(robin):
         assert fit.bi == pytest.approx(bi, rel=1e-2)
 
 
+def test_robin_eigenvalues_beyond_the_bracket_at_huge_biot_numbers():
+    # A Robin fit of a bed whose bottom is practically fixed can drift to Bi ~ 1e13 (it did on
+    # a 100 x 50 bed at 0.25 kg heated 4e5 s): the roots of lambda tan(lambda) = Bi are then
+    # within 1e-12 of (k + 1/2) pi, outside the bracket, and brentq raised. Closed form: the
+    # fixed-bottom roots (k + 1/2) pi, approached as (k + 1/2) pi Bi / (1 + Bi).
+    k = np.arange(6)
+    for bi in (1e11, 1e13, 1e16):      # the bracketed root, then the large-Bi expansion
+        lam = A.robin_eigenvalues(bi, 6)
+        assert np.allclose(lam, (k + 0.5) * np.pi * bi / (1 + bi), rtol=1e-12, atol=0)
+    y = np.linspace(0, H, 11)
+    t = 0.05 * H ** 2 / ALPHA
+    assert A.slab_theta(y, t, ALPHA, H, bi=1e15) == pytest.approx(
+        A.slab_theta(y, t, ALPHA, H), abs=1e-9)
+
+
 def test_dirichlet_fit_of_a_robin_bed_is_biased_low():
     y = np.linspace(0, H, 41)[1:]
     Y, T = np.meshgrid(y, np.array([0.05, 0.1, 0.2, 0.4]) * H ** 2 / ALPHA)
