@@ -13,9 +13,13 @@ once per (size, pack gravity, seed) with :func:`tpd_taichi.sweep.pack_once` and 
 every setting on it runs from that packing (:func:`tpd_taichi.sweep.run_sweep`, one case at a
 time, one thread). Loads are given as their paper-bed equivalent in kg: on a bed of n
 cylinders the piston gets load x n / 20 000, so that load / bed weight is the paper's (the
-paper bed weighs 8.05 kg, 79 N). The heat stage runs 1e5 s x (ny / 100)^2 (the same Fourier
-number as the paper scene's 28 h on its 100 rows), with the exponential integrator (exact in
-time; docs/speed-accuracy.md). k_eff is the Robin EMA fit of each run (as ``tpd sweep``).
+paper bed weighs 8.05 kg, 79 N). Every bed heats 1e5 s, the paper scene's 28 h, so that the
+heat front crosses the same number of rows (about 16) on every bed, with the exponential
+integrator (exact in time; docs/speed-accuracy.md). k_eff is the Robin EMA fit of each run
+(``tpd sweep``'s), and again without the cylinders that have no contact at all
+(:func:`refit_network`: without gravity 10-15 % of the bed, which never heats in vacuum).
+Without gravity the load stage runs to its max_time (see :func:`setting`), and the script
+records the translational and spin kinetic energy at its end to check that the bed is at rest.
 
 The exponent is the least-squares slope of log k_eff against log load (and against log mean
 contact force), all seeds' points pooled, with its 95 % Student-t interval
@@ -23,10 +27,11 @@ contact force), all seeds' points pooled, with its 95 % Student-t interval
 
 Usage (run it niced; every case runs in its own process, one at a time, one thread):
 
-    nice -n 10 python bench/figure6_study.py run                # every setting (about 1.5 h of CPU)
+    nice -n 10 python bench/figure6_study.py run                # every setting (about 1 h of CPU)
     nice -n 10 python bench/figure6_study.py run g_on g_off     # some settings
     python bench/figure6_study.py table                         # the Markdown table
     python bench/figure6_study.py plot                          # docs/figure6_*.png
+    python bench/figure6_study.py refit                         # recompute the per-case extras
 
 Results go under --out (default outputs/figure6); a rerun skips packings and cases already
 done. ``table`` and ``plot`` read ``<out>/<setting>.json``.
@@ -184,7 +189,8 @@ def run_setting(name: str, out: Path) -> dict:
                               load_steps=r["stages"].get("load", {}).get("steps"),
                               case_wall_s=r["wall_time"], **extra))
         res["seeds"][str(seed)] = dict(pack=pk["info"], cases=cases)
-    res["cpu_s"] = cpu_s() - c0
+    old = out / f"{name}.json"   # a rerun only runs what is missing: CPU adds up
+    res["cpu_s"] = cpu_s() - c0 + (json.loads(old.read_text())["cpu_s"] if old.exists() else 0)
     res["weight_N"] = weight_N(nx, ny)
     res.update(fits(res))
     (out / f"{name}.json").write_text(json.dumps(res, indent=1, default=str))
@@ -328,7 +334,7 @@ def plot(out: Path, docs: Path) -> list[str]:
     res = {r["name"]: r for r in load_results(out)}
     written = []
 
-    def panel(ax, names, title, x="paper_kg"):
+    def panel(ax, names, title, x="paper_kg", norm=True):
         for i, nm in enumerate(names):
             if nm not in res:
                 continue
@@ -339,7 +345,7 @@ def plot(out: Path, docs: Path) -> list[str]:
                 np.array([c["load_N"] for c in rows]) / r["weight_N"]
             net = "vs_load_net" in r   # the fit of the conducting particles (refit_network)
             k = np.array([c["k_eff_net" if net else "k_eff"] for c in rows])
-            k0 = np.exp(np.mean(np.log(k)))   # each setting through its own geometric mean
+            k0 = np.exp(np.mean(np.log(k))) if norm else 1.0   # its own geometric mean
             f = r["vs_load_net" if net else "vs_load"]
             lab = f"{nm}: {f['slope']:.2f}"
             if math.isfinite(f["ci"][0]):
@@ -347,14 +353,17 @@ def plot(out: Path, docs: Path) -> list[str]:
             ax.plot(xs, k / k0, "o", ms=4, color=f"C{i}", label=lab)
             xx = np.geomspace(xs.min(), xs.max(), 20)
             x0 = np.exp(np.mean(np.log(xs)))
-            ax.plot(xx, (xx / x0) ** f["slope"], "-", lw=1, color=f"C{i}")
+            ax.plot(xx, np.exp(f["intercept"]) * (xx * (r["weight_N"] if x == "ratio" else
+                                                         G * n / PAPER_N)) ** f["slope"] / k0,
+                    "-", lw=1, color=f"C{i}")
         ax.set_xscale("log")
         ax.set_yscale("log")
-        log_axis(ax.xaxis)
+        if x == "paper_kg":
+            log_axis(ax.xaxis)
         log_axis(ax.yaxis)
         ax.set_xlabel("piston load, paper-bed equivalent (kg)" if x == "paper_kg" else
                       "piston load / bed weight")
-        ax.set_ylabel("k_eff / its geometric mean")
+        ax.set_ylabel("k_eff / its geometric mean" if norm else "k_eff (W/(m K))")
         ax.set_title(title, fontsize=9)
         ax.legend(fontsize=7, frameon=False, title="exponent vs load [95 %], conducting "
                   "particles",
@@ -370,31 +379,33 @@ def plot(out: Path, docs: Path) -> list[str]:
     fig, ax = plt.subplots(figsize=(5.2, 4.0))
     panel(ax, ["g_on", "g_off", "small_g_on", "small_g_off", "paper_g_on", "paper_g_off"],
           "gravity in the plane or not (Hertz point contacts)")
-    _guide(ax, 0.37, "0.37 (paper)", ":")
-    _guide(ax, 1 / 3, "1/3 (Hertz)", "--")
+    _guide(ax, 0.37, "0.37 (paper)", ":", 0.5, "bottom")
+    _guide(ax, 1 / 3, "1/3 (Hertz)", "--", 0.5, "top")
     save(fig, "figure6_gravity.png")
 
     fig, ax = plt.subplots(figsize=(5.2, 4.0))
     panel(ax, ["g_on_light", "g_on", "g_on_heavy", "g_on_long", "g_off_wide"],
-          "load range relative to the bed weight", x="ratio")
-    _guide(ax, 1 / 3, "1/3 (Hertz)", "--")
+          "load range relative to the bed weight (100 x 50, seed 2001)", x="ratio",
+          norm=False)
+    _guide(ax, 1 / 3, "1/3 (Hertz)", "--", 0.03)
     save(fig, "figure6_loads.png")
 
     fig, ax = plt.subplots(figsize=(5.2, 4.0))
-    panel(ax, ["g_on", "g_on_N0.50", "g_on_N0.60", "g_off_N0.37", "g_off_N0.50"],
-          "conductance law H = C F^N")
-    _guide(ax, 0.37, "0.37 (paper)", ":")
+    panel(ax, ["g_on", "g_on_N0.50", "g_on_N0.60", "g_off", "g_off_N0.37", "g_off_N0.50"],
+          "conductance law H = C F^N (100 x 50)", norm=False)
+    _guide(ax, 0.37, "0.37 (paper)", ":", 0.015)
     save(fig, "figure6_power.png")
     return written
 
 
-def _guide(ax, slope, label, style):
+def _guide(ax, slope, label, style, y0, va="bottom"):
+    """A dashed line of the given slope through y0 at the middle of the x range, labelled."""
     x0, x1 = ax.get_xlim()
     xx = np.geomspace(x0 * 1.1, x1 / 1.1, 10)
     xm = math.sqrt(x0 * x1)
-    ax.plot(xx, 0.5 * (xx / xm) ** slope, style, color="0.5", lw=1)
-    ax.annotate(label, (xx[-1], 0.5 * (xx[-1] / xm) ** slope), fontsize=7, color="0.4",
-                ha="right", va="bottom")
+    ax.plot(xx, y0 * (xx / xm) ** slope, style, color="0.5", lw=1)
+    ax.annotate(label, (xx[-1], y0 * (xx[-1] / xm) ** slope), fontsize=7, color="0.4",
+                ha="right", va=va)
 
 
 def main(argv=None) -> int:
