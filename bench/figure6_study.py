@@ -40,7 +40,6 @@ done. ``table`` and ``plot`` read ``<out>/<setting>.json``.
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import math
 import resource
@@ -102,7 +101,8 @@ SETTINGS = {
                            "the bed (one scene file)"),
     "g_off_wide": setting(g=0.0, loads=WIDE, seeds=SEEDS[:1], note="horizontal, 0.1-1000 kg"),
     "g_on_N0.50": setting(law="power", N=0.5, note="power law H = C F^0.5, gravity on"),
-    "g_on_N0.60": setting(law="power", N=0.6, seeds=SEEDS[:1], note="power law H = C F^0.6, gravity on"),
+    "g_on_N0.60": setting(law="power", N=0.6, seeds=SEEDS[:1],
+                          note="power law H = C F^0.6, gravity on"),
     "g_off_N0.37": setting(g=0.0, law="power", N=0.37, seeds=SEEDS[:1],
                            note="power law H = C F^0.37, horizontal"),
     "g_off_N0.50": setting(g=0.0, law="power", N=0.5, seeds=SEEDS[:1],
@@ -352,7 +352,6 @@ def plot(out: Path, docs: Path) -> list[str]:
                 lab += f" [{f['ci'][0]:.2f}, {f['ci'][1]:.2f}]"
             ax.plot(xs, k / k0, "o", ms=4, color=f"C{i}", label=lab)
             xx = np.geomspace(xs.min(), xs.max(), 20)
-            x0 = np.exp(np.mean(np.log(xs)))
             ax.plot(xx, np.exp(f["intercept"]) * (xx * (r["weight_N"] if x == "ratio" else
                                                          G * n / PAPER_N)) ** f["slope"] / k0,
                     "-", lw=1, color=f"C{i}")
