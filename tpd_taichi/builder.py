@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .models import TANGENTIAL
 from .scene import NEIGHBOR_KEYS, Scene, SceneError, wall_names
 
 #: Random sequential addition of equal disks in 2-D jams at an area fraction of about 0.547
@@ -113,7 +114,7 @@ def build_bed(scene: Scene) -> Bed:
 def _friction(scene: Scene) -> bool:
     """Whether the run keeps tangential spring histories (Mindlin with any friction)."""
     mu = [m.friction for m in scene.materials.values()]
-    return scene.contact["tangential"] == "mindlin" and max(mu, default=0.0) > 0
+    return TANGENTIAL[scene.contact["tangential"]].springs and max(mu, default=0.0) > 0
 
 
 def estimate_memory(scene: Scene, n: int, width: float, height: float, r_max: float,

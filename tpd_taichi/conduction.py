@@ -2,7 +2,7 @@
 
 Heat flows through each contact as Q_ij = H_ij (T_j - T_i) (Vargas & McCarthy, AIChE J.
 47(5):1052-1059, 2001, doi:10.1002/aic.690470511). The model is chosen by the scene keyword
-``contact.conductance`` (:data:`MODELS`); each is a ``@ti.func`` of the elastic normal force and
+``contact.conductance`` (the rows of :data:`tpd_taichi.models.CONDUCTANCE`); each is a ``@ti.func`` of the elastic normal force and
 the contact geometry. The force is the one of the mechanics, but radii and widths are computed
 with the *real* modulus, so modulus softening (``contact.softening``) does not change H for a
 given force. A wall contact uses the same law with R_j = R_i (the wall counted as a body like
@@ -32,8 +32,9 @@ For dissimilar solids k_h = 2 k_1 k_2 / (k_1 + k_2).
 import taichi as ti
 
 from .contact import line_half_width
+from .models import CONDUCTANCE
 
-MODELS = ("radius", "line", "power")
+MODELS = tuple(CONDUCTANCE)
 
 
 @ti.func
@@ -54,6 +55,32 @@ def conductance_line(k_h, length, fn, r_i, r_j, r_eff, e_real):
 def conductance_power(fn, c, n):
     """H = C F^N (W/K) for the elastic normal force fn (N)."""
     return c * ti.pow(ti.max(fn, 0.0), n)
+
+
+# The laws' entry points, with the family signature of tpd_taichi.models.CONDUCTANCE (a wall
+# contact passes r_j = r_eff = r_i).
+@ti.func
+def h_radius(size, k_h, fe, r_i, r_j, r_eff, e_real, length, power_c, power_n):
+    """:func:`conductance_radius` (W/K) of the contact radius size (m)."""
+    return conductance_radius(size, k_h)
+
+
+@ti.func
+def h_line(size, k_h, fe, r_i, r_j, r_eff, e_real, length, power_c, power_n):
+    """:func:`conductance_line` (W/K)."""
+    return conductance_line(k_h, length, fe, r_i, r_j, r_eff, e_real)
+
+
+@ti.func
+def h_power(size, k_h, fe, r_i, r_j, r_eff, e_real, length, power_c, power_n):
+    """:func:`conductance_power` (W/K) with the scene's power_C, power_N."""
+    return conductance_power(fe, power_c, power_n)
+
+
+@ti.func
+def size_line(a_geo, scale, fe, r_eff, e_real, length):
+    """The line law's contact size: the strip half-width b (m), :func:`line_half_width`."""
+    return line_half_width(fe, r_eff, e_real, length)
 
 
 def pair_conductivity(k1: float, k2: float) -> float:

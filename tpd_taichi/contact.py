@@ -173,6 +173,47 @@ def tangential_mindlin_3d(xi, n, v_t, dt, c, m_eff, g_eff, a_geo, mu, fn):
     return ft, xi_new
 
 
+# ---------------------------------------------------------------------------- registry rows
+# The normal laws' entry points, with the family signature of tpd_taichi.models.NORMAL (the
+# engine calls the scene's row without knowing which law it is).
+@ti.func
+def elastic_hertz(delta, a_geo, e_eff, k_geo, length):
+    """Hertz: (F_e = 4/3 E* a_geo delta in N, k_n = dF_e/d delta = 2 E* a_geo in N/m)."""
+    return hertz_from_radius(a_geo, delta, e_eff), 2.0 * e_eff * a_geo
+
+
+@ti.func
+def elastic_line(delta, a_geo, e_eff, k_geo, length):
+    """Line contact: (F_e in N, k_n in N/m) of :func:`normal_line`."""
+    return normal_line(delta, k_geo, e_eff, length)
+
+
+@ti.func
+def dashpot_hertz(c, m_eff, e_eff, a_geo, k_n, v_n):
+    """The restitution-tuned Hertz dashpot (N), :func:`damping_restitution`."""
+    return damping_restitution(c, m_eff, e_eff, a_geo, v_n)
+
+
+@ti.func
+def dashpot_line(c, m_eff, e_eff, a_geo, k_n, v_n):
+    """The linear-spring dashpot (N) of the nearly linear line law, :func:`dashpot_linear`."""
+    return dashpot_linear(c, m_eff, k_n, v_n)
+
+
+@ti.func
+def radius_hertz(a_geo, scale, fe, r_eff, e_real, length):
+    """Hertz contact radius (m) with the real modulus, :func:`contact_radius_scaled`."""
+    return contact_radius_scaled(a_geo, scale)
+
+
+@ti.func
+def radius_line(a_geo, scale, fe, r_eff, e_real, length):
+    """The point-contact radius (m) of the line law's elastic force, for the conductance laws
+    that need a radius: :func:`contact_radius_hertz` (the force is not Hertz's, so the
+    softening shortcut of :func:`contact_radius_scaled` does not hold)."""
+    return contact_radius_hertz(fe, r_eff, e_real)
+
+
 # ---------------------------------------------------------------------------- host side
 def effective_modulus(e1: float, nu1: float, e2: float, nu2: float) -> float:
     """E* (Pa): 1/E* = (1 - nu1^2)/E1 + (1 - nu2^2)/E2 (Johnson 1985, Eq. 4.22)."""

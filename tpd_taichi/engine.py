@@ -31,10 +31,8 @@ Fields are f64 (SI units) throughout; temperatures and heat sums are always f64.
 import numpy as np
 import taichi as ti
 
-from .conduction import conductance_line, conductance_power, conductance_radius
-from .contact import (contact_radius_hertz, contact_radius_scaled, damping_restitution,
-                      dashpot_linear, hertz_from_radius, line_half_width, normal_line,
-                      tangential_mindlin, tangential_mindlin_3d, zero_tangent)
+from .contact import tangential_mindlin, tangential_mindlin_3d, zero_tangent
+from .models import CONDUCTANCE, NORMAL, kernel_func as law
 from .neighbors import NeighborList
 from .thermal import FrozenNetwork
 from .transfer import Bundle
@@ -294,52 +292,43 @@ class Engine:
         return nrm
 
     # ------------------------------------------------------------------ contact laws
+    # The scene's laws are rows of the registries in tpd_taichi.models, resolved here at
+    # compile time (ti.static): one function per law, nothing dispatched per pair at run time.
     @ti.func
     def elastic(self, delta, a_geo, e_eff, k_geo):
         """(elastic normal force in N, stiffness dF/d delta in N/m) of the scene's normal law;
         a_geo = sqrt(R* delta) (m), k_geo = 4 (R_i + R_j) or 4 R_i for a wall (m)."""
         fe, kn = 0.0, 0.0
-        if ti.static(self.normal == "line"):
-            fe, kn = normal_line(delta, k_geo, e_eff, self.length)
-        else:
-            fe = hertz_from_radius(a_geo, delta, e_eff)
-            kn = 2.0 * e_eff * a_geo
+        fe, kn = ti.static(law(NORMAL, self.normal, "elastic"))(delta, a_geo, e_eff, k_geo,
+                                                                 self.length)
         return fe, kn
 
     @ti.func
     def dashpot(self, c, m_eff, e_eff, a_geo, kn, v_n):
         """Normal dashpot force (N) calibrated to the restitution for the scene's normal law."""
         f = 0.0
-        if ti.static(self.normal == "line"):
-            f = dashpot_linear(c, m_eff, kn, v_n)
-        else:
-            f = damping_restitution(c, m_eff, e_eff, a_geo, v_n)
+        f = ti.static(law(NORMAL, self.normal, "dashpot"))(c, m_eff, e_eff, a_geo, kn, v_n)
         return f
 
     @ti.func
     def size(self, a_geo, scale, fe, r_eff, e_real):
-        """Contact radius a (point laws) or strip half-width b (line law) in m, with the real
-        modulus."""
+        """The contact size the scene's conductance law needs (m), with the real modulus: the
+        normal law's contact radius, or the law's own (the line law's strip half-width)."""
         out = 0.0
-        if ti.static(self.normal == "line" or self.cond == "line"):
-            if ti.static(self.cond == "line"):
-                out = line_half_width(fe, r_eff, e_real, self.length)
-            else:
-                out = contact_radius_hertz(fe, r_eff, e_real)
+        if ti.static(CONDUCTANCE[self.cond].size != ""):
+            out = ti.static(law(CONDUCTANCE, self.cond, "size"))(a_geo, scale, fe, r_eff,
+                                                                 e_real, self.length)
         else:
-            out = contact_radius_scaled(a_geo, scale)
+            out = ti.static(law(NORMAL, self.normal, "radius"))(a_geo, scale, fe, r_eff,
+                                                                e_real, self.length)
         return out
 
     @ti.func
     def conductance(self, size, kh, fe, r_i, r_j, r_eff, e_real):
         """H (W/K) of the scene's conductance law (tpd_taichi.conduction)."""
         h = 0.0
-        if ti.static(self.cond == "radius"):
-            h = conductance_radius(size, kh)
-        elif ti.static(self.cond == "line"):
-            h = conductance_line(kh, self.length, fe, r_i, r_j, r_eff, e_real)
-        else:
-            h = conductance_power(fe, self.power_C, self.power_N)
+        h = ti.static(law(CONDUCTANCE, self.cond, "conductance"))(
+            size, kh, fe, r_i, r_j, r_eff, e_real, self.length, self.power_C, self.power_N)
         return h
 
     @ti.func

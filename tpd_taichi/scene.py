@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from . import models
+
 try:  # Python >= 3.11
     import tomllib
 except ModuleNotFoundError:  # pragma: no cover - Python 3.10
@@ -199,21 +201,26 @@ WALL_KEYS = {
     "material": Key("str", "wall material (a [materials] entry); default: the particles'", None),
 }
 
+def _law_params(table: dict) -> dict:
+    """The scene keys of a registry's rows (tpd_taichi.models): numbers, required only with
+    their row (checked in :func:`_check_contact`)."""
+    return {k: Key("float", p["doc"], None, p.get("unit", ""), gt=p.get("gt"), ge=p.get("ge"),
+                   le=p.get("le"))
+            for row in table.values() for k, p in row.params.items()}
+
+
 CONTACT_KEYS = {
-    "normal": Key("str", "normal law: hertz = the sphere law F = 4/3 E* sqrt(R*) delta^1.5 "
-                  "applied to the disks (as most 2-D DEM codes do); line = true line contact of "
-                  "parallel cylinders of length L (logarithmic force-approach, Johnson 1985)",
-                  "hertz", choices=("hertz", "line")),
-    "tangential": Key("str", "tangential law: Mindlin no-slip spring with a Coulomb cap, or "
-                      "frictionless", "mindlin", choices=("mindlin", "none")),
+    "normal": Key("str", models.choices_doc("normal law", models.NORMAL), "hertz",
+                  choices=tuple(models.NORMAL)),
+    "tangential": Key("str", models.choices_doc("tangential law", models.TANGENTIAL),
+                      "mindlin", choices=tuple(models.TANGENTIAL)),
     "damping": Key("str", "normal (and tangential) dashpot tuned to the restitution "
                    "coefficient", "restitution", choices=("restitution",)),
-    "conductance": Key("str", "contact conductance law (tpd_taichi.conduction): radius = 2 k a "
-                       "(the paper's smooth elastic point contact), line = pi k L / (2 ln(4R/b)) "
-                       "for cylinders in line contact, power = power_C F^power_N", "radius",
-                       choices=("radius", "line", "power")),
-    "power_C": _f("power conductance: H = power_C F^power_N", None, "W/K/N^power_N", gt=0),
-    "power_N": _f("power conductance: load exponent", None, "-", gt=0, le=3),
+    "conductance": Key("str", models.choices_doc("contact conductance law "
+                                                 "(tpd_taichi.conduction)", models.CONDUCTANCE),
+                       "radius", choices=tuple(models.CONDUCTANCE)),
+    **_law_params(models.NORMAL), **_law_params(models.TANGENTIAL),
+    **_law_params(models.CONDUCTANCE),
     "softening": _f("Young's modulus used by the contact forces as a fraction of the real one "
                     "(larger mechanical steps, dt ~ softening^-1/2, larger overlaps); the "
                     "conductance is still computed from the real modulus", 1.0, "-", gt=0, le=1),
@@ -298,17 +305,10 @@ STAGE_KEYS = {
     "mechanics": Key("str", "heat: frozen = the contact network is fixed and only T is "
                      "integrated; coupled = full DEM every step", "frozen",
                      choices=("frozen", "coupled")),
-    "integrator": Key("str", "heat, frozen: time integrator of the contact network: euler = "
-                      "explicit (the paper's; constant step <= its stability limit), rkl2 = "
-                      "stabilised explicit super-time-stepping (second order, stages adapt to the "
-                      "step), implicit_euler / crank_nicolson = implicit, solved by conjugate "
-                      "gradients (any step), exponential = exact in time at every output "
-                      "(frames, switch-ons, the end, dt_max points): shift-and-invert Krylov "
-                      "for the matrix exponential on one sparse factorisation (Moret & Novati, "
-                      "BIT 44:595, 2004, doi:10.1023/B:BITN.0000046805.27551.3b); see "
-                      "docs/speed-accuracy.md", "euler",
-                      choices=("euler", "rkl2", "implicit_euler", "crank_nicolson",
-                               "exponential")),
+    "integrator": Key("str", models.choices_doc("heat, frozen: time integrator of the contact "
+                                                "network", models.HEAT_INTEGRATORS)
+                      + "; see docs/speed-accuracy.md", "euler",
+                      choices=tuple(models.HEAT_INTEGRATORS)),
     "dt_growth": _f("heat, rkl2 / implicit: each step is dt_growth times the previous one, "
                     "starting from time.dt_heat, up to dt_max (diffusion from a step slows "
                     "down, so steps can grow); 1 = constant steps", 1.2, "-", ge=1, le=10),
@@ -935,22 +935,16 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
                          temperature=wv["temperature"], on_at=wv["on_at"],
                          material=wv["material"])
 
-    cvals = ck.table("contact", d.get("contact"), CONTACT_KEYS)
-    if dim == 3:
-        for k in ("normal", "conductance"):
-            if cvals.get(k) == "line":
-                ck.err(f"contact.{k}", "got 'line': the line contact is the law of parallel "
-                       "cylinders (a 2-D monolayer); spheres touch at a point: expected "
-                       + ("'hertz'" if k == "normal" else "'radius' or 'power'")
-                       + " for dimension = 3")
-    if cvals["conductance"] == "power":
-        for k in ("power_C", "power_N"):
-            if _absent(d.get("contact"), k):
-                ck.err(f"contact.{k}", "missing; expected a number > 0 for conductance = 'power'")
-    else:
-        for k in ("power_C", "power_N"):
-            if not _absent(d.get("contact"), k):
-                ck.err(f"contact.{k}", "only used with conductance = 'power'")
+    craw = d.get("contact")
+    cvals = ck.table("contact", craw, CONTACT_KEYS)
+    for key, table in models.CONTACT_FAMILIES.items():
+        msg = models.dimension_error(key, table, cvals.get(key), dim)
+        if msg:
+            ck.err(f"contact.{key}", msg)
+    given = [k for k in CONTACT_KEYS if not _absent(craw, k)]
+    for key, table in models.CONTACT_FAMILIES.items():
+        for param, msg in models.param_errors(key, table, cvals.get(key), given):
+            ck.err(f"contact.{param}", msg)
     prvals = ck.table("precision", d.get("precision"), PRECISION_KEYS)
     nvals = ck.table("neighbors", d.get("neighbors"), NEIGHBOR_KEYS)
     tvals = ck.table("time", d.get("time"), TIME_KEYS)
@@ -980,7 +974,9 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
         elif not all(isinstance(x, (str, int, float, bool)) for x in v):
             ck.err(kp, f"got {_show(v)}; expected a list of numbers, strings or booleans")
 
-    # stages
+    # stages: only a frozen heat stage chooses its integrator (a coupled one runs the
+    # registry's coupled scheme)
+    coupled = tuple(w for w, r in models.HEAT_INTEGRATORS.items() if r.coupled)
     sraw = d.get("stages")
     stages = []
     resolved_stages = []
@@ -1001,8 +997,8 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
         seen.add(sv["name"])
         if sv["kind"] == "heat" and _absent(s, "duration"):
             ck.err(f"{sp}.duration", "missing; expected a number in s > 0 for kind = 'heat'")
-        if sv["integrator"] not in (None, "euler") and (sv["kind"] != "heat"
-                                                       or sv["mechanics"] != "frozen"):
+        if sv["integrator"] not in (None, *coupled) and (sv["kind"] != "heat"
+                                                        or sv["mechanics"] != "frozen"):
             ck.err(f"{sp}.integrator", f"got {_show(sv['integrator'])}; only a heat stage with "
                    "mechanics = 'frozen' has a choice of integrator (coupled heat is explicit at "
                    "dt_mech)")
@@ -1084,6 +1080,7 @@ def reference_markdown() -> str:
                 if spec.choices else ""
             lines.append(f"| `{k}` | {spec.unit or ''} | {dflt} | {spec.doc}.{choices} |")
         lines.append("")
+    lines += models.reference_markdown().splitlines()
     lines += ["## Presets", ""]
     return "\n".join(lines) + "\n" + _preset_table()
 

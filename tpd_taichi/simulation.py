@@ -38,9 +38,9 @@ import numpy as np
 
 from . import __version__, runtime
 from .builder import build_bed, drop, pair_overlaps, wall_overlaps
-from .contact import (damping_coefficient, effective_modulus, effective_shear_modulus,
-                      linear_damping)
+from .contact import effective_modulus, effective_shear_modulus
 from .conduction import pair_conductivity
+from .models import CONDUCTANCE, NORMAL, TANGENTIAL, resolve
 from .scene import Scene, SceneError, wall_names
 from .timescales import rayleigh_time
 
@@ -194,7 +194,7 @@ class Simulation:
             mw = sc.materials[sc.walls[wn].material]
             for a, ma in enumerate(mats):
                 self._fill(wall, (w, a), ma, mw)
-        self.friction = sc.contact["tangential"] == "mindlin" and \
+        self.friction = TANGENTIAL[sc.contact["tangential"]].springs and \
             (pair["mu"].max() > 0 or wall["mu"].max() > 0)
 
         dt, dt_r = mechanical_step(sc, bed)
@@ -245,6 +245,8 @@ class Simulation:
         self.T_bounds = (min([float(T0.min()), *fixed]), max([float(T0.max()), *fixed]))
 
     def _fill(self, tab, idx, ma, mb) -> None:
+        """Row idx of a pair table (see :class:`~tpd_taichi.engine.Engine`) for materials ma,
+        mb; the damping coefficient is the normal law's calibration of the restitution."""
         soft = self.scene.contact["softening"]
         e = effective_modulus(ma.youngs_modulus, ma.poisson_ratio, mb.youngs_modulus,
                               mb.poisson_ratio)
@@ -255,8 +257,7 @@ class Simulation:
                                                        mb.shear_modulus, mb.poisson_ratio)
         tab["mu"][idx] = math.sqrt(ma.friction * mb.friction)
         e_rest = math.sqrt(ma.restitution * mb.restitution)
-        tab["c"][idx] = linear_damping(e_rest) if self.scene.contact["normal"] == "line" \
-            else damping_coefficient(e_rest)
+        tab["c"][idx] = resolve(NORMAL[self.scene.contact["normal"]].damping)(e_rest)
         tab["kh"][idx] = pair_conductivity(ma.conductivity, mb.conductivity)
 
     def _open_output(self, path: Path, force: bool) -> None:
@@ -761,8 +762,8 @@ class Simulation:
         return float(np.sqrt(np.mean(np.sum(f * f, axis=1))) / self.force_scale(load))
 
     def _warn_biot(self, bi: float) -> None:
-        # the line law already contains each cylinder's internal resistance (conduction.py)
-        if self.scene.contact["conductance"] != "line":
+        # a law that is not lumped (line) contains each particle's internal resistance
+        if CONDUCTANCE[self.scene.contact["conductance"]].lumped:
             _warn_biot(bi)
 
     def _contact_checks(self) -> None:

@@ -47,8 +47,10 @@ import math
 import numpy as np
 import taichi as ti
 
-INTEGRATORS = ("euler", "rkl2", "implicit_euler", "crank_nicolson", "exponential")
-THETA = {"implicit_euler": 1.0, "crank_nicolson": 0.5}
+from .models import HEAT_INTEGRATORS
+
+INTEGRATORS = tuple(HEAT_INTEGRATORS)  # the rows of tpd_taichi.models.HEAT_INTEGRATORS
+THETA = {w: r.theta for w, r in HEAT_INTEGRATORS.items() if r.theta is not None}
 FROZEN_UNROLL = 16  # explicit passes per parallel launch (even)
 
 
