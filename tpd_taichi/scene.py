@@ -488,7 +488,7 @@ class Scene:
         Raises:
             SceneError: listing every problem found.
         """
-        return _build(d, source or "<dict>", base_dir or os.getcwd())
+        return _validate(d, source or "<dict>", base_dir or os.getcwd())
 
     def to_toml(self) -> str:
         """The resolved scene (defaults filled in) as TOML text."""
@@ -523,7 +523,7 @@ class Scene:
             for new, old in (("load_kg", "load_N"), ("load_N", "load_kg")):
                 if f"walls.{w}.{new}" in changes and old in d.get("walls", {}).get(w, {}):
                     d["walls"][w].pop(old)
-        return _build(d, label, os.getcwd())
+        return _validate(d, label, os.getcwd())
 
 
 _INDEXED = re.compile(r"^([A-Za-z_][A-Za-z0-9_-]*)\[(\d+)\]$")
@@ -605,7 +605,7 @@ def load_scene(path: str | os.PathLike) -> Scene:
         d = tomllib.loads(p.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise SceneError([f"{p}: not valid TOML: {e}"]) from None
-    return _build(d, str(p), str(p.parent.resolve()))
+    return _validate(d, str(p), str(p.parent.resolve()))
 
 
 def _strip_none(d):
@@ -787,15 +787,66 @@ def _expect(spec: Key) -> str:
     return kind + unit + (" " + " and ".join(bounds) if bounds else "")
 
 
-def _build(d: dict, source: str, base_dir: str) -> Scene:
+def _validate(d: dict, source: str, base_dir: str) -> Scene:
+    """Validate a parsed scene and resolve its defaults: one checker per table, in file order,
+    all sharing one list of problems, so that every problem is reported at once.
+
+    Raises:
+        SceneError: listing every problem found.
+    """
     ck = _Checker(source)
     if not isinstance(d, dict):
         raise SceneError([f"{source}: expected a table at the top level"])
     d = copy.deepcopy(d)
+    top = _check_top(ck, d, source)
+    materials, resolved_mats, raw_mats = _check_materials(ck, d)
+    dim = top["dimension"] if top["dimension"] in (2, 3) else 2
+    pvals, gvals = _check_particles(ck, d, raw_mats, dim, base_dir)
+    bvals = _check_box(ck, d, gvals, dim)
+    walls, resolved_walls = _check_walls(ck, d, raw_mats, pvals.get("material"), dim)
+    cvals = _check_contact(ck, d, dim)
+    prvals = ck.table("precision", d.get("precision"), PRECISION_KEYS)
+    nvals = ck.table("neighbors", d.get("neighbors"), NEIGHBOR_KEYS)
+    tvals = ck.table("time", d.get("time"), TIME_KEYS)
+    ovals = ck.table("output", d.get("output"), OUTPUT_KEYS)
+    sweep = _check_sweep(ck, d)
+    stages, resolved_stages = _check_stages(ck, d, walls)
+    if ck.problems:
+        raise SceneError(ck.problems)
+
+    resolved = dict(top)
+    resolved["materials"] = resolved_mats
+    resolved["particles"] = {**pvals, "generate": gvals}
+    resolved["box"] = bvals
+    resolved["walls"] = resolved_walls
+    resolved["contact"] = cvals
+    resolved["neighbors"] = nvals
+    resolved["time"] = tvals
+    resolved["precision"] = prvals
+    resolved["stages"] = resolved_stages
+    resolved["output"] = ovals
+    if sweep:
+        resolved["sweep"] = sweep
+    return Scene(name=top["name"], dimension=top["dimension"], seed=top["seed"],
+                 gravity=top["gravity"], materials=materials,
+                 particles=Particles(material=pvals["material"], length=pvals["length"],
+                                     radius=pvals["radius"],
+                                     radius_spread=pvals["radius_spread"],
+                                     initial_temperature=pvals["initial_temperature"],
+                                     generate=Generate(**gvals)),
+                 box=bvals, walls=walls, contact=cvals, neighbors=nvals, time=tvals,
+                 precision=prvals,
+                 stages=tuple(stages), output=ovals, source=source, resolved=resolved,
+                 sweep=sweep)
+
+
+def _check_top(ck: _Checker, d: dict, source: str) -> dict:
+    """The top-level keys (name, dimension, seed, gravity); the name defaults to the file
+    stem, made a plain file name."""
     subtables = ("materials", "particles", "box", "walls", "contact", "neighbors", "time",
                  "precision", "stages", "output", "sweep")
     top = ck.table("", d, TOP_KEYS, subtables)
-    if top["name"] is None and _absent(d, "name"):  # the file stem, made a plain file name
+    if top["name"] is None and _absent(d, "name"):
         stem = Path(source).stem if source != "<dict>" else "scene"
         top["name"] = "".join(c if c.isalnum() or c in "_-." else "_" for c in stem).strip(".") \
             or "scene"
@@ -803,8 +854,12 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
         ck.err("name", f"got {_show(top['name'])}; expected a plain file name (letters, digits, "
                "'_', '-' and '.'; no path separator, no '..', not empty): the run is written to "
                "<output.directory>/<name>/run.h5")
+    return top
 
-    # materials
+
+def _check_materials(ck: _Checker, d: dict) -> tuple[dict, dict, dict]:
+    """[materials.NAME] tables, presets expanded: (Material by name for the complete ones,
+    resolved values by name, the raw tables by name)."""
     materials: dict[str, Material] = {}
     raw_mats = d.get("materials")
     resolved_mats = {}
@@ -825,8 +880,17 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
         resolved_mats[mname] = vals
         if all(v is not None for v in vals.values()):
             materials[mname] = Material(name=mname, **vals)
+    return materials, resolved_mats, raw_mats
 
-    # particles
+
+def _material_list(raw_mats: dict) -> str:
+    return ", ".join(map(str, raw_mats)) or "none defined"
+
+
+def _check_particles(ck: _Checker, d: dict, raw_mats: dict, dim: int,
+                     base_dir: str) -> tuple[dict, dict]:
+    """[particles] and [particles.generate]: (particle values, generate values); a particle
+    file's path is resolved against base_dir."""
     praw = d.get("particles")
     if praw is None:
         ck.err("particles", "missing; expected a [particles] table")
@@ -834,11 +898,9 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
     graw = praw.get("generate") if isinstance(praw, dict) else None
     gvals = ck.table("particles.generate", graw, GENERATE_KEYS)
     pm = pvals.get("material")
-    mat_list = ", ".join(map(str, raw_mats)) or "none defined"
     if pm is not None and pm not in raw_mats:
         ck.err("particles.material", f"got {_show(pm)}; expected one of the [materials] names "
-               f"({mat_list})")
-    dim = top["dimension"] if top["dimension"] in (2, 3) else 2
+               f"({_material_list(raw_mats)})")
     if dim == 2 and _absent(praw, "length"):
         ck.err("particles.length", "missing; expected a number in m > 0: the cylinder length "
                "(dimension = 2 is a monolayer of cylinders)")
@@ -877,8 +939,12 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
                 ck.err("particles.generate.file", f"got {_show(f)}: file not found (looked for "
                        f"{fp})")
             gvals["file"] = str(fp)
+    return pvals, gvals
 
-    # box
+
+def _check_box(ck: _Checker, d: dict, gvals: dict, dim: int) -> dict:
+    """[box]: its size is required where no lattice sets it (random fill, a file)."""
+    kind = gvals.get("kind")
     bvals = ck.table("box", d.get("box"), BOX_KEYS)
     fh, bh = gvals.get("fill_height"), bvals.get("height")
     if kind == "random" and fh is not None and bh is not None and fh > bh:
@@ -891,8 +957,12 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
             if _absent(d.get("box"), k):
                 ck.err(f"box.{k}", f"missing; expected a number in m > 0 (required for "
                        f"generate.kind = {kind!r})")
+    return bvals
 
-    # walls
+
+def _check_walls(ck: _Checker, d: dict, raw_mats: dict, pm, dim: int) -> tuple[dict, dict]:
+    """[walls.NAME] for the 2 dim walls of the box: (Wall by name, resolved values by name);
+    a wall's material defaults to the particles' (pm)."""
     names = wall_names(dim)
     wraw = d.get("walls", {})
     if not isinstance(wraw, dict):
@@ -913,7 +983,7 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
             wv["material"] = pm
         elif wv["material"] not in raw_mats:
             ck.err(f"{wp}.material", f"got {_show(wv['material'])}; expected one of the "
-                   f"[materials] names ({mat_list})")
+                   f"[materials] names ({_material_list(raw_mats)})")
         load = None
         if wv["mechanics"] == "piston":
             if wn != "top":
@@ -934,7 +1004,12 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
                          max_speed=wv["max_speed"], thermal=wv["thermal"],
                          temperature=wv["temperature"], on_at=wv["on_at"],
                          material=wv["material"])
+    return walls, resolved_walls
 
+
+def _check_contact(ck: _Checker, d: dict, dim: int) -> dict:
+    """[contact]: each law is a row of its registry (tpd_taichi.models), which says in which
+    dimensions it applies (and why not in the others) and which parameters it alone uses."""
     craw = d.get("contact")
     cvals = ck.table("contact", craw, CONTACT_KEYS)
     for key, table in models.CONTACT_FAMILIES.items():
@@ -945,12 +1020,11 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
     for key, table in models.CONTACT_FAMILIES.items():
         for param, msg in models.param_errors(key, table, cvals.get(key), given):
             ck.err(f"contact.{param}", msg)
-    prvals = ck.table("precision", d.get("precision"), PRECISION_KEYS)
-    nvals = ck.table("neighbors", d.get("neighbors"), NEIGHBOR_KEYS)
-    tvals = ck.table("time", d.get("time"), TIME_KEYS)
-    ovals = ck.table("output", d.get("output"), OUTPUT_KEYS)
+    return cvals
 
-    # sweep (used by `tpd sweep`): {"seeds": n, "set": {"dotted.key": [values]}}
+
+def _check_sweep(ck: _Checker, d: dict) -> dict:
+    """[sweep] (used by `tpd sweep`): {"seeds": n, "set": {"dotted.key": [values]}}."""
     sweep = d.get("sweep", {})
     if not isinstance(sweep, dict):
         ck.err("sweep", f"expected a table with 'set' and 'seeds', got {_show(sweep)}")
@@ -973,9 +1047,13 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
             ck.err(kp, f"got {_show(v)}; expected a non-empty list of values")
         elif not all(isinstance(x, (str, int, float, bool)) for x in v):
             ck.err(kp, f"got {_show(v)}; expected a list of numbers, strings or booleans")
+    return sweep
 
-    # stages: only a frozen heat stage chooses its integrator (a coupled one runs the
-    # registry's coupled scheme)
+
+def _check_stages(ck: _Checker, d: dict, walls: dict) -> tuple[list, list]:
+    """[[stages]]: (Stage of each complete entry, resolved values of every entry). Only a
+    frozen heat stage chooses its integrator: a coupled one runs the registry's coupled
+    scheme (tpd_taichi.models.HEAT_INTEGRATORS)."""
     coupled = tuple(w for w, r in models.HEAT_INTEGRATORS.items() if r.coupled)
     sraw = d.get("stages")
     stages = []
@@ -1017,34 +1095,7 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
         resolved_stages.append(sv)
         if sv["kind"] is not None:
             stages.append(Stage(**sv))
-
-    if ck.problems:
-        raise SceneError(ck.problems)
-
-    resolved = dict(top)
-    resolved["materials"] = resolved_mats
-    resolved["particles"] = {**pvals, "generate": gvals}
-    resolved["box"] = bvals
-    resolved["walls"] = resolved_walls
-    resolved["contact"] = cvals
-    resolved["neighbors"] = nvals
-    resolved["time"] = tvals
-    resolved["precision"] = prvals
-    resolved["stages"] = resolved_stages
-    resolved["output"] = ovals
-    if sweep:
-        resolved["sweep"] = sweep
-    return Scene(name=top["name"], dimension=top["dimension"], seed=top["seed"],
-                 gravity=top["gravity"], materials=materials,
-                 particles=Particles(material=pm, length=pvals["length"],
-                                     radius=pvals["radius"],
-                                     radius_spread=pvals["radius_spread"],
-                                     initial_temperature=pvals["initial_temperature"],
-                                     generate=Generate(**gvals)),
-                 box=bvals, walls=walls, contact=cvals, neighbors=nvals, time=tvals,
-                 precision=prvals,
-                 stages=tuple(stages), output=ovals, source=source, resolved=resolved,
-                 sweep=sweep)
+    return stages, resolved_stages
 
 
 # --------------------------------------------------------------------------------------------
