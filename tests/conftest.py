@@ -122,6 +122,25 @@ def hertz_F(delta, R, E):
     return 4.0 / 3.0 * E * math.sqrt(R) * delta ** 1.5
 
 
+def johnson_line_force(delta, r1, r2, r_star, e_eff, length=L0):
+    """Line contact of parallel cylinders (Johnson 1985, sec. 5.6): F (N) solving delta =
+    s (ln(4R1/b) + ln(4R2/b) - 1), s = F/(pi E* L), b = sqrt(4 R* s); a wall: r2 = r_star = r1."""
+    from scipy.optimize import brentq
+
+    def g(s):
+        b = math.sqrt(4.0 * r_star * s)
+        return s * (math.log(4 * r1 / b) + math.log(4 * r2 / b) - 1.0) - delta
+    s = brentq(g, 1e-30, 1e-3 * r_star, xtol=1e-30, rtol=1e-15)
+    return math.pi * e_eff * length * s
+
+
+def line_H(F, r1, r2, r_star, e_eff, k=SS304["conductivity"], length=L0):
+    """Conductance (W/K) of a line contact carrying F (N): pi k L / (ln(4R1/b) + ln(4R2/b)),
+    b = sqrt(4 F R* / (pi E* L)) (../shared/physics.md sec. 3)."""
+    b = math.sqrt(4.0 * F * r_star / (math.pi * e_eff * length))
+    return math.pi * k * length / (math.log(4 * r1 / b) + math.log(4 * r2 / b))
+
+
 def harmonic_k(k1, k2):
     return 2.0 * k1 * k2 / (k1 + k2)
 

@@ -239,10 +239,11 @@ def reference_markdown() -> str:
             lines.append(f"| `{r.word}` | {dims} | {params(r)} |{biot} {r.doc}. |")
         lines.append("")
     lines += ["### [[stages]] integrator", "",
-              "| word | runs as | monotone | meaning |", "|---|---|---|---|"]
+              "| word | dimensions | runs as | monotone | meaning |", "|---|---|---|---|---|"]
     for r in HEAT_INTEGRATORS.values():
         how = r.runner + (f", theta = {r.theta:g}" if r.theta is not None else "") + \
             (", also coupled stages" if r.coupled else "")
-        lines.append(f"| `{r.word}` | {how} | {'yes' if r.monotone else 'no'} | {r.doc}. |")
+        lines.append(f"| `{r.word}` | {', '.join(map(str, r.dims))} | {how} | "
+                     f"{'yes' if r.monotone else 'no'} | {r.doc}. |")
     lines.append("")
     return "\n".join(lines) + "\n"

@@ -10,9 +10,9 @@ import math
 
 import numpy as np
 import pytest
-from scipy.optimize import brentq
 
-from conftest import L0, R0, SS304, e_star, hertz_F, particle_scene, simulation
+from conftest import (L0, R0, SS304, e_star, hertz_F, johnson_line_force, line_H,
+                      particle_scene, simulation)
 from tpd_taichi.scene import SceneError
 
 R = np.array([R0, R0, 1.3 * R0])
@@ -39,20 +39,6 @@ def _contacts(tmp_path, **contact):
     x = _positions(True)
     delta = R[1] + R[2] - math.hypot(*(x[2] - x[1]))  # the overlap after round-off
     return sim, sim.contacts(), sim.wall_contacts(), delta
-
-
-def johnson_line_force(delta, r1, r2, r_star, e_eff):
-    """F (N) solving delta = s (ln(4R1/b) + ln(4R2/b) - 1), s = F/(pi E* L), b = sqrt(4 R* s)."""
-    def g(s):
-        b = math.sqrt(4.0 * r_star * s)
-        return s * (math.log(4 * r1 / b) + math.log(4 * r2 / b) - 1.0) - delta
-    s = brentq(g, 1e-30, 1e-3 * r_star, xtol=1e-30, rtol=1e-15)
-    return math.pi * e_eff * L0 * s
-
-
-def line_H(F, r1, r2, r_star, e_eff, k=K_S):
-    b = math.sqrt(4.0 * F * r_star / (math.pi * e_eff * L0))
-    return math.pi * k * L0 / (math.log(4 * r1 / b) + math.log(4 * r2 / b))
 
 
 def test_line_normal_law_and_line_conductance(tmp_path):
