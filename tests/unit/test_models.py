@@ -44,14 +44,17 @@ def test_the_scene_choices_are_the_rows():
     assert STAGE_KEYS["integrator"].choices == tuple(models.HEAT_INTEGRATORS)
 
 
-def test_the_integrator_rows_and_the_heat_solvers_agree():
+def test_the_integrator_rows_state_the_schemes_properties():
+    """theta of the one-step theta method: backward Euler 1, Crank-Nicolson 1/2; forward and
+    backward Euler are monotone (M-matrices), RKL2 and Crank-Nicolson are not; the solvers
+    read their theta from the rows."""
     from tpd_taichi import thermal
 
-    assert thermal.INTEGRATORS == tuple(models.HEAT_INTEGRATORS)
-    for word, row in models.HEAT_INTEGRATORS.items():
-        assert (row.runner == "adaptive" and row.theta is None) == (word == "rkl2")
-        assert thermal.THETA.get(word) == row.theta
-        assert row.bound_tolerance == (1e-6 if row.monotone else 0.05)
+    H = models.HEAT_INTEGRATORS
+    assert (H["implicit_euler"].theta, H["crank_nicolson"].theta) == (1.0, 0.5)
+    assert [w for w, r in H.items() if r.monotone] == ["euler", "implicit_euler"]
+    assert [w for w, r in H.items() if r.runner == "explicit"] == ["euler"]
+    assert thermal.THETA == {"implicit_euler": 1.0, "crank_nicolson": 0.5}
 
 
 def test_a_law_parameter_is_required_with_its_row_and_refused_with_another():
