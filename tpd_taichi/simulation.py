@@ -40,7 +40,7 @@ from . import __version__, runtime
 from .builder import build_bed, drop, pair_overlaps, wall_overlaps
 from .contact import effective_modulus, effective_shear_modulus
 from .conduction import pair_conductivity
-from .models import CONDUCTANCE, NORMAL, TANGENTIAL, resolve
+from .models import CONDUCTANCE, HEAT_INTEGRATORS, NORMAL, TANGENTIAL, resolve
 from .scene import Scene, SceneError, wall_names
 from .timescales import rayleigh_time
 
@@ -67,11 +67,6 @@ def _warn_biot(bi: float) -> None:
                       "assumption (Vargas & McCarthy Eq. 6) is doubtful", RuntimeWarning,
                       stacklevel=5)
 
-
-# allowed excursion beyond the maximum-principle bounds, as a fraction of the temperature span:
-# round-off for the monotone schemes (euler below its limit, implicit_euler), an accuracy
-# margin for the stable but non-monotone ones (rkl2, crank_nicolson; see _check_bounds)
-BOUND_TOL_MONOTONE, BOUND_TOL_OVERSHOOT = 1e-6, 0.05
 
 # FIRE parameters (Bitzek et al. 2006, their recommended values): N_min steps downhill before
 # the step grows, f_inc, f_dec, alpha_start, f_alpha; dt_min as a fraction of dt_mech
@@ -874,12 +869,13 @@ class Simulation:
             dt = t["heat_fraction"] * limit if math.isfinite(limit) else st.duration
         else:
             dt = float(t["dt_heat"])
-            if dt > limit and not t["force"] and st.integrator == "euler":
+            if dt > limit and not t["force"] and \
+                    HEAT_INTEGRATORS[st.integrator].runner == "explicit":
                 raise SceneError([f"{self.scene.source}: time.dt_heat: got {dt:.4g} s; expected "
                                   f"<= the explicit stability limit min_i C_i / sum_j H_ij = "
                                   f"{limit:.4g} s; set time.force = true to run anyway"])
         dt = min(dt, st.duration)
-        explicit = st.integrator == "euler"
+        explicit = HEAT_INTEGRATORS[st.integrator].runner == "explicit"
         if explicit:
             plan = self._heat_plan(st, dt)
             dt = plan[1]
@@ -904,9 +900,10 @@ class Simulation:
             self._warn_biot(bi)
         self._mode = ("frozen",)
         if explicit:
-            e.network.set_bounds(*self._allowed_bounds(BOUND_TOL_MONOTONE))
+            e.network.set_bounds(*self._allowed_bounds(
+                HEAT_INTEGRATORS[st.integrator].bound_tolerance))
             return self._run_heat(st, self._advance_frozen, plan, resume)
-        if st.integrator == "exponential":
+        if HEAT_INTEGRATORS[st.integrator].runner == "exponential":
             return self._run_heat_exponential(st, resume)
         return self._run_heat_adaptive(st, dt, limit, resume)
 
@@ -1270,10 +1267,10 @@ class Simulation:
         integ = self.checks.get("heat_integrator", "euler") if self._mode == ("frozen",) \
             else "euler"
         over = max(float(np.max(T - hi, initial=0.0)), float(np.max(lo - T, initial=0.0))) / span
-        tol = BOUND_TOL_MONOTONE
-        if integ in ("rkl2", "crank_nicolson", "exponential"):  # exponential: Krylov error
+        row = HEAT_INTEGRATORS[integ]  # exponential: not monotone beyond its Krylov error
+        tol = row.bound_tolerance
+        if not row.monotone:
             self._overshoot = max(self._overshoot, over)
-            tol = BOUND_TOL_OVERSHOOT
         a, b = self._allowed_bounds(tol)
         bad = (T < a) | (T > b) | ~np.isfinite(T)
         if bad.any():
