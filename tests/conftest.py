@@ -126,6 +126,32 @@ def harmonic_k(k1, k2):
     return 2.0 * k1 * k2 / (k1 + k2)
 
 
+# ---------------------------------------------------------------- internals (this block only)
+# Tests use the public Simulation API. The few checks that need more reach the engine (or a
+# private Simulation attribute) here and nowhere else, so a change inside the engine touches
+# this block, not the tests.
 def engine_of(sim):
     """The engine behind a Simulation (only to tell whether two Simulations share one)."""
     return sim.engine
+
+
+def servo_piston(sim, damping: float) -> None:
+    """Switch the piston servo back on, with the background damping rate (1/s), for scripted
+    :meth:`Simulation.step` calls after a load stage (a stage switches both off at its end;
+    the scene has no way to keep them)."""
+    e = sim.engine
+    e.piston_on[None], e.damping[None] = 1, float(damping)
+
+
+def rkl2_steps(sim, dt: float, stages: int, n: int) -> None:
+    """n RKL2 steps of dt (s) with a chosen stage count on the network of the last frozen
+    stage, from the current temperatures (the scene chooses the stage count itself; a test
+    of stability needs to choose it)."""
+    for _ in range(n):
+        sim.engine.network.rkl2(dt, stages)
+
+
+def resume_point(sim) -> tuple[int, dict | None]:
+    """(stage index, progress inside the stage or None) a resumed Simulation starts from."""
+    meta = sim._resume
+    return meta["stage_index"], meta["progress"]

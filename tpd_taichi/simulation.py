@@ -303,7 +303,8 @@ class Simulation:
 
     def particles(self) -> dict:
         """Particle state: x (N, dim) m, v (N, dim) m/s, omega (N,) rad/s in 2-D or (N, 3) in
-        3-D, r (N,) m, m (N,) kg, T (N,) K."""
+        3-D, r (N,) m, m (N,) kg, T (N,) K. x, v and omega come in the precision they are
+        stored in (float32 with ``precision.mechanics = "f32"``, else float64); T is float64."""
         p = self.engine.pull("motion")
         return dict(x=p["x"], v=p["v"], omega=p["omega"], r=self.bed.r.copy(),
                     m=self.mass.copy(), T=self.engine.pull("heat")["T"])
@@ -369,6 +370,45 @@ class Simulation:
                     temperature=T, active=st["wall_on"].astype(bool),
                     heat_flow=e.frozen_wall_flow() if self._mode == ("frozen",) else st["wall_q"],
                     heat_energy=st["wall_energy"])
+
+    def forces(self) -> dict:
+        """Forces at the current state: f (N, dim) N, the net force on each particle (contacts,
+        walls, gravity and the background damping of the running stage, 0 between stages);
+        torque (N,) N m in 2-D, (N, 3) in 3-D; walls (2 dim, dim) N, the force each wall
+        exerts on the bed (as :meth:`walls`). Between steps of :meth:`step` these are the forces of
+        the last step; otherwise (after set_state, after a stage) they are computed now from
+        the current positions, velocities and springs, which are left unchanged."""
+        if self._mode != "coupled":
+            self._prime()
+        m = self.engine.pull("motion")
+        return dict(f=m["f"], torque=m["tau"], walls=self.engine.pull("walls")["wall_force"])
+
+    def neighbors(self) -> dict:
+        """The Verlet neighbour list as it stands: i, j (each pair once, i < j, sorted by
+        (i, j)), every pair whose gap was below the skin where the list was last built;
+        x_ref (N, dim) m, the positions at that build; skin (m), neighbors.skin times the mean
+        radius. The list is rebuilt before any particle moves more than skin / 2 from x_ref,
+        so every touching pair (:meth:`contacts`) is in it."""
+        nl = self.engine.nl
+        i, j = nl.pairs()
+        return dict(i=i, j=j, x_ref=nl.x_ref.to_numpy(), skin=float(nl.skin))
+
+    @property
+    def frozen_parallel(self) -> bool:
+        """True when a frozen heat stage runs its network as one parallel launch per pass,
+        False for serial loops; the default is True on a GPU and for beds of at least
+        ``engine.FROZEN_PARALLEL_MIN`` particles on several CPU threads. Reading it after a
+        frozen stage tells the path that stage took. Setting it applies to the network of
+        the last frozen stage and to later ones; both paths give the same temperatures up to
+        round-off."""
+        net = self.engine.network
+        return bool(net.parallel if net is not None else self.engine.frozen_parallel)
+
+    @frozen_parallel.setter
+    def frozen_parallel(self, on: bool) -> None:
+        self.engine.frozen_parallel = bool(on)
+        if self.engine.network is not None:
+            self.engine.network.parallel = bool(on)
 
     def heat_stored(self) -> float:
         """Sum of C_i T_i (J), summed exactly (math.fsum) in f64."""
