@@ -47,9 +47,6 @@ def bounces(tmp_path_factory):
     for w, (name, e, _, _) in CASES.items():
         mats[f"m_{name}"] = dict(SS304, restitution=e * e, friction=0.0)
         walls[name] = {"material": f"m_{name}"}
-    # BUG workaround: an all-insulated scene cannot be built (see test_heat_balance.py);
-    # the thermal role of a wall plays no part in a mechanics-only run.
-    walls["top"].update(thermal="fixed", temperature=300.0)
     d = particle_scene(tmp, x, r, width=W, height=H, walls=walls,
                        material=dict(SS304, restitution=1.0, friction=0.0),
                        **{"time.dt_mech": DT, "contact.tangential": "none"})
@@ -58,13 +55,14 @@ def bounces(tmp_path_factory):
     sim.set_state(v=v)
     nsteps = int(1.25 * (GAP / 0.1 + 4.0e-5) / DT)
     gaps, vel = [], []
-    pos = sim.engine.wall_pos.to_numpy()
+    pos = sim.walls()["position"]
     for k in range(nsteps):
         sim.step(1)
-        xx = sim.engine.x.to_numpy()
+        p = sim.particles()
+        xx = p["x"]
         g = np.array([xx[0, 1] - pos[2], xx[1, 0] - pos[0], pos[1] - xx[2, 0], pos[3] - xx[3, 1]])
         gaps.append(g - R0)
-        vel.append(sim.engine.v.to_numpy())
+        vel.append(p["v"])
     return dict(sim=sim, gaps=np.array(gaps), v=np.array(vel), x0=x, v0=v,
                 t=DT * np.arange(1, nsteps + 1))
 

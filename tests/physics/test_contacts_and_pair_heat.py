@@ -45,9 +45,8 @@ def pair_run(tmp_path_factory):
     sim.set_state(x=positions(True))
     out = dict(sim=sim, contacts=sim.contacts(), wall_contacts=sim.wall_contacts(),
                heat0=sim.heat_stored())
-    sim.engine.prime(sim.dt_mech, False)               # forces at the set positions
-    out["wall_force"] = sim.walls()["force"].copy()
-    out["particle_force"] = sim.engine.f.to_numpy().copy()
+    out["forces"] = sim.forces()                       # forces at the set positions
+    out["wall_force"], out["particle_force"] = sim.walls()["force"], out["forces"]["f"]
     sim.run_stage("heat")
     out.update(T=sim.particles()["T"], heat1=sim.heat_stored(), walls=sim.walls(),
                time=sim.time)
@@ -102,6 +101,8 @@ def test_pair_force_in_kernel(pair_run):
     F = pair_run["contacts"]["fn"][0]
     assert f[1] == pytest.approx([-F, 0.0], rel=1e-9, abs=1e-9 * F)
     assert f[2] == pytest.approx([F, 0.0], rel=1e-9, abs=1e-9 * F)
+    assert np.all(pair_run["forces"]["torque"] == 0.0)      # no sliding: no tangential force
+    assert np.array_equal(pair_run["forces"]["walls"], pair_run["wall_force"])
 
 
 def test_wall_contact_uses_mixed_modulus_and_conductivity(pair_run):
@@ -118,6 +119,7 @@ def test_wall_contact_uses_mixed_modulus_and_conductivity(pair_run):
     assert w["fn"][0] == pytest.approx(F, rel=1e-9)
     assert pair_run["wall_force"][2] == pytest.approx([0.0, F], rel=1e-9, abs=1e-9 * F)
     assert np.all(pair_run["wall_force"][[0, 1, 3]] == 0.0)
+    assert pair_run["particle_force"][0] == pytest.approx([0.0, F], rel=1e-9, abs=1e-9 * F)
     a = math.sqrt(R[0] * DELTA_W)
     assert a == pytest.approx((3 * F * R[0] / (4 * Ew)) ** (1 / 3), rel=1e-12)
     assert w["a"][0] == pytest.approx(a, rel=1e-9)

@@ -496,9 +496,10 @@ def test_polydisperse_bed_packs_and_heats(tmp_path):
     bi, bj = brute_force_pairs(p["x"], p["r"], 0.0)
     c = sim.contacts()
     assert len(bi) > len(r) and np.array_equal(c["i"], bi) and np.array_equal(c["j"], bj)
-    nl = sim.engine.nl                  # the Verlet list: all pairs within the skin where it
-    li, lj = nl.pairs()                 # was last built, and every touching pair now
-    si, sj = brute_force_pairs(nl.x_ref.to_numpy(), p["r"], sim.engine.skin)
+    nb = sim.neighbors()                # the Verlet list: all pairs within the skin where it
+    li, lj = nb["i"], nb["j"]           # was last built, and every touching pair now
+    assert nb["skin"] == pytest.approx(0.3 * r.mean(), rel=1e-12)
+    si, sj = brute_force_pairs(nb["x_ref"], p["r"], nb["skin"])
     assert np.array_equal(li, si) and np.array_equal(lj, sj)
     assert set(zip(bi.tolist(), bj.tolist())) <= set(zip(li.tolist(), lj.tolist()))
     wf = sim.walls()["force"]

@@ -23,7 +23,7 @@ DT_MECH, N_COUPLED = 3e-7, 400
 DT_HEAT, N_FROZEN = 5.0, 300
 
 
-def lattice(scale, rng=None):
+def lattice(scale):
     r = R0 * (1 + 1e-4 * np.random.default_rng(3).uniform(-1, 1, NX * NY))
     s = 2 * R0 * scale
     dy = s * math.sqrt(3) / 2
@@ -33,7 +33,6 @@ def lattice(scale, rng=None):
         x.append([2 * R0 + col * s + (row % 2) * s / 2, 0.0 + row * dy])
     x = np.array(x)
     x[:, 1] += np.where(np.arange(NX * NY) < NX, r * scale, R0 * scale)  # bottom row on the wall
-    x[NX:, 1] += 0.0
     return x, r
 
 
@@ -90,8 +89,12 @@ def test_contacts_equal_brute_force_after_motion(bed):
     bi, bj = _touching(bed)
     c = bed.contacts()
     assert np.array_equal(c["i"], bi) and np.array_equal(c["j"], bj)
-    li, lj = bed.engine.nl.pairs()                              # the Verlet list covers them
-    assert set(zip(bi.tolist(), bj.tolist())) <= set(zip(li.tolist(), lj.tolist()))
+    nb = bed.neighbors()                                        # the Verlet list covers them
+    assert set(zip(bi.tolist(), bj.tolist())) <= set(zip(nb["i"].tolist(), nb["j"].tolist()))
+    # and holds exactly the pairs within the skin (0.3 mean radii) where it was last built
+    assert nb["skin"] == pytest.approx(0.3 * p["r"].mean(), rel=1e-12)
+    si, sj = brute_force_pairs(nb["x_ref"], p["r"], nb["skin"])
+    assert np.array_equal(nb["i"], si) and np.array_equal(nb["j"], sj)
 
 
 def test_frozen_stage_heat_balance(bed):

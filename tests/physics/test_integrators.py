@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from conftest import R0, particle_scene, simulation
+from conftest import R0, particle_scene, rkl2_steps, simulation
 from tpd_taichi.scene import SceneError
 from tpd_taichi.simulation import SimulationError
 from tpd_taichi.thermal import reference_solution, rkl2_stages
@@ -41,7 +41,7 @@ def _sim(tmp_path, stage, parallel=False, **over):
     x, _ = _lattice(0.988)  # compressed: every neighbour pair and bottom particle overlaps
     sim.set_state(x=x)
     if parallel:
-        sim.engine.frozen_parallel = True
+        sim.frozen_parallel = True
     frames = []
     sim.on_frame(lambda s, f: frames.append((s.heat_time, f["T"].copy())))
     sim.run_stage("heat")
@@ -57,8 +57,8 @@ def _error(sim, frames):
 
 
 def _balance(sim):
-    T = sim.engine.T.to_numpy()
-    E = float(sim.engine.wall_energy.to_numpy().sum())
+    T = sim.particles()["T"]
+    E = float(sim.walls()["heat_energy"].sum())
     return abs(float(np.sum(sim.heat_capacity * (T - T0))) - E) / E
 
 
@@ -99,7 +99,7 @@ def test_convergence_order(tmp_path, integrator, order):
 def test_parallel_path_equals_serial(tmp_path, integrator):
     a, fa = _sim(tmp_path, {"integrator": integrator})
     b, fb = _sim(tmp_path, {"integrator": integrator}, parallel=True)
-    assert b.engine.network.parallel and not a.engine.network.parallel
+    assert b.frozen_parallel and not a.frozen_parallel   # the path each stage took
     for (_, Ta), (_, Tb) in zip(fa, fb):
         assert np.allclose(Ta, Tb, rtol=0, atol=1e-9)
 
@@ -112,7 +112,7 @@ def test_huge_steps_stay_bounded(tmp_path):
         sim, frames = _sim(tmp_path, {"integrator": integ, "dt_growth": 1.0,
                                       "duration": 1e5, "frames": 2},
                            **{"time.dt_heat": 5e4})
-        T = sim.engine.T.to_numpy()
+        T = sim.particles()["T"]
         assert sim.checks["dt_heat_over_limit"] > 5000
         assert np.all(T >= T0 - 1e-9) and np.all(T <= TW + 1e-9)
         if integ == "implicit_euler":  # 1e5 s = 230 slowest-mode times
@@ -120,12 +120,11 @@ def test_huge_steps_stay_bounded(tmp_path):
     lim = sim.checks["dt_heat_limit"]
     assert sim.checks["heat_rkl2_stages_max"] == rkl2_stages(5e4, lim)
     # the stage count is what keeps it stable: with too few stages noise blows up
-    net, rng = sim.engine.network, np.random.default_rng(1)
+    rng = np.random.default_rng(1)
     for stages, stable in ((rkl2_stages(10 * lim, lim), True), (3, False)):
-        sim.engine.T.from_numpy(TW + rng.normal(0.0, 1.0, sim.n))
-        for _ in range(30):
-            net.rkl2(10 * lim, stages)
-        dev = np.abs(sim.engine.T.to_numpy() - TW).max()
+        sim.set_state(T=TW + rng.normal(0.0, 1.0, sim.n))
+        rkl2_steps(sim, 10 * lim, stages, 30)
+        dev = np.abs(sim.particles()["T"] - TW).max()
         assert (dev < 3.0) if stable else (dev > 1e6), (stages, dev)
 
 
@@ -168,16 +167,15 @@ def test_rkl2_second_order_at_a_fixed_stage_count(tmp_path):
     the explicit limit against the exact solution (larger steps are not yet asymptotic: the
     initial jump at the wall dominates)."""
     sim, _ = _sim(tmp_path, {"integrator": "rkl2", "duration": 1e-6, "frames": 0})
-    net, lim = sim.engine.network, sim.checks["dt_heat_limit"]
+    lim = sim.checks["dt_heat_limit"]
     t_end = 80 * lim
     ref = reference_solution(sim.frozen_network, sim.heat_capacity, np.full(sim.n, T0),
                              [0, 0, 1, 0], [0, 0, TW, 0], [t_end])[0]
     errs = []
     for h in (2 * lim, 1 * lim):
-        sim.engine.T.from_numpy(np.full(sim.n, T0))
-        for _ in range(int(round(t_end / h))):
-            net.rkl2(h, 6)
-        errs.append(float(np.abs(sim.engine.T.to_numpy() - ref).max()))
+        sim.set_state(T=np.full(sim.n, T0))
+        rkl2_steps(sim, h, 6, int(round(t_end / h)))
+        errs.append(float(np.abs(sim.particles()["T"] - ref).max()))
     p = math.log2(errs[0] / errs[1])
     assert 1.7 < p < 2.5, (errs, p)
 
@@ -205,7 +203,7 @@ def test_exponential_restarts_its_space_over_a_long_stage(tmp_path):
     assert len(frames) == 50 and sim.stage_log["heat"]["krylov_windows"] >= 3
     assert _error(sim, frames) < 1e-7
     assert _balance(sim) < 1e-8
-    assert np.abs(sim.engine.T.to_numpy() - TW).max() < 1e-3 * (TW - T0)
+    assert np.abs(sim.particles()["T"] - TW).max() < 1e-3 * (TW - T0)
 
 
 def test_exponential_dt_max_adds_output_points(tmp_path):

@@ -3,7 +3,7 @@
 
 import numpy as np
 
-from conftest import make_scene, simulation
+from conftest import make_scene, servo_piston, simulation
 
 
 def test_light_load_piston_settles_without_chatter():
@@ -16,12 +16,13 @@ def test_light_load_piston_settles_without_chatter():
     sim.run_stage("pack")
     info = sim.run_stage("load")
     assert info["converged"], info["reason"]
-    e = sim.engine
-    e.piston_on[None], e.damping[None] = 1, 300.0     # keep servoing and look step by step
-    v, f = [], []
+    servo_piston(sim, 300.0)                           # keep servoing and look step by step
+    y, f = [sim.walls()["position"][3]], []
     for _ in range(8):
         sim.step(1)
-        v.append(e.v_top[None])
-        f.append(-e.wall_force.to_numpy()[3, 1])
+        w = sim.walls()
+        y.append(w["position"][3])
+        f.append(-w["force"][3, 1])
+    v = np.diff(y) / sim.dt_mech                       # the piston's speed in each step
     assert np.max(np.abs(v)) < 1e-3 * 0.02            # at rest, not +-vmax every step
     assert np.allclose(f, 5.0, rtol=1e-2)              # the force the bed feels is the target

@@ -158,11 +158,11 @@ def test_f32_mechanics_runs_and_keeps_the_heat_balance(tmp_path):
                        **{"precision.mechanics": "f32", "contact.tangential": "none"})
     sim = simulation(d)
     sim.set_state(x=_positions(True))
-    assert sim.engine.x.to_numpy().dtype == np.float32
-    assert sim.engine.T.to_numpy().dtype == np.float64
+    p = sim.particles()                              # in the precision they are stored in
+    assert p["x"].dtype == p["v"].dtype == np.float32 and p["T"].dtype == np.float64
     h0 = sim.heat_stored()
     sim.run_stage("heat")
     p = sim.particles()
     assert np.all(np.isfinite(p["x"])) and np.all(np.isfinite(p["T"]))
-    e = float(sim.engine.wall_energy.to_numpy().sum())
+    e = float(sim.walls()["heat_energy"].sum())
     assert e > 0 and sim.heat_stored() - h0 == pytest.approx(e, rel=1e-6)

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import tpd_taichi
-from conftest import ROOT, make_scene
+from conftest import ROOT, make_scene, resume_point
 
 STAGES = [
     {"kind": "pack", "max_time": 0.006, "damping": 200.0, "frames": 4, "series_every": 200},
@@ -109,9 +109,9 @@ def test_killed_run_resumes_bit_identically(reference, tmp_path, stage):
     part = tmp_path / "run.h5.part"
     assert part.exists() and not out.exists()
     sim = Simulation.resume(out)
-    meta = sim._resume
-    assert sim.scene.stages[meta["stage_index"]].name == stage
-    assert meta["progress"] is not None       # resumed inside the stage, not at its start
+    index, progress = resume_point(sim)
+    assert sim.scene.stages[index].name == stage
+    assert progress is not None               # resumed inside the stage, not at its start
     sim.run()
     got = _datasets(out)
     ref = reference["data"]

@@ -19,11 +19,10 @@ def test_priming_does_not_advance_the_tangential_spring(tmp_path):
     u = 1e-3
     sim.set_state(x=x, v=np.array([[0.0, u], [0.0, 0.0]]))
     sim.step(1)
-    nb = sim.engine.nl.nbr.to_numpy()[0]
-    k = int(np.flatnonzero(nb[: sim.engine.nl.count[0]] == 1)[0])
-    xi = sim.engine.nl.xi[0, k]
+    c = sim.contacts()
+    assert c["i"].tolist() == [0] and c["j"].tolist() == [1]
     # n from 1 to 0 is -x, t = (-n_y, n_x) = (0, -1): v_t = -u
-    assert xi == pytest.approx(-u * sim.dt_mech, rel=1e-9)
+    assert c["xi"][0] == pytest.approx(-u * sim.dt_mech, rel=1e-9)
 
 
 def test_failure_names_the_exact_step(tmp_path):
