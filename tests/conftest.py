@@ -18,6 +18,11 @@ import pytest
 import tpd_taichi
 from tpd_taichi import runtime
 
+try:  # the TOML reader the tests use: the standard library's from Python 3.11, else tomli
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10 (pyproject.toml installs tomli there)
+    import tomli as tomllib
+
 ROOT = Path(__file__).resolve().parents[1]
 
 # 304 stainless steel (the ss304 preset, written out so the tests do not depend on it)

@@ -13,7 +13,7 @@ import tomli_w
 import tpd_taichi
 from tpd_taichi.cli import main
 
-from conftest import ROOT, make_scene
+from conftest import ROOT, make_scene, tomllib
 
 SCENES = sorted((ROOT / "scenes").glob("*.toml"))
 SHIPPED = SCENES + sorted((ROOT / "tpd_taichi" / "scenes").glob("*.toml"))
@@ -23,8 +23,6 @@ BIG = 5000          # scenes with more particles than this run their smoke test 
 #   pack: 6000 steps (the bottom row lands: gaps <= 5 um fall in < 1 ms), series_every 2000
 #     -> 3 samples; frames = 3 -> 3 frames (a threshold of 1e-30 J: it cannot converge early)
 #   heat (coupled, 40 steps of dt_mech), series_every 10, frames = 4 -> 4 samples, 4 frames
-#   (coupled, not frozen: a frozen stage after a short pack trips the reduceat bug, see
-#   tests/physics/test_heat_balance.py::test_frozen_stage_with_trailing_rattler)
 #   + the initial frame
 N_PACK = 6000
 SMALL = make_scene({
@@ -69,7 +67,6 @@ def test_run_file_layout_and_status(small_run):
         assert {"frames", "scene", "series", "particles", "stages", "checks"} <= set(f)
         # the stored scene is the resolved scene, valid and equal
         text = f["scene"][()].decode() if isinstance(f["scene"][()], bytes) else f["scene"][()]
-        import tomllib
         again = tpd_taichi.Scene.from_dict(tomllib.loads(text))
         orig = tpd_taichi.load_scene(small_run["scene"])
         assert again.stages == orig.stages and again.materials == orig.materials
@@ -77,7 +74,7 @@ def test_run_file_layout_and_status(small_run):
         r = np.asarray(f["particles/r"])
         assert np.allclose(C, 8000 * math.pi * r ** 2 * 6.35e-3 * 500, rtol=1e-14, atol=0)
         st = f["stages"]
-        assert list(st) == ["heat", "pack"] or set(st) == {"pack", "heat"}
+        assert set(st) == {"pack", "heat"}
         assert int(st["pack"].attrs["steps"]) == N_PACK
         assert not st["pack"].attrs["converged"]
         assert int(st["heat"].attrs["steps"]) == 40
@@ -191,7 +188,6 @@ def test_packaged_quickstart_matches_checkout():
 
 
 def _smoke_params():
-    import tomllib
     out = []
     for p in SCENES:    # the packaged quickstart is the same file (test above)
         n = _count(tomllib.loads(p.read_text()))
@@ -362,7 +358,6 @@ def test_run_set_changes_the_run_and_frames_is_a_deprecated_alias(tmp_path, caps
                  "--frames"]) == 0
     err = capsys.readouterr().err
     assert "--frames` is deprecated" in err and "--render-frames" in err
-    import tomllib
     with h5py.File(out / "run.h5", "r") as f:
         text = f["scene"][()]
         stored = tomllib.loads(text.decode() if isinstance(text, bytes) else text)

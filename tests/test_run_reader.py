@@ -5,7 +5,6 @@ still read everywhere."""
 
 import math
 import sys
-import tomllib
 
 import h5py
 import numpy as np
@@ -15,7 +14,7 @@ import tpd_taichi
 from tpd_taichi import io
 from tpd_taichi.cli import main
 
-from conftest import ROOT, make_scene
+from conftest import ROOT, make_scene, tomllib
 
 V1 = ROOT / "tests" / "data" / "run_v1.h5"
 SI = {"m", "K", "N", "W/K", "W", "J", "kg", "J/K", "m/s", "rad/s", "s", "1"}

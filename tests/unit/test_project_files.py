@@ -6,12 +6,7 @@ import sys
 
 import pytest
 
-from conftest import ROOT
-
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib
+from conftest import ROOT, tomllib
 
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
 #: import name -> distribution name, where they differ

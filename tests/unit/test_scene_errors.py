@@ -12,7 +12,7 @@ import tpd_taichi
 from tpd_taichi import SceneError, load_scene
 from tpd_taichi.builder import build_bed
 
-from conftest import make_scene, write_particles, R0
+from conftest import make_scene, tomllib, write_particles, R0
 
 
 def _write(tmp_path: Path, d: dict, name="bad.toml") -> Path:
@@ -270,7 +270,6 @@ def test_from_dict_and_replace():
         sc.replace(**{"particles.generate.nx": 0})
     assert any("particles.generate.nx" in p for p in ei.value.problems)
     # the resolved scene round-trips through TOML
-    import tomllib
     again = tpd_taichi.Scene.from_dict(tomllib.loads(sc.to_toml()))
     assert again.resolved == sc.resolved
 
