@@ -2,7 +2,8 @@
 
 from conftest import ROOT
 
-from tpd_taichi.scene import TABLES, WALL_KEYS, MATERIAL_KEYS, STAGE_KEYS, reference_markdown
+from tpd_taichi.scene import (MATERIAL_KEYS, STAGE_KEYS, SWEEP_KEYS, TABLES, WALL_KEYS,
+                              reference_markdown)
 
 
 def test_scene_reference_is_current():
@@ -10,11 +11,31 @@ def test_scene_reference_is_current():
     assert doc == reference_markdown(), "regenerate: tpd scene-reference > docs/scene-reference.md"
 
 
+def _sections(doc: str) -> dict:
+    """{section heading: {key: unit cell}} of the document's key tables."""
+    out, rows = {}, None
+    for line in doc.splitlines():
+        if line.startswith("## "):
+            rows = out.setdefault(line[3:], {})
+        elif rows is not None and line.startswith("| `"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            rows[cells[0].strip("`")] = cells[1]
+    return out
+
+
 def test_every_key_documented_with_its_unit():
-    doc = reference_markdown()
-    for keys in list(TABLES.values()) + [WALL_KEYS, MATERIAL_KEYS, STAGE_KEYS]:
+    """Each table of the schema has its own section, which lists exactly its keys, each with
+    its own unit in its own row (a unit given to the wrong key, or a key left out, fails)."""
+    sections = _sections(reference_markdown())
+    tables = {("Top level" if t == "" else f"[{t}]"): keys for t, keys in TABLES.items()}
+    tables.update({"[materials.NAME]": MATERIAL_KEYS, "[[stages]]": STAGE_KEYS,
+                   "[sweep]": SWEEP_KEYS})
+    walls = [h for h in sections if h.startswith("[walls.")]
+    assert len(walls) == 1, walls
+    tables[walls[0]] = WALL_KEYS
+    for heading, keys in tables.items():
+        assert heading in sections, heading
+        rows = sections[heading]
+        assert list(rows) == list(keys), heading
         for name, spec in keys.items():
-            row = next((l for l in doc.splitlines() if l.startswith(f"| `{name}` |")), None)
-            assert row is not None, name
-            if spec.unit:
-                assert f"| {spec.unit} |" in doc
+            assert rows[name] == (spec.unit or ""), f"{heading} {name}: {rows[name]!r}"
