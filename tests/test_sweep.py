@@ -4,6 +4,7 @@ finished cases, pack-once beds load from their file, the slope fit is right."""
 
 import json
 import math
+import os
 import signal
 
 import numpy as np
@@ -21,6 +22,17 @@ SCENE = make_scene({
                {"kind": "load", "max_time": 0.05, "damping": 300.0},
                {"kind": "heat", "mechanics": "frozen", "duration": 3000.0, "frames": 4}]})
 SETS = {"walls.top.load_N": [5.0, 50.0]}
+KILLED = sweep.cases(SETS, 1, base_seed=SCENE["seed"])[0]["id"]   # the case whose worker dies
+_CASE_PROCESS = sweep._case_process
+
+
+def _worker_killed_at_start(scene_path, case, out_dir, opts):
+    """A case's worker process that dies by SIGKILL as case KILLED starts, as the
+    out-of-memory killer would kill it; the other cases run as usual. It runs in the spawned
+    worker, which imports it from this module (the parent's monkeypatch does not reach there)."""
+    if case["id"] == KILLED:
+        os.kill(os.getpid(), signal.SIGKILL)
+    _CASE_PROCESS(scene_path, case, out_dir, opts)
 
 
 @pytest.fixture(scope="module")
@@ -102,8 +114,9 @@ def test_killed_worker_is_reported_and_the_others_survive(scene_file, tmp_path, 
     # two cases on two workers: the first kills itself (SIGKILL, as the out-of-memory killer
     # would) while the second runs
     ids = [c["id"] for c in sweep.cases(SETS, 1, base_seed=SCENE["seed"])]
+    assert ids[0] == KILLED
     out = tmp_path / "killed"
-    monkeypatch.setenv(sweep.KILL_ENV, ids[0])
+    monkeypatch.setattr(sweep, "_case_process", _worker_killed_at_start)
     res = sweep.run_sweep(scene_file, SETS, 1, out, workers=2)
     assert [f["id"] for f in res["failed"]] == [ids[0]]
     assert res["failed"][0]["exitcode"] == -signal.SIGKILL
@@ -116,7 +129,7 @@ def test_killed_worker_is_reported_and_the_others_survive(scene_file, tmp_path, 
         assert set(r["stages"]) == {"pack", "load", "heat"} and r["wall_time"] > 0
     assert main(["sweep", str(scene_file), "--set", "walls.top.load_N=5.0,50.0",
                  "-o", str(out), "--quiet"]) == 3        # the CLI: still failed, exit code 3
-    monkeypatch.delenv(sweep.KILL_ENV)
+    monkeypatch.undo()                                       # the workers live again
     again = sweep.run_sweep(scene_file, SETS, 1, out, workers=2)   # resumes: the dead case only
     assert again["skipped"] == ids[1:] and not again["failed"]
     assert len(again["results"]) == 2 and not (out / ids[0] / "error.txt").exists()

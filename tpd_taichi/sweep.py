@@ -19,10 +19,6 @@ From the shell: ``tpd pack SCENE -o DIR``.
 
 The load exponent is the slope of log k_eff against log load, fitted by least squares with a
 Student-t confidence interval (Hertz point contacts alone give 1/3; the paper found 0.37).
-
-Test hook: if the environment variable ``TPD_TEST_KILL_CASE`` equals a case id, that case's
-worker process sends itself SIGKILL as the case starts (the sweep tests use it to check that a
-dead worker is reported and the other cases survive). Leave it unset otherwise.
 """
 
 from __future__ import annotations
@@ -36,8 +32,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-KILL_ENV = "TPD_TEST_KILL_CASE"   # test hook: the case id whose worker kills itself
 
 
 def parse_set(items: list[str]) -> dict:
@@ -121,8 +115,6 @@ def run_case(scene_path: str, case: dict, out_dir: str, robin: bool = True,
     w0 = time.perf_counter()
     folder = Path(out_dir) / case["id"]
     folder.mkdir(parents=True, exist_ok=True)
-    if os.environ.get(KILL_ENV) == case["id"]:  # test hook (module docstring)
-        os.kill(os.getpid(), getattr(signal, "SIGKILL", signal.SIGTERM))
     scene = tp.load_scene(scene_path).replace(**case["overrides"])
     run = folder / "run.h5"
     sim = tp.Simulation(scene, arch=arch, threads=threads, output=run, force=True,
