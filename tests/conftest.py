@@ -140,6 +140,12 @@ def engine_of(sim):
     return sim.engine
 
 
+def launch_parallel(sim) -> None:
+    """Run this Simulation's coupled and FIRE steps through the engine's parallel launch path
+    (one parallel kernel per step), which the engine otherwise picks only for large beds."""
+    sim.engine.parallel = True
+
+
 def servo_piston(sim, damping: float) -> None:
     """Switch the piston servo back on, with the background damping rate (1/s), for scripted
     :meth:`Simulation.step` calls after a load stage (a stage switches both off at its end;

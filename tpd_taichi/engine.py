@@ -687,20 +687,35 @@ class Engine:
             s += 1
         return s
 
-    @ti.kernel
-    def _drift_kernel(self, dt: ti.f64):
-        self.drift(dt)
+    @ti.func
+    def _status(self):
+        """The flags the host loop of a parallel run reads after each launch, returned by the
+        launch itself (a separate field read costs as much as a launch): 1 failure, 2 the
+        neighbour list needs a rebuild."""
+        out = 0
+        if self.fail[None] != 0:
+            out |= 1
+        if self.nl.rebuild[None] != 0:
+            out |= 2
+        return out
 
     @ti.kernel
-    def _interact_kick_drift(self, dt: ti.f64, heat: ti.template()):
-        # large beds: one parallel launch per step (the rebuild test runs between launches)
+    def _drift_kernel(self, dt: ti.f64) -> ti.i32:
+        self.drift(dt)
+        return self._status()
+
+    @ti.kernel
+    def _interact_kick_drift(self, dt: ti.f64, heat: ti.template()) -> ti.i32:
+        # large beds: one parallel launch per step (the rebuild runs between launches)
         self.interact(dt, heat)
         self.kick_drift(dt, heat)
+        return self._status()
 
     @ti.kernel
-    def _interact_kick(self, dt: ti.f64, heat: ti.template()):
+    def _interact_kick(self, dt: ti.f64, heat: ti.template()) -> ti.i32:
         self.interact(dt, heat)
         self.kick(dt, heat)
+        return self._status()
 
     @ti.kernel
     def _interact_kernel(self, dt: ti.f64, heat: ti.template()):
@@ -716,16 +731,15 @@ class Engine:
         if not self.parallel:
             return int(self._steps_serial(dt, nsteps, heat))
         nl = self.nl
-        self._drift_kernel(dt)
+        status = self._drift_kernel(dt)
         for k in range(nsteps):
-            if self.fail[None]:
+            if status & 1:
                 return k
-            if self.always_rebuild or nl.rebuild[None]:
-                nl._build_kernel(self.x, self.r)
-                if nl.overflow[None]:
+            if self.always_rebuild or status & 2:
+                if nl._build_kernel(self.x, self.r):
                     return k
             if k < nsteps - 1:
-                self._interact_kick_drift(dt, heat)
+                status = self._interact_kick_drift(dt, heat)
             else:
                 self._interact_kick(dt, heat)
         return nsteps
@@ -813,17 +827,19 @@ class Engine:
         return s
 
     @ti.kernel
-    def _fire_drift(self):
+    def _fire_drift(self) -> ti.i32:
         self.drift(self.fire[FIRE_DT])
+        return self._status()
 
     @ti.kernel
     def _fire_finish(self, m_piston: ti.f64, dt_max: ti.f64, dt_min: ti.f64, n_delay: ti.f64,
-                     f_inc: ti.f64, f_dec: ti.f64, alpha0: ti.f64, f_alpha: ti.f64):
+                     f_inc: ti.f64, f_dec: ti.f64, alpha0: ti.f64, f_alpha: ti.f64) -> ti.i32:
         dt = self.fire[FIRE_DT]
         self.interact(dt, False)
         self.kick(dt, False)
         self.fire[FIRE_TIME] += dt
         self._fire_mix(dt, m_piston, dt_max, dt_min, n_delay, f_inc, f_dec, alpha0, f_alpha)
+        return self._status()
 
     def fire_steps(self, nsteps: int, dt_max: float, dt_min: float, m_piston: float = 0.0,
                    n_delay: int = 5,
@@ -848,15 +864,15 @@ class Engine:
         if not self.parallel:
             return int(self._fire_steps_serial(nsteps, *args))
         nl = self.nl
+        status = int(self.fail[None] != 0)
         for k in range(nsteps):
-            if self.fail[None]:
+            if status & 1:
                 return k
-            self._fire_drift()
-            if self.always_rebuild or nl.rebuild[None]:
-                nl._build_kernel(self.x, self.r)
-                if nl.overflow[None]:
+            status = self._fire_drift()
+            if self.always_rebuild or status & 2:
+                if nl._build_kernel(self.x, self.r):
                     return k
-            self._fire_finish(*args)
+            status = self._fire_finish(*args)
         return nsteps
 
     def prime(self, dt: float, heat: bool) -> None:

@@ -180,9 +180,11 @@ class NeighborList:
         self.rebuild[None] = 0
 
     @ti.kernel
-    def _build_kernel(self, x: ti.template(), r: ti.template()):
+    def _build_kernel(self, x: ti.template(), r: ti.template()) -> ti.i32:
+        """A rebuild now; returns the overflow flag (nonzero: a list overflowed)."""
         self.rebuild[None] = 1
         self.update(x, r)
+        return self.overflow[None]
 
     def build(self, x, r) -> None:
         """Rebuild the cell list and the Verlet list now from positions x and radii r."""
