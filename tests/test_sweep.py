@@ -217,3 +217,27 @@ def test_cli_sweep_refuses_seeds_on_a_swept_seed_before_running(scene_file, tmp_
                  "-o", str(tmp_path / "o")]) == 2
     assert "'seed' is also a swept key" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.slow
+def test_sweep_of_a_weightless_sphere_crystal_gives_the_hertz_exponent(tmp_path):
+    """A sweep in 3-D through the CLI's runner: a square-layered fcc crystal of equal spheres
+    without gravity, loaded by the piston alone, carries the load with every contact force
+    proportional to it, so H = 2 k a ~ F^(1/3) at every contact and k_eff ~ load^(1/3)
+    (physics notes, sect. 5). The fitted exponent must be 1/3 to within the small geometric
+    change of the compressed crystal."""
+    d = make_scene({
+        "dimension": 3, "gravity": 0.0, "contact.tangential": "none",
+        "particles.radius_spread": 0.0,
+        "particles.generate": {"kind": "fcc", "layers": "square", "nx": 4, "ny": 4, "nz": 6,
+                               "spacing": 1.0, "jitter": 0.0},
+        "walls.top": {"mechanics": "piston", "load_N": 10.0, "max_speed": 0.02},
+        "stages": [{"kind": "load", "max_time": 0.05, "damping": 300.0},
+                   {"kind": "heat", "mechanics": "frozen", "duration": 400.0, "frames": 8}]})
+    d["particles"].pop("length")
+    p = tmp_path / "crystal.toml"
+    p.write_text(tomli_w.dumps(d))
+    res = sweep.run_sweep(p, {"walls.top.load_N": [10.0, 100.0, 1000.0]}, 1, tmp_path / "out",
+                          workers=1)
+    assert not res["failed"] and len(res["results"]) == 3
+    assert res["slope"]["slope"] == pytest.approx(1.0 / 3.0, abs=0.02)
