@@ -43,9 +43,10 @@ from .transfer import Bundle
 # than a whole serial step of a 20k bed's frozen heat pass; measured in bench/throughput.py.
 # Beds below these sizes run many steps per launch in one serial loop, larger ones one parallel
 # launch per step (coupled) or per thermal.FROZEN_UNROLL passes (frozen).
-PARALLEL_MIN = 50000          # coupled DEM: parallel wins clearly at 100k (1.5-2.1e7 vs
-                              # 1.05e7); at 20k it ranges 0.8-1.8e7 with thread wake-up jitter
-                              # against a steady 1.1-1.4e7 serial
+PARALLEL_MIN = 20000          # coupled DEM: parallel wins clearly at 100k (1.5-2.1e7 vs
+                              # 1.05e7); at 20k, since a launch returns its own flags (no field
+                              # reads between steps), 0.9-1.9e7 (median 1.3e7, 5 runs on the
+                              # shared 2-core machine) against 0.5-1.1e7 serial
 FROZEN_PARALLEL_MIN = 200000  # frozen heat: serial passes still win at 100k on 2 cores
 PARALLEL_MIN_3D = 10000       # coupled DEM of spheres (about 12 contacts, vector springs): a
                               # step of a 20k bed takes ~10 ms, so the launch cost is small;
