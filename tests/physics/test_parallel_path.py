@@ -40,7 +40,11 @@ def _same(a: dict, b: dict, dim: int = 2) -> None:
                                        err_msg=k)
 
 
-@pytest.mark.parametrize("dim", [2, 3])
+# the 3-D cases compile the parallel 3-D kernels (about a minute of CPU): slow
+DIMS = [2, pytest.param(3, marks=pytest.mark.slow)]
+
+
+@pytest.mark.parametrize("dim", DIMS)
 def test_parallel_coupled_steps_equal_serial(dim):
     sims = _pair(dim)
     rng = np.random.default_rng(3)
@@ -60,7 +64,7 @@ def test_parallel_coupled_steps_equal_serial(dim):
     _same(ca, cb, dim)
 
 
-@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("dim", DIMS)
 def test_parallel_fire_equals_serial(dim):
     d = {"stages": [{"kind": "pack", "method": "fire", "max_time": 2e-3}]}
     sims = _pair(dim, **d)
