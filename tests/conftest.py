@@ -18,6 +18,11 @@ import pytest
 import tpd_taichi
 from tpd_taichi import runtime
 
+try:  # the TOML reader the tests use: the standard library's from Python 3.11, else tomli
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10 (pyproject.toml installs tomli there)
+    import tomli as tomllib
+
 ROOT = Path(__file__).resolve().parents[1]
 
 # 304 stainless steel (the ss304 preset, written out so the tests do not depend on it)
@@ -122,10 +127,61 @@ def hertz_F(delta, R, E):
     return 4.0 / 3.0 * E * math.sqrt(R) * delta ** 1.5
 
 
+def johnson_line_force(delta, r1, r2, r_star, e_eff, length=L0):
+    """Line contact of parallel cylinders (Johnson 1985, sec. 5.6): F (N) solving delta =
+    s (ln(4R1/b) + ln(4R2/b) - 1), s = F/(pi E* L), b = sqrt(4 R* s); a wall: r2 = r_star = r1."""
+    from scipy.optimize import brentq
+
+    def g(s):
+        b = math.sqrt(4.0 * r_star * s)
+        return s * (math.log(4 * r1 / b) + math.log(4 * r2 / b) - 1.0) - delta
+    s = brentq(g, 1e-30, 1e-3 * r_star, xtol=1e-30, rtol=1e-15)
+    return math.pi * e_eff * length * s
+
+
+def line_H(F, r1, r2, r_star, e_eff, k=SS304["conductivity"], length=L0):
+    """Conductance (W/K) of a line contact carrying F (N): pi k L / (ln(4R1/b) + ln(4R2/b)),
+    b = sqrt(4 F R* / (pi E* L)) (../shared/physics.md sec. 3)."""
+    b = math.sqrt(4.0 * F * r_star / (math.pi * e_eff * length))
+    return math.pi * k * length / (math.log(4 * r1 / b) + math.log(4 * r2 / b))
+
+
 def harmonic_k(k1, k2):
     return 2.0 * k1 * k2 / (k1 + k2)
 
 
+# ---------------------------------------------------------------- internals (this block only)
+# Tests use the public Simulation API. The few checks that need more reach the engine (or a
+# private Simulation attribute) here and nowhere else, so a change inside the engine touches
+# this block, not the tests.
 def engine_of(sim):
     """The engine behind a Simulation (only to tell whether two Simulations share one)."""
     return sim.engine
+
+
+def launch_parallel(sim) -> None:
+    """Run this Simulation's coupled and FIRE steps through the engine's parallel launch path
+    (one parallel kernel per step), which the engine otherwise picks only for large beds."""
+    sim.engine.parallel = True
+
+
+def servo_piston(sim, damping: float) -> None:
+    """Switch the piston servo back on, with the background damping rate (1/s), for scripted
+    :meth:`Simulation.step` calls after a load stage (a stage switches both off at its end;
+    the scene has no way to keep them)."""
+    e = sim.engine
+    e.piston_on[None], e.damping[None] = 1, float(damping)
+
+
+def rkl2_steps(sim, dt: float, stages: int, n: int) -> None:
+    """n RKL2 steps of dt (s) with a chosen stage count on the network of the last frozen
+    stage, from the current temperatures (the scene chooses the stage count itself; a test
+    of stability needs to choose it)."""
+    for _ in range(n):
+        sim.engine.network.rkl2(dt, stages)
+
+
+def resume_point(sim) -> tuple[int, dict | None]:
+    """(stage index, progress inside the stage or None) a resumed Simulation starts from."""
+    meta = sim._resume
+    return meta["stage_index"], meta["progress"]

@@ -4,6 +4,7 @@ finished cases, pack-once beds load from their file, the slope fit is right."""
 
 import json
 import math
+import os
 import signal
 
 import numpy as np
@@ -21,6 +22,17 @@ SCENE = make_scene({
                {"kind": "load", "max_time": 0.05, "damping": 300.0},
                {"kind": "heat", "mechanics": "frozen", "duration": 3000.0, "frames": 4}]})
 SETS = {"walls.top.load_N": [5.0, 50.0]}
+KILLED = sweep.cases(SETS, 1, base_seed=SCENE["seed"])[0]["id"]   # the case whose worker dies
+_CASE_PROCESS = sweep._case_process
+
+
+def _worker_killed_at_start(scene_path, case, out_dir, opts):
+    """A case's worker process that dies by SIGKILL as case KILLED starts, as the
+    out-of-memory killer would kill it; the other cases run as usual. It runs in the spawned
+    worker, which imports it from this module (the parent's monkeypatch does not reach there)."""
+    if case["id"] == KILLED:
+        os.kill(os.getpid(), signal.SIGKILL)
+    _CASE_PROCESS(scene_path, case, out_dir, opts)
 
 
 @pytest.fixture(scope="module")
@@ -102,8 +114,9 @@ def test_killed_worker_is_reported_and_the_others_survive(scene_file, tmp_path, 
     # two cases on two workers: the first kills itself (SIGKILL, as the out-of-memory killer
     # would) while the second runs
     ids = [c["id"] for c in sweep.cases(SETS, 1, base_seed=SCENE["seed"])]
+    assert ids[0] == KILLED
     out = tmp_path / "killed"
-    monkeypatch.setenv(sweep.KILL_ENV, ids[0])
+    monkeypatch.setattr(sweep, "_case_process", _worker_killed_at_start)
     res = sweep.run_sweep(scene_file, SETS, 1, out, workers=2)
     assert [f["id"] for f in res["failed"]] == [ids[0]]
     assert res["failed"][0]["exitcode"] == -signal.SIGKILL
@@ -116,7 +129,7 @@ def test_killed_worker_is_reported_and_the_others_survive(scene_file, tmp_path, 
         assert set(r["stages"]) == {"pack", "load", "heat"} and r["wall_time"] > 0
     assert main(["sweep", str(scene_file), "--set", "walls.top.load_N=5.0,50.0",
                  "-o", str(out), "--quiet"]) == 3        # the CLI: still failed, exit code 3
-    monkeypatch.delenv(sweep.KILL_ENV)
+    monkeypatch.undo()                                       # the workers live again
     again = sweep.run_sweep(scene_file, SETS, 1, out, workers=2)   # resumes: the dead case only
     assert again["skipped"] == ids[1:] and not again["failed"]
     assert len(again["results"]) == 2 and not (out / ids[0] / "error.txt").exists()
@@ -204,3 +217,27 @@ def test_cli_sweep_refuses_seeds_on_a_swept_seed_before_running(scene_file, tmp_
                  "-o", str(tmp_path / "o")]) == 2
     assert "'seed' is also a swept key" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.slow
+def test_sweep_of_a_weightless_sphere_crystal_gives_the_hertz_exponent(tmp_path):
+    """A sweep in 3-D through the CLI's runner: a square-layered fcc crystal of equal spheres
+    without gravity, loaded by the piston alone, carries the load with every contact force
+    proportional to it, so H = 2 k a ~ F^(1/3) at every contact and k_eff ~ load^(1/3)
+    (physics notes, sect. 5). The fitted exponent must be 1/3 to within the small geometric
+    change of the compressed crystal."""
+    d = make_scene({
+        "dimension": 3, "gravity": 0.0, "contact.tangential": "none",
+        "particles.radius_spread": 0.0,
+        "particles.generate": {"kind": "fcc", "layers": "square", "nx": 4, "ny": 4, "nz": 6,
+                               "spacing": 1.0, "jitter": 0.0},
+        "walls.top": {"mechanics": "piston", "load_N": 10.0, "max_speed": 0.02},
+        "stages": [{"kind": "load", "max_time": 0.05, "damping": 300.0},
+                   {"kind": "heat", "mechanics": "frozen", "duration": 400.0, "frames": 8}]})
+    d["particles"].pop("length")
+    p = tmp_path / "crystal.toml"
+    p.write_text(tomli_w.dumps(d))
+    res = sweep.run_sweep(p, {"walls.top.load_N": [10.0, 100.0, 1000.0]}, 1, tmp_path / "out",
+                          workers=1)
+    assert not res["failed"] and len(res["results"]) == 3
+    assert res["slope"]["slope"] == pytest.approx(1.0 / 3.0, abs=0.02)

@@ -31,10 +31,8 @@ Fields are f64 (SI units) throughout; temperatures and heat sums are always f64.
 import numpy as np
 import taichi as ti
 
-from .conduction import conductance_line, conductance_power, conductance_radius
-from .contact import (contact_radius_hertz, contact_radius_scaled, damping_restitution,
-                      dashpot_linear, hertz_from_radius, line_half_width, normal_line,
-                      tangential_mindlin, tangential_mindlin_3d, zero_tangent)
+from .contact import tangential_mindlin, tangential_mindlin_3d, zero_tangent
+from .models import CONDUCTANCE, NORMAL, kernel_func as law
 from .neighbors import NeighborList
 from .thermal import FrozenNetwork
 from .transfer import Bundle
@@ -43,9 +41,10 @@ from .transfer import Bundle
 # than a whole serial step of a 20k bed's frozen heat pass; measured in bench/throughput.py.
 # Beds below these sizes run many steps per launch in one serial loop, larger ones one parallel
 # launch per step (coupled) or per thermal.FROZEN_UNROLL passes (frozen).
-PARALLEL_MIN = 50000          # coupled DEM: parallel wins clearly at 100k (1.5-2.1e7 vs
-                              # 1.05e7); at 20k it ranges 0.8-1.8e7 with thread wake-up jitter
-                              # against a steady 1.1-1.4e7 serial
+PARALLEL_MIN = 20000          # coupled DEM: parallel wins clearly at 100k (1.5-2.1e7 vs
+                              # 1.05e7); at 20k, since a launch returns its own flags (no field
+                              # reads between steps), 0.9-1.9e7 (median 1.3e7, 5 runs on the
+                              # shared 2-core machine) against 0.5-1.1e7 serial
 FROZEN_PARALLEL_MIN = 200000  # frozen heat: serial passes still win at 100k on 2 cores
 PARALLEL_MIN_3D = 10000       # coupled DEM of spheres (about 12 contacts, vector springs): a
                               # step of a 20k bed takes ~10 ms, so the launch cost is small;
@@ -294,52 +293,43 @@ class Engine:
         return nrm
 
     # ------------------------------------------------------------------ contact laws
+    # The scene's laws are rows of the registries in tpd_taichi.models, resolved here at
+    # compile time (ti.static): one function per law, nothing dispatched per pair at run time.
     @ti.func
     def elastic(self, delta, a_geo, e_eff, k_geo):
         """(elastic normal force in N, stiffness dF/d delta in N/m) of the scene's normal law;
         a_geo = sqrt(R* delta) (m), k_geo = 4 (R_i + R_j) or 4 R_i for a wall (m)."""
         fe, kn = 0.0, 0.0
-        if ti.static(self.normal == "line"):
-            fe, kn = normal_line(delta, k_geo, e_eff, self.length)
-        else:
-            fe = hertz_from_radius(a_geo, delta, e_eff)
-            kn = 2.0 * e_eff * a_geo
+        fe, kn = ti.static(law(NORMAL, self.normal, "elastic"))(delta, a_geo, e_eff, k_geo,
+                                                                 self.length)
         return fe, kn
 
     @ti.func
     def dashpot(self, c, m_eff, e_eff, a_geo, kn, v_n):
         """Normal dashpot force (N) calibrated to the restitution for the scene's normal law."""
         f = 0.0
-        if ti.static(self.normal == "line"):
-            f = dashpot_linear(c, m_eff, kn, v_n)
-        else:
-            f = damping_restitution(c, m_eff, e_eff, a_geo, v_n)
+        f = ti.static(law(NORMAL, self.normal, "dashpot"))(c, m_eff, e_eff, a_geo, kn, v_n)
         return f
 
     @ti.func
     def size(self, a_geo, scale, fe, r_eff, e_real):
-        """Contact radius a (point laws) or strip half-width b (line law) in m, with the real
-        modulus."""
+        """The contact size the scene's conductance law needs (m), with the real modulus: the
+        normal law's contact radius, or the law's own (the line law's strip half-width)."""
         out = 0.0
-        if ti.static(self.normal == "line" or self.cond == "line"):
-            if ti.static(self.cond == "line"):
-                out = line_half_width(fe, r_eff, e_real, self.length)
-            else:
-                out = contact_radius_hertz(fe, r_eff, e_real)
+        if ti.static(CONDUCTANCE[self.cond].size != ""):
+            out = ti.static(law(CONDUCTANCE, self.cond, "size"))(a_geo, scale, fe, r_eff,
+                                                                 e_real, self.length)
         else:
-            out = contact_radius_scaled(a_geo, scale)
+            out = ti.static(law(NORMAL, self.normal, "radius"))(a_geo, scale, fe, r_eff,
+                                                                e_real, self.length)
         return out
 
     @ti.func
     def conductance(self, size, kh, fe, r_i, r_j, r_eff, e_real):
         """H (W/K) of the scene's conductance law (tpd_taichi.conduction)."""
         h = 0.0
-        if ti.static(self.cond == "radius"):
-            h = conductance_radius(size, kh)
-        elif ti.static(self.cond == "line"):
-            h = conductance_line(kh, self.length, fe, r_i, r_j, r_eff, e_real)
-        else:
-            h = conductance_power(fe, self.power_C, self.power_N)
+        h = ti.static(law(CONDUCTANCE, self.cond, "conductance"))(
+            size, kh, fe, r_i, r_j, r_eff, e_real, self.length, self.power_C, self.power_N)
         return h
 
     @ti.func
@@ -687,20 +677,35 @@ class Engine:
             s += 1
         return s
 
-    @ti.kernel
-    def _drift_kernel(self, dt: ti.f64):
-        self.drift(dt)
+    @ti.func
+    def _status(self):
+        """The flags the host loop of a parallel run reads after each launch, returned by the
+        launch itself (a separate field read costs as much as a launch): 1 failure, 2 the
+        neighbour list needs a rebuild."""
+        out = 0
+        if self.fail[None] != 0:
+            out |= 1
+        if self.nl.rebuild[None] != 0:
+            out |= 2
+        return out
 
     @ti.kernel
-    def _interact_kick_drift(self, dt: ti.f64, heat: ti.template()):
-        # large beds: one parallel launch per step (the rebuild test runs between launches)
+    def _drift_kernel(self, dt: ti.f64) -> ti.i32:
+        self.drift(dt)
+        return self._status()
+
+    @ti.kernel
+    def _interact_kick_drift(self, dt: ti.f64, heat: ti.template()) -> ti.i32:
+        # large beds: one parallel launch per step (the rebuild runs between launches)
         self.interact(dt, heat)
         self.kick_drift(dt, heat)
+        return self._status()
 
     @ti.kernel
-    def _interact_kick(self, dt: ti.f64, heat: ti.template()):
+    def _interact_kick(self, dt: ti.f64, heat: ti.template()) -> ti.i32:
         self.interact(dt, heat)
         self.kick(dt, heat)
+        return self._status()
 
     @ti.kernel
     def _interact_kernel(self, dt: ti.f64, heat: ti.template()):
@@ -716,16 +721,15 @@ class Engine:
         if not self.parallel:
             return int(self._steps_serial(dt, nsteps, heat))
         nl = self.nl
-        self._drift_kernel(dt)
+        status = self._drift_kernel(dt)
         for k in range(nsteps):
-            if self.fail[None]:
+            if status & 1:
                 return k
-            if self.always_rebuild or nl.rebuild[None]:
-                nl._build_kernel(self.x, self.r)
-                if nl.overflow[None]:
+            if self.always_rebuild or status & 2:
+                if nl._build_kernel(self.x, self.r):
                     return k
             if k < nsteps - 1:
-                self._interact_kick_drift(dt, heat)
+                status = self._interact_kick_drift(dt, heat)
             else:
                 self._interact_kick(dt, heat)
         return nsteps
@@ -813,17 +817,19 @@ class Engine:
         return s
 
     @ti.kernel
-    def _fire_drift(self):
+    def _fire_drift(self) -> ti.i32:
         self.drift(self.fire[FIRE_DT])
+        return self._status()
 
     @ti.kernel
     def _fire_finish(self, m_piston: ti.f64, dt_max: ti.f64, dt_min: ti.f64, n_delay: ti.f64,
-                     f_inc: ti.f64, f_dec: ti.f64, alpha0: ti.f64, f_alpha: ti.f64):
+                     f_inc: ti.f64, f_dec: ti.f64, alpha0: ti.f64, f_alpha: ti.f64) -> ti.i32:
         dt = self.fire[FIRE_DT]
         self.interact(dt, False)
         self.kick(dt, False)
         self.fire[FIRE_TIME] += dt
         self._fire_mix(dt, m_piston, dt_max, dt_min, n_delay, f_inc, f_dec, alpha0, f_alpha)
+        return self._status()
 
     def fire_steps(self, nsteps: int, dt_max: float, dt_min: float, m_piston: float = 0.0,
                    n_delay: int = 5,
@@ -848,15 +854,15 @@ class Engine:
         if not self.parallel:
             return int(self._fire_steps_serial(nsteps, *args))
         nl = self.nl
+        status = int(self.fail[None] != 0)
         for k in range(nsteps):
-            if self.fail[None]:
+            if status & 1:
                 return k
-            self._fire_drift()
-            if self.always_rebuild or nl.rebuild[None]:
-                nl._build_kernel(self.x, self.r)
-                if nl.overflow[None]:
+            status = self._fire_drift()
+            if self.always_rebuild or status & 2:
+                if nl._build_kernel(self.x, self.r):
                     return k
-            self._fire_finish(*args)
+            status = self._fire_finish(*args)
         return nsteps
 
     def prime(self, dt: float, heat: bool) -> None:

@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from . import models
+
 try:  # Python >= 3.11
     import tomllib
 except ModuleNotFoundError:  # pragma: no cover - Python 3.10
@@ -199,21 +201,26 @@ WALL_KEYS = {
     "material": Key("str", "wall material (a [materials] entry); default: the particles'", None),
 }
 
+def _law_params(table: dict) -> dict:
+    """The scene keys of a registry's rows (tpd_taichi.models): numbers, required only with
+    their row (checked in :func:`_check_contact`)."""
+    return {k: Key("float", p["doc"], None, p.get("unit", ""), gt=p.get("gt"), ge=p.get("ge"),
+                   le=p.get("le"))
+            for row in table.values() for k, p in row.params.items()}
+
+
 CONTACT_KEYS = {
-    "normal": Key("str", "normal law: hertz = the sphere law F = 4/3 E* sqrt(R*) delta^1.5 "
-                  "applied to the disks (as most 2-D DEM codes do); line = true line contact of "
-                  "parallel cylinders of length L (logarithmic force-approach, Johnson 1985)",
-                  "hertz", choices=("hertz", "line")),
-    "tangential": Key("str", "tangential law: Mindlin no-slip spring with a Coulomb cap, or "
-                      "frictionless", "mindlin", choices=("mindlin", "none")),
+    "normal": Key("str", models.choices_doc("normal law", models.NORMAL), "hertz",
+                  choices=tuple(models.NORMAL)),
+    "tangential": Key("str", models.choices_doc("tangential law", models.TANGENTIAL),
+                      "mindlin", choices=tuple(models.TANGENTIAL)),
     "damping": Key("str", "normal (and tangential) dashpot tuned to the restitution "
                    "coefficient", "restitution", choices=("restitution",)),
-    "conductance": Key("str", "contact conductance law (tpd_taichi.conduction): radius = 2 k a "
-                       "(the paper's smooth elastic point contact), line = pi k L / (2 ln(4R/b)) "
-                       "for cylinders in line contact, power = power_C F^power_N", "radius",
-                       choices=("radius", "line", "power")),
-    "power_C": _f("power conductance: H = power_C F^power_N", None, "W/K/N^power_N", gt=0),
-    "power_N": _f("power conductance: load exponent", None, "-", gt=0, le=3),
+    "conductance": Key("str", models.choices_doc("contact conductance law "
+                                                 "(tpd_taichi.conduction)", models.CONDUCTANCE),
+                       "radius", choices=tuple(models.CONDUCTANCE)),
+    **_law_params(models.NORMAL), **_law_params(models.TANGENTIAL),
+    **_law_params(models.CONDUCTANCE),
     "softening": _f("Young's modulus used by the contact forces as a fraction of the real one "
                     "(larger mechanical steps, dt ~ softening^-1/2, larger overlaps); the "
                     "conductance is still computed from the real modulus", 1.0, "-", gt=0, le=1),
@@ -298,17 +305,10 @@ STAGE_KEYS = {
     "mechanics": Key("str", "heat: frozen = the contact network is fixed and only T is "
                      "integrated; coupled = full DEM every step", "frozen",
                      choices=("frozen", "coupled")),
-    "integrator": Key("str", "heat, frozen: time integrator of the contact network: euler = "
-                      "explicit (the paper's; constant step <= its stability limit), rkl2 = "
-                      "stabilised explicit super-time-stepping (second order, stages adapt to the "
-                      "step), implicit_euler / crank_nicolson = implicit, solved by conjugate "
-                      "gradients (any step), exponential = exact in time at every output "
-                      "(frames, switch-ons, the end, dt_max points): shift-and-invert Krylov "
-                      "for the matrix exponential on one sparse factorisation (Moret & Novati, "
-                      "BIT 44:595, 2004, doi:10.1023/B:BITN.0000046805.27551.3b); see "
-                      "docs/speed-accuracy.md", "euler",
-                      choices=("euler", "rkl2", "implicit_euler", "crank_nicolson",
-                               "exponential")),
+    "integrator": Key("str", models.choices_doc("heat, frozen: time integrator of the contact "
+                                                "network", models.HEAT_INTEGRATORS)
+                      + "; see docs/speed-accuracy.md", "euler",
+                      choices=tuple(models.HEAT_INTEGRATORS)),
     "dt_growth": _f("heat, rkl2 / implicit: each step is dt_growth times the previous one, "
                     "starting from time.dt_heat, up to dt_max (diffusion from a step slows "
                     "down, so steps can grow); 1 = constant steps", 1.2, "-", ge=1, le=10),
@@ -488,7 +488,7 @@ class Scene:
         Raises:
             SceneError: listing every problem found.
         """
-        return _build(d, source or "<dict>", base_dir or os.getcwd())
+        return _validate(d, source or "<dict>", base_dir or os.getcwd())
 
     def to_toml(self) -> str:
         """The resolved scene (defaults filled in) as TOML text."""
@@ -523,7 +523,7 @@ class Scene:
             for new, old in (("load_kg", "load_N"), ("load_N", "load_kg")):
                 if f"walls.{w}.{new}" in changes and old in d.get("walls", {}).get(w, {}):
                     d["walls"][w].pop(old)
-        return _build(d, label, os.getcwd())
+        return _validate(d, label, os.getcwd())
 
 
 _INDEXED = re.compile(r"^([A-Za-z_][A-Za-z0-9_-]*)\[(\d+)\]$")
@@ -605,7 +605,7 @@ def load_scene(path: str | os.PathLike) -> Scene:
         d = tomllib.loads(p.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise SceneError([f"{p}: not valid TOML: {e}"]) from None
-    return _build(d, str(p), str(p.parent.resolve()))
+    return _validate(d, str(p), str(p.parent.resolve()))
 
 
 def _strip_none(d):
@@ -787,15 +787,66 @@ def _expect(spec: Key) -> str:
     return kind + unit + (" " + " and ".join(bounds) if bounds else "")
 
 
-def _build(d: dict, source: str, base_dir: str) -> Scene:
+def _validate(d: dict, source: str, base_dir: str) -> Scene:
+    """Validate a parsed scene and resolve its defaults: one checker per table, in file order,
+    all sharing one list of problems, so that every problem is reported at once.
+
+    Raises:
+        SceneError: listing every problem found.
+    """
     ck = _Checker(source)
     if not isinstance(d, dict):
         raise SceneError([f"{source}: expected a table at the top level"])
     d = copy.deepcopy(d)
+    top = _check_top(ck, d, source)
+    materials, resolved_mats, raw_mats = _check_materials(ck, d)
+    dim = top["dimension"] if top["dimension"] in (2, 3) else 2
+    pvals, gvals = _check_particles(ck, d, raw_mats, dim, base_dir)
+    bvals = _check_box(ck, d, gvals, dim)
+    walls, resolved_walls = _check_walls(ck, d, raw_mats, pvals.get("material"), dim)
+    cvals = _check_contact(ck, d, dim)
+    prvals = ck.table("precision", d.get("precision"), PRECISION_KEYS)
+    nvals = ck.table("neighbors", d.get("neighbors"), NEIGHBOR_KEYS)
+    tvals = ck.table("time", d.get("time"), TIME_KEYS)
+    ovals = ck.table("output", d.get("output"), OUTPUT_KEYS)
+    sweep = _check_sweep(ck, d)
+    stages, resolved_stages = _check_stages(ck, d, walls)
+    if ck.problems:
+        raise SceneError(ck.problems)
+
+    resolved = dict(top)
+    resolved["materials"] = resolved_mats
+    resolved["particles"] = {**pvals, "generate": gvals}
+    resolved["box"] = bvals
+    resolved["walls"] = resolved_walls
+    resolved["contact"] = cvals
+    resolved["neighbors"] = nvals
+    resolved["time"] = tvals
+    resolved["precision"] = prvals
+    resolved["stages"] = resolved_stages
+    resolved["output"] = ovals
+    if sweep:
+        resolved["sweep"] = sweep
+    return Scene(name=top["name"], dimension=top["dimension"], seed=top["seed"],
+                 gravity=top["gravity"], materials=materials,
+                 particles=Particles(material=pvals["material"], length=pvals["length"],
+                                     radius=pvals["radius"],
+                                     radius_spread=pvals["radius_spread"],
+                                     initial_temperature=pvals["initial_temperature"],
+                                     generate=Generate(**gvals)),
+                 box=bvals, walls=walls, contact=cvals, neighbors=nvals, time=tvals,
+                 precision=prvals,
+                 stages=tuple(stages), output=ovals, source=source, resolved=resolved,
+                 sweep=sweep)
+
+
+def _check_top(ck: _Checker, d: dict, source: str) -> dict:
+    """The top-level keys (name, dimension, seed, gravity); the name defaults to the file
+    stem, made a plain file name."""
     subtables = ("materials", "particles", "box", "walls", "contact", "neighbors", "time",
                  "precision", "stages", "output", "sweep")
     top = ck.table("", d, TOP_KEYS, subtables)
-    if top["name"] is None and _absent(d, "name"):  # the file stem, made a plain file name
+    if top["name"] is None and _absent(d, "name"):
         stem = Path(source).stem if source != "<dict>" else "scene"
         top["name"] = "".join(c if c.isalnum() or c in "_-." else "_" for c in stem).strip(".") \
             or "scene"
@@ -803,8 +854,12 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
         ck.err("name", f"got {_show(top['name'])}; expected a plain file name (letters, digits, "
                "'_', '-' and '.'; no path separator, no '..', not empty): the run is written to "
                "<output.directory>/<name>/run.h5")
+    return top
 
-    # materials
+
+def _check_materials(ck: _Checker, d: dict) -> tuple[dict, dict, dict]:
+    """[materials.NAME] tables, presets expanded: (Material by name for the complete ones,
+    resolved values by name, the raw tables by name)."""
     materials: dict[str, Material] = {}
     raw_mats = d.get("materials")
     resolved_mats = {}
@@ -825,8 +880,17 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
         resolved_mats[mname] = vals
         if all(v is not None for v in vals.values()):
             materials[mname] = Material(name=mname, **vals)
+    return materials, resolved_mats, raw_mats
 
-    # particles
+
+def _material_list(raw_mats: dict) -> str:
+    return ", ".join(map(str, raw_mats)) or "none defined"
+
+
+def _check_particles(ck: _Checker, d: dict, raw_mats: dict, dim: int,
+                     base_dir: str) -> tuple[dict, dict]:
+    """[particles] and [particles.generate]: (particle values, generate values); a particle
+    file's path is resolved against base_dir."""
     praw = d.get("particles")
     if praw is None:
         ck.err("particles", "missing; expected a [particles] table")
@@ -834,11 +898,9 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
     graw = praw.get("generate") if isinstance(praw, dict) else None
     gvals = ck.table("particles.generate", graw, GENERATE_KEYS)
     pm = pvals.get("material")
-    mat_list = ", ".join(map(str, raw_mats)) or "none defined"
     if pm is not None and pm not in raw_mats:
         ck.err("particles.material", f"got {_show(pm)}; expected one of the [materials] names "
-               f"({mat_list})")
-    dim = top["dimension"] if top["dimension"] in (2, 3) else 2
+               f"({_material_list(raw_mats)})")
     if dim == 2 and _absent(praw, "length"):
         ck.err("particles.length", "missing; expected a number in m > 0: the cylinder length "
                "(dimension = 2 is a monolayer of cylinders)")
@@ -877,8 +939,12 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
                 ck.err("particles.generate.file", f"got {_show(f)}: file not found (looked for "
                        f"{fp})")
             gvals["file"] = str(fp)
+    return pvals, gvals
 
-    # box
+
+def _check_box(ck: _Checker, d: dict, gvals: dict, dim: int) -> dict:
+    """[box]: its size is required where no lattice sets it (random fill, a file)."""
+    kind = gvals.get("kind")
     bvals = ck.table("box", d.get("box"), BOX_KEYS)
     fh, bh = gvals.get("fill_height"), bvals.get("height")
     if kind == "random" and fh is not None and bh is not None and fh > bh:
@@ -891,8 +957,12 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
             if _absent(d.get("box"), k):
                 ck.err(f"box.{k}", f"missing; expected a number in m > 0 (required for "
                        f"generate.kind = {kind!r})")
+    return bvals
 
-    # walls
+
+def _check_walls(ck: _Checker, d: dict, raw_mats: dict, pm, dim: int) -> tuple[dict, dict]:
+    """[walls.NAME] for the 2 dim walls of the box: (Wall by name, resolved values by name);
+    a wall's material defaults to the particles' (pm)."""
     names = wall_names(dim)
     wraw = d.get("walls", {})
     if not isinstance(wraw, dict):
@@ -913,7 +983,7 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
             wv["material"] = pm
         elif wv["material"] not in raw_mats:
             ck.err(f"{wp}.material", f"got {_show(wv['material'])}; expected one of the "
-                   f"[materials] names ({mat_list})")
+                   f"[materials] names ({_material_list(raw_mats)})")
         load = None
         if wv["mechanics"] == "piston":
             if wn != "top":
@@ -934,29 +1004,27 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
                          max_speed=wv["max_speed"], thermal=wv["thermal"],
                          temperature=wv["temperature"], on_at=wv["on_at"],
                          material=wv["material"])
+    return walls, resolved_walls
 
-    cvals = ck.table("contact", d.get("contact"), CONTACT_KEYS)
-    if dim == 3:
-        for k in ("normal", "conductance"):
-            if cvals.get(k) == "line":
-                ck.err(f"contact.{k}", "got 'line': the line contact is the law of parallel "
-                       "cylinders (a 2-D monolayer); spheres touch at a point: expected "
-                       + ("'hertz'" if k == "normal" else "'radius' or 'power'")
-                       + " for dimension = 3")
-    if cvals["conductance"] == "power":
-        for k in ("power_C", "power_N"):
-            if _absent(d.get("contact"), k):
-                ck.err(f"contact.{k}", "missing; expected a number > 0 for conductance = 'power'")
-    else:
-        for k in ("power_C", "power_N"):
-            if not _absent(d.get("contact"), k):
-                ck.err(f"contact.{k}", "only used with conductance = 'power'")
-    prvals = ck.table("precision", d.get("precision"), PRECISION_KEYS)
-    nvals = ck.table("neighbors", d.get("neighbors"), NEIGHBOR_KEYS)
-    tvals = ck.table("time", d.get("time"), TIME_KEYS)
-    ovals = ck.table("output", d.get("output"), OUTPUT_KEYS)
 
-    # sweep (used by `tpd sweep`): {"seeds": n, "set": {"dotted.key": [values]}}
+def _check_contact(ck: _Checker, d: dict, dim: int) -> dict:
+    """[contact]: each law is a row of its registry (tpd_taichi.models), which says in which
+    dimensions it applies (and why not in the others) and which parameters it alone uses."""
+    craw = d.get("contact")
+    cvals = ck.table("contact", craw, CONTACT_KEYS)
+    for key, table in models.CONTACT_FAMILIES.items():
+        msg = models.dimension_error(key, table, cvals.get(key), dim)
+        if msg:
+            ck.err(f"contact.{key}", msg)
+    given = [k for k in CONTACT_KEYS if not _absent(craw, k)]
+    for key, table in models.CONTACT_FAMILIES.items():
+        for param, msg in models.param_errors(key, table, cvals.get(key), given):
+            ck.err(f"contact.{param}", msg)
+    return cvals
+
+
+def _check_sweep(ck: _Checker, d: dict) -> dict:
+    """[sweep] (used by `tpd sweep`): {"seeds": n, "set": {"dotted.key": [values]}}."""
     sweep = d.get("sweep", {})
     if not isinstance(sweep, dict):
         ck.err("sweep", f"expected a table with 'set' and 'seeds', got {_show(sweep)}")
@@ -979,8 +1047,14 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
             ck.err(kp, f"got {_show(v)}; expected a non-empty list of values")
         elif not all(isinstance(x, (str, int, float, bool)) for x in v):
             ck.err(kp, f"got {_show(v)}; expected a list of numbers, strings or booleans")
+    return sweep
 
-    # stages
+
+def _check_stages(ck: _Checker, d: dict, walls: dict) -> tuple[list, list]:
+    """[[stages]]: (Stage of each complete entry, resolved values of every entry). Only a
+    frozen heat stage chooses its integrator: a coupled one runs the registry's coupled
+    scheme (tpd_taichi.models.HEAT_INTEGRATORS)."""
+    coupled = tuple(w for w, r in models.HEAT_INTEGRATORS.items() if r.coupled)
     sraw = d.get("stages")
     stages = []
     resolved_stages = []
@@ -1001,8 +1075,8 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
         seen.add(sv["name"])
         if sv["kind"] == "heat" and _absent(s, "duration"):
             ck.err(f"{sp}.duration", "missing; expected a number in s > 0 for kind = 'heat'")
-        if sv["integrator"] not in (None, "euler") and (sv["kind"] != "heat"
-                                                       or sv["mechanics"] != "frozen"):
+        if sv["integrator"] not in (None, *coupled) and (sv["kind"] != "heat"
+                                                        or sv["mechanics"] != "frozen"):
             ck.err(f"{sp}.integrator", f"got {_show(sv['integrator'])}; only a heat stage with "
                    "mechanics = 'frozen' has a choice of integrator (coupled heat is explicit at "
                    "dt_mech)")
@@ -1021,34 +1095,7 @@ def _build(d: dict, source: str, base_dir: str) -> Scene:
         resolved_stages.append(sv)
         if sv["kind"] is not None:
             stages.append(Stage(**sv))
-
-    if ck.problems:
-        raise SceneError(ck.problems)
-
-    resolved = dict(top)
-    resolved["materials"] = resolved_mats
-    resolved["particles"] = {**pvals, "generate": gvals}
-    resolved["box"] = bvals
-    resolved["walls"] = resolved_walls
-    resolved["contact"] = cvals
-    resolved["neighbors"] = nvals
-    resolved["time"] = tvals
-    resolved["precision"] = prvals
-    resolved["stages"] = resolved_stages
-    resolved["output"] = ovals
-    if sweep:
-        resolved["sweep"] = sweep
-    return Scene(name=top["name"], dimension=top["dimension"], seed=top["seed"],
-                 gravity=top["gravity"], materials=materials,
-                 particles=Particles(material=pm, length=pvals["length"],
-                                     radius=pvals["radius"],
-                                     radius_spread=pvals["radius_spread"],
-                                     initial_temperature=pvals["initial_temperature"],
-                                     generate=Generate(**gvals)),
-                 box=bvals, walls=walls, contact=cvals, neighbors=nvals, time=tvals,
-                 precision=prvals,
-                 stages=tuple(stages), output=ovals, source=source, resolved=resolved,
-                 sweep=sweep)
+    return stages, resolved_stages
 
 
 # --------------------------------------------------------------------------------------------
@@ -1084,6 +1131,7 @@ def reference_markdown() -> str:
                 if spec.choices else ""
             lines.append(f"| `{k}` | {spec.unit or ''} | {dflt} | {spec.doc}.{choices} |")
         lines.append("")
+    lines += models.reference_markdown().splitlines()
     lines += ["## Presets", ""]
     return "\n".join(lines) + "\n" + _preset_table()
 
