@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import tpd_taichi as tp
-from conftest import ROOT
+from conftest import ROOT, tomllib
 
 
 def test_bounce_scene_rebounds_to_e_squared():
@@ -34,8 +34,6 @@ def test_horizontal_fig6_scene_recipe_loads_without_gravity(tmp_path):
     0.79 N against a 0.98 N load), every contact force scales with the load, and the bed is at
     rest at the end of the stage although its kinetic-energy criterion (which counts the spin
     of free rattlers) is not met."""
-    import tomllib
-
     import tomli_w
 
     from tpd_taichi.scene import G_STANDARD
