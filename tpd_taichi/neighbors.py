@@ -188,8 +188,8 @@ class NeighborList:
 
     def build(self, x, r) -> None:
         """Rebuild the cell list and the Verlet list now from positions x and radii r."""
-        self._build_kernel(x, r)
-        self.check_overflow()
+        if self._build_kernel(x, r):  # the launch returns the overflow flag
+            self.check_overflow()
 
     def check_overflow(self) -> None:
         """Raises OverflowError naming the particle if a list overflowed since the last check."""

@@ -47,12 +47,9 @@ DIMS = [2, pytest.param(3, marks=pytest.mark.slow)]
 @pytest.mark.parametrize("dim", DIMS)
 def test_parallel_coupled_steps_equal_serial(dim):
     sims = _pair(dim)
-    rng = np.random.default_rng(3)
+    x = sims[0].particles()["x"] * (1.0 - 3e-4)   # every lattice neighbour overlaps a little
+    v = np.random.default_rng(3).normal(0.0, 0.05, x.shape)
     for sim in sims:
-        x = sim.particles()["x"]
-        x = x * (1.0 - 3e-4)           # every lattice neighbour overlaps a little
-        v = rng.normal(0.0, 0.05, x.shape)
-        rng = np.random.default_rng(3)
         sim.set_state(x=x, v=v, T=np.linspace(300.0, 360.0, sim.n))
         sim.step(400, heat=True)       # the bed springs apart, collides and conducts
     a, b = (s.particles() for s in sims)
