@@ -258,6 +258,23 @@ def hertz_force(delta: float, r_eff: float, e_eff: float) -> float:
     return 4.0 / 3.0 * e_eff * math.sqrt(r_eff) * max(delta, 0.0) ** 1.5
 
 
+def hertz_overlap(force: float, r_eff: float, e_eff: float, k_geo: float,
+                  length: float) -> float:
+    """The overlap (m) at which the Hertz elastic force is force (N): the inverse of
+    :func:`hertz_force`, delta = (3 F / (4 E* sqrt(R*)))^(2/3); R* (m), E* (Pa). k_geo and
+    length are the line law's arguments (unused here: every normal law takes the same)."""
+    return (0.75 * max(force, 0.0) / (e_eff * math.sqrt(r_eff))) ** (2.0 / 3.0)
+
+
+def line_overlap(force: float, r_eff: float, e_eff: float, k_geo: float,
+                 length: float) -> float:
+    """The approach (m) at which the line contact of :func:`normal_line` carries force (N):
+    delta = s (ln(K/s) - 1), s = F / (pi E* L) (Johnson 1985, sec. 5.6; valid for s << K);
+    E* (Pa), K = 4 (R_i + R_j) or 4 R_i (m), L (m). r_eff is unused."""
+    s = max(force, 0.0) / (math.pi * e_eff * length)
+    return s * (math.log(k_geo / s) - 1.0) if s > 0 else 0.0
+
+
 def _restitution_of(c: np.ndarray, h: float = 2e-3) -> np.ndarray:
     """Restitution of the dimensionless contact s'' = -s^1.5 - c s^(1/4) s' (force >= 0).
 

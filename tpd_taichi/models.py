@@ -65,12 +65,15 @@ class Model:
 @dataclass(frozen=True)
 class NormalLaw(Model):
     """A normal contact law: kernel functions elastic, dashpot, radius; host damping
-    calibration ``damping(e) -> c`` for the pair restitution e."""
+    calibration ``damping(e) -> c`` for the pair restitution e; host inverse ``overlap(F,
+    r_eff, e_eff, k_geo, length) -> delta`` (m), the overlap at which the elastic force is F
+    (the piston servo's approach speed is set from it)."""
 
     elastic: str = ""
     dashpot: str = ""
     radius: str = ""
     damping: str = ""
+    overlap: str = ""
 
 
 @dataclass(frozen=True)
@@ -125,11 +128,13 @@ NORMAL: dict[str, NormalLaw] = _table(
     NormalLaw("hertz", "the sphere law F = 4/3 E* sqrt(R*) delta^1.5 applied to the disks (as "
               "most 2-D DEM codes do) or to the spheres",
               elastic="contact:elastic_hertz", dashpot="contact:dashpot_hertz",
-              radius="contact:radius_hertz", damping="contact:damping_coefficient"),
+              radius="contact:radius_hertz", damping="contact:damping_coefficient",
+              overlap="contact:hertz_overlap"),
     NormalLaw("line", "true line contact of parallel cylinders of length L (logarithmic "
               "force-approach, Johnson 1985), a linear-spring dashpot", dims=(2,),
               refused=_POINT, elastic="contact:elastic_line", dashpot="contact:dashpot_line",
-              radius="contact:radius_line", damping="contact:linear_damping"),
+              radius="contact:radius_line", damping="contact:linear_damping",
+              overlap="contact:line_overlap"),
 )
 
 TANGENTIAL: dict[str, TangentialLaw] = _table(

@@ -192,7 +192,10 @@ WALL_KEYS = {
     "load_N": _f("piston: target force on the bed", None, "N", gt=0),
     "load_kg": _f("piston: target load as a mass (force = load_kg * 9.80665)", None, "kg", gt=0),
     "max_speed": _f("piston: largest servo speed; speed = max_speed * clip(force error / "
-                    "target, -1, 1)", 0.05, "m/s", gt=0),
+                    "target, -1, 1), also capped so that the piston travels at most a quarter "
+                    "per step of the mean overlap of its contacts, or out of contact of the "
+                    "overlap at which one contact would carry the whole load", 0.05, "m/s",
+                    gt=0),
     "thermal": Key("str", "insulated (no heat flow) or a fixed temperature passing heat through "
                    "the contact conductance", "insulated", choices=("insulated", "fixed")),
     "temperature": _f("fixed: wall temperature", None, "K", gt=0),
@@ -271,7 +274,7 @@ STAGE_KEYS = {
     "method": Key("str", "pack/load: how the static equilibrium is reached. fast = a pack first "
                   "drops the bed geometrically (see deposit), then both stages run the real "
                   "dynamics with the background damping at a larger step (step_fraction: a "
-                  "pack 1, a load 0.3 Rayleigh times); dynamic = the original route: the bed "
+                  "pack 1 Rayleigh time, a load a step set by its load); dynamic = the original route: the bed "
                   "as generated, falling at time.dt_mech; both stop when the kinetic energy "
                   "and the force balance criteria hold. fire = FIRE energy minimisation "
                   "(Bitzek et al., PRL 97, 170201, 2006): the same forces and integrator, but "
@@ -293,9 +296,11 @@ STAGE_KEYS = {
                    choices=("auto", "none", "drop")),
     "step_fraction": _f("pack/load: the mechanical step as a fraction of the Rayleigh-wave "
                         "time of the smallest particle (the stability limit); fast and "
-                        "dynamic: the stage's constant step (default fast: pack 1, load 0.3, "
-                        "or time.dt_mech when the scene gives it as a number; dynamic: "
-                        "time.dt_mech), fire: its largest step (default 1)",
+                        "dynamic: the stage's constant step (default fast: pack 1, load 0.08 "
+                        "/ (omega dt_R), 0.13 / (omega dt_R) without friction, at most 1, "
+                        "omega the frequency of the lightest particle on one contact carrying "
+                        "a column's load at the floor; or time.dt_mech when the scene gives it "
+                        "as a number; dynamic: time.dt_mech), fire: its largest step (default 1)",
                         None, "-", gt=0, le=1),
     "force_tolerance": _f("pack/load, fire: stop only when the rms net force on a particle "
                           "(gravity, contacts, walls) is below this fraction of the force a "

@@ -9,7 +9,7 @@ Stages (run in scene order):
   when |F_piston - target| / target < ``tolerance``, the force balance holds and the kinetic
   energy is below ``ke_threshold``. Later coupled stages keep the load.
 * pack and load reach rest by their ``method``: ``fast`` (default: a pack first drops the bed
-  geometrically, builder.drop; both then run at ``step_fraction`` Rayleigh times, FAST_STEP),
+  geometrically, builder.drop; both then run at a constant step, stages.stage_step_fraction),
   ``dynamic`` (the original route: the generated bed at time.dt_mech) or ``fire`` (FIRE
   minimisation, Engine.fire_steps, which also needs the rms net force below
   ``force_tolerance``; the piston is a degree of freedom instead of the servo). See
@@ -165,6 +165,8 @@ class Simulation:
             mw = sc.materials[sc.walls[wn].material]
             for a, ma in enumerate(mats):
                 self._fill(wall, (w, a), ma, mw)
+        self.pair_modulus = pair["E"]   # (materials, materials) E* of the pair forces (Pa)
+        self.wall_modulus = wall["E"]   # (walls, materials) E* of the wall contacts' forces (Pa)
         self.friction = TANGENTIAL[sc.contact["tangential"]].springs and \
             (pair["mu"].max() > 0 or wall["mu"].max() > 0)
 

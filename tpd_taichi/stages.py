@@ -35,7 +35,7 @@ from .builder import drop
 from .diagnostics import (Where, allowed_bounds, bounds_error, check_bounds, check_failure,
                           check_frozen_overlaps, contact_checks, explicit_limit, frozen_checks,
                           warn_no_contacts, warn_overshoot)
-from .models import HEAT_INTEGRATORS
+from .models import HEAT_INTEGRATORS, NORMAL, resolve
 from .recorder import series_row
 from .scene import SceneError
 
@@ -43,11 +43,36 @@ from .scene import SceneError
 # the step grows, f_inc, f_dec, alpha_start, f_alpha; dt_min as a fraction of dt_mech
 FIRE_PARAMS = dict(n_delay=5, f_inc=1.1, f_dec=0.5, alpha0=0.1, f_alpha=0.99, dt_min=0.02)
 
-# the fast route's steps (fractions of the Rayleigh time): a settling pack takes the Rayleigh
-# limit; the load stage's piston servo rings above about 0.6 on the paper bed and a single
-# light-loaded particle between the floor and the piston (test_extremes) goes unstable from
-# 0.4 on, so a load runs at 0.3 (docs/speed-accuracy.md)
-FAST_STEP = {"pack": 1.0, "load": 0.3}
+# the fast route's steps (fractions of the Rayleigh time). A settling pack takes the Rayleigh
+# limit. A load stage's stable step shrinks with the load (Hertz: contact stiffness ~ F^(1/3))
+# and with friction (the tangential spring coupled to the spin rings about 1.6 times faster
+# than the normal one), so it is LOAD_STEP_C / omega_col, at most the Rayleigh limit
+# (load_step_fraction). LOAD_STEP_C is calibrated on the quickstart bed, the stiffest shipped
+# load (450 cylinders, 3.2 N per column): with friction it converges at 0.6 Rayleigh times at
+# 10 kg and at 0.3 at 100 kg, and fails at 0.8 and 0.6; frictionless it converges at 1.0
+# (docs/speed-accuracy.md section 5)
+FAST_PACK_STEP = 1.0
+LOAD_STEP_C = {True: 0.08, False: 0.13}   # friction (tangential springs) or not
+
+
+def load_step_fraction(sim) -> float:
+    """The fast load stage's step (fraction of the Rayleigh time): LOAD_STEP_C / (omega_col
+    dt_R), at most 1. omega_col = sqrt(k / m_min) (rad/s) is the frequency of the lightest
+    particle on one pair contact of mean radius carrying F_col, the force of one column at
+    the floor ((load + the bed's weight) x (2 r_mean)^(dim-1) / the box's cross-section), k
+    the normal law's stiffness there (from its inverse, tpd_taichi.models)."""
+    top = sim.scene.walls["top"]
+    r = float(sim.bed.r.mean())
+    area = sim.bed.width if sim.dim == 2 else sim.bed.width * sim.bed.depth
+    f_col = ((top.load or 0.0) + sim.weight) * (2.0 * r) ** (sim.dim - 1) / area
+    if not f_col > 0:
+        return FAST_PACK_STEP
+    overlap = resolve(NORMAL[sim.scene.contact["normal"]].overlap)
+    e_eff = float(np.max(sim.pair_modulus))
+    length = sim.scene.particles.length or 1.0
+    d0, d1 = (overlap(f, 0.5 * r, e_eff, 8.0 * r, length) for f in (f_col, 1.01 * f_col))
+    omega = math.sqrt(0.01 * f_col / (d1 - d0) / float(sim.mass.min()))
+    return min(FAST_PACK_STEP, LOAD_STEP_C[bool(sim.friction)] / (omega * sim.dt_rayleigh))
 
 
 def stage_deposit(st) -> str:
@@ -58,13 +83,15 @@ def stage_deposit(st) -> str:
     return "none" if st.method == "dynamic" or st.kind != "pack" else "drop"
 
 
-def stage_step_fraction(st) -> float | None:
+def stage_step_fraction(st, sim) -> float | None:
     """A pack or load stage's step as a fraction of the Rayleigh time: the scene's
-    step_fraction, else fast: FAST_STEP, fire: 1 (its largest step), dynamic: None
-    (time.dt_mech)."""
+    step_fraction, else fast: pack FAST_PACK_STEP, load :func:`load_step_fraction`; fire: 1
+    (its largest step); dynamic: None (time.dt_mech)."""
     if st.step_fraction is not None:
         return st.step_fraction
-    return {"fast": FAST_STEP.get(st.kind), "fire": 1.0}.get(st.method)
+    if st.method == "fast":
+        return FAST_PACK_STEP if st.kind == "pack" else load_step_fraction(sim)
+    return 1.0 if st.method == "fire" else None
 
 
 # ---------------------------------------------------------------------- the time marks
@@ -212,8 +239,8 @@ class Mechanical(Stage):
 
     load = False
 
-    def setup(self, sim) -> None:
-        """Put the walls and the piston in place at the stage start."""
+    def setup(self, sim, dt: float) -> None:
+        """Put the walls and the piston in place at the stage start (the stage steps by dt s)."""
 
     def ke_threshold(self, sim) -> float:
         st = self.st
@@ -225,16 +252,16 @@ class Mechanical(Stage):
     def run(self, sim, resume: dict | None = None) -> dict:
         st, e = self.st, sim.engine
         top = sim.scene.walls["top"]
-        if resume is not None:  # state, forces and servo come from the checkpoint
-            sim._mode = "coupled"
-        else:
-            self.setup(sim)
         fire = st.method == "fire"
-        frac = stage_step_fraction(st)
+        frac = stage_step_fraction(st, sim)
         # a step the scene gives explicitly (time.dt_mech, not "auto") is used as given
         explicit = sim.scene.time["dt_mech"] != "auto" and st.step_fraction is None
         dt = sim.dt_mech if fire or frac is None or explicit else \
             frac * sim.dt_rayleigh
+        if resume is not None:  # state, forces and servo come from the checkpoint
+            sim._mode = "coupled"
+        else:
+            self.setup(sim, dt)
         if resume is None:
             e.damping[None] = st.damping
             sim._prime()
@@ -329,7 +356,7 @@ class Mechanical(Stage):
         e = sim.engine
         where = sim._where()
         s0, t0 = int(e.step_no[None]), float(e.fire[FIRE_TIME])
-        dt_max = stage_step_fraction(self.st) * sim.dt_rayleigh
+        dt_max = stage_step_fraction(self.st, sim) * sim.dt_rayleigh
         done = e.fire_steps(n, dt_max=dt_max, dt_min=FIRE_PARAMS["dt_min"] * sim.dt_mech,
                             m_piston=piston_mass(sim) if self.load else 0.0,
                             **{k: v for k, v in FIRE_PARAMS.items() if k != "dt_min"})
@@ -342,7 +369,7 @@ class Pack(Mechanical):
     """Settle under gravity (a fast or fire pack first drops the bed geometrically,
     builder.drop) with the top wall parked at the box top."""
 
-    def setup(self, sim) -> None:
+    def setup(self, sim, dt: float) -> None:
         e = sim.engine
         if stage_deposit(self.st) == "drop":
             x = drop(e.pull("motion")["x"], sim.bed.r, float(e.wall_pos[2 * sim.dim - 2]))
@@ -360,13 +387,13 @@ class Load(Mechanical):
 
     load = True
 
-    def setup(self, sim) -> None:
+    def setup(self, sim, dt: float) -> None:
         e, top = sim.engine, sim.scene.walls["top"]
         x, r = e.pull("motion")["x"], sim.bed.r
         e.wall_pos[sim.top] = float(np.max(x[:, -1] + r))
         e.v_top[None] = 0.0
         e.piston_target[None] = top.load
-        e.piston_vmax[None] = top.max_speed
+        e.piston_vmax[None] = piston_speed(sim, dt)
         e.piston_on[None] = 0 if self.st.method == "fire" else 1  # FIRE moves it as a dof
 
     def finish(self, sim) -> None:
@@ -408,6 +435,25 @@ def fire_restore(e, state: dict) -> None:
     for slot, key in zip(slots, FIRE_KEYS):
         f[slot] = state[key]
     e.push("flags", dict(fire=f))
+
+
+def piston_speed(sim, dt: float) -> float:
+    """The piston servo's speed cap (m/s) at the step dt (s): the scene's max_speed, and at
+    most a quarter of delta_1 per step, where delta_1 (m) is the overlap at which one contact
+    of the piston with a particle of mean radius carries the whole load (the normal law's
+    inverse, tpd_taichi.models). In contact the servo's travel per step is also capped at a
+    quarter of the mean top overlap (Engine._finish_walls); this cap covers the approach and a
+    particle that lost the piston: a kinematic wall arriving at max_speed pushes its first
+    contact far beyond the load in one step (a 1 mN load on one cylinder at 0.05 m/s:
+    35 nm per step at 0.4 Rayleigh times against a 3.2 nm Hertz overlap) and the servo then
+    chases the particle it kicked away."""
+    top = sim.scene.walls["top"]
+    law = NORMAL[sim.scene.contact["normal"]]
+    r = float(sim.bed.r.mean())
+    e_eff = float(np.max(sim.wall_modulus[sim.top]))  # the stiffest material: the least overlap
+    length = sim.scene.particles.length or 1.0
+    delta_1 = resolve(law.overlap)(top.load, r, e_eff, 4.0 * r, length)
+    return min(top.max_speed, 0.25 * delta_1 / dt)
 
 
 def piston_mass(sim) -> float:
@@ -476,7 +522,7 @@ class HeatCoupled(Heat):
         if top.mechanics == "piston" and "load" in [sim.stage_log.get(n, {}).get("kind")
                                                     for n in sim.stage_log]:
             e.piston_target[None] = top.load  # keep the load while heating
-            e.piston_vmax[None] = top.max_speed
+            e.piston_vmax[None] = piston_speed(sim, sim.dt_mech)
             e.piston_on[None] = 1
         sim._prime()
         warn_no_contacts(self.st, *(len(lst["i"]) for lst in sim._contact_lists()))

@@ -298,14 +298,40 @@ def test_light_piston_load_matches_hertz(light_piston):
     assert w["a"] == pytest.approx(hertz_radius(F_LIGHT, R0, e_pair()), rel=1e-3)
 
 
-def test_light_piston_load_converges_with_the_default_speed(tmp_path):
-    sim = _pressed_particle(tmp_path, 0.05, [{"kind": "load", "max_time": 0.002,
-                                              "damping": 200.0, "ke_threshold": 1e-20}])
+@pytest.mark.parametrize("step_fraction", [None, 0.4, 1.0])
+def test_light_piston_load_converges_with_the_default_speed(tmp_path, step_fraction):
+    """At 0.05 m/s the piston would travel 35 nm per step at 0.4 Rayleigh times against the
+    3.2 nm Hertz overlap of the load: its approach is capped at a quarter of that overlap per
+    step, so it converges at any step up to the Rayleigh limit (before the cap: not from 0.4
+    on, the particle kicked off the floor and chased by the servo)."""
+    stage = {"kind": "load", "max_time": 0.002, "damping": 200.0, "ke_threshold": 1e-20}
+    if step_fraction is not None:
+        stage["step_fraction"] = step_fraction
+    sim = _pressed_particle(tmp_path, 0.05, [stage])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         info = sim.run_stage("load")
     assert all_finite(sim)
     assert info["converged"], info["reason"]
+    assert sim.wall_contacts()["fn"] == pytest.approx([F_LIGHT, F_LIGHT], rel=1e-2)
+
+
+def test_fast_load_step_shrinks_with_the_load_as_hertz_stiffness(tmp_path):
+    """The default fast load step is C / omega of one contact carrying a column's load: for
+    one particle in a box one diameter wide (the column is the particle) and no gravity,
+    omega ~ k^(1/2) ~ F^(1/6) (Hertz k = 3/2 F / delta, delta ~ F^(2/3)), so 1000 times the
+    load takes a step sqrt(10) times shorter; a light load takes the Rayleigh limit."""
+    dts = {}
+    for load in (1e-3, 10.0, 1e4):
+        d = particle_scene(tmp_path, np.array([[R0, R0]]), [R0], width=2 * R0, height=0.02,
+                           walls={"top": {"mechanics": "piston", "load_N": load}},
+                           stages=[{"kind": "load", "max_time": 1e-6}])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            dt = simulation(d).run_stage("load")["dt"]
+        dts[load] = dt / rayleigh(R0, SS304["youngs_modulus"])
+    assert dts[1e4] / dts[10.0] == pytest.approx(1000.0 ** (-1.0 / 6.0), rel=1e-6)
+    assert dts[10.0] < 0.9 and dts[1e-3] == pytest.approx(1.0, rel=1e-12)
 
 
 # ============================================================ Young's modulus, one particle
