@@ -296,8 +296,8 @@ STAGE_KEYS = {
                    choices=("auto", "none", "drop")),
     "step_fraction": _f("pack/load: the mechanical step as a fraction of the Rayleigh-wave "
                         "time of the smallest particle (the stability limit); fast and "
-                        "dynamic: the stage's constant step (default fast: pack 1, load 0.08 "
-                        "/ (omega dt_R), 0.13 / (omega dt_R) without friction, at most 1, "
+                        "dynamic: the stage's constant step (default fast: pack 1, load 0.10 "
+                        "/ (omega dt_R), 0.16 / (omega dt_R) without friction, at most 1, "
                         "omega the frequency of the lightest particle on one contact carrying "
                         "a column's load at the floor; or time.dt_mech when the scene gives it "
                         "as a number; dynamic: time.dt_mech), fire: its largest step (default 1)",

@@ -52,7 +52,7 @@ FIRE_PARAMS = dict(n_delay=5, f_inc=1.1, f_dec=0.5, alpha0=0.1, f_alpha=0.99, dt
 # 10 kg and at 0.3 at 100 kg, and fails at 0.8 and 0.6; frictionless it converges at 1.0
 # (docs/speed-accuracy.md section 5)
 FAST_PACK_STEP = 1.0
-LOAD_STEP_C = {True: 0.08, False: 0.13}   # friction (tangential springs) or not
+LOAD_STEP_C = {True: 0.10, False: 0.16}   # friction (tangential springs) or not
 
 
 def load_step_fraction(sim) -> float:
