@@ -9,14 +9,14 @@ README.md marks each generated block as ``<!-- readme-figures: NAME -->`` ... ``
 default the current folder) and the README command that writes it:
 
 * ``quickstart-fit``: the Dirichlet and Robin EMA fits of ``outputs/quickstart/run.h5``
-  (``tpd run --force``, about 11 s);
+  (``tpd run --force``, about 5 s);
 * ``paper-fit``: the same for ``outputs/paper_bed/run.h5``
-  (``tpd run scenes/paper_bed.toml --force``, about 8 min);
+  (``tpd run scenes/paper_bed.toml --force``, about 75 s);
 * ``paper-sweep``: k_eff at each load and the load exponents (against the piston load and
   against the mean contact force) of the pack-once sweep in
   ``outputs/paper_fig6_from_pack_sweep`` (``tpd pack scenes/paper_fig6_sweep.toml -o
   outputs/paper_fig6_pack`` then ``tpd sweep outputs/paper_fig6_pack/paper_fig6_from_pack.toml
-  --workers 1``, about 20 min).
+  --workers 1``, about 4 min).
 
 A block whose run is missing is skipped (and left as it is by ``--write``), with a note on
 stderr. Timings are not generated: they depend on the machine. ``tests/test_readme.py`` checks
