@@ -46,10 +46,15 @@ PARALLEL_MIN = 20000          # coupled DEM: parallel wins clearly at 100k (1.5-
                               # reads between steps), 0.9-1.9e7 (median 1.3e7, 5 runs on the
                               # shared 2-core machine) against 0.5-1.1e7 serial
 FROZEN_PARALLEL_MIN = 200000  # frozen heat: serial passes still win at 100k on 2 cores
-PARALLEL_MIN_3D = 10000       # coupled DEM of spheres (about 12 contacts, vector springs): a
-                              # step of a 20k bed takes ~10 ms, so the launch cost is small;
-                              # 20k frictional spheres: 3.2e6 particle-steps/s on 2 threads
-                              # against 2.4e6 serial (bench/vs_lammps.py bed)
+# coupled DEM of spheres: serial whatever the size, until the parallel 3-D path is understood.
+# It is faster (20k frictional spheres: 4.7e6 particle-steps/s on 2 threads against about 2.5e6
+# serial, bench/vs_lammps.py bed) but not deterministic from run to run on the poured
+# packed_bed_3d (velocities differ by 2e-13 m/s after 5 000 pack steps, none after 4 000; the
+# 2-D paper bed's parallel runs equal the serial ones bit for bit), and three of three parallel
+# pours of that bed stopped with an overlap beyond contact.max_overlap at 0.10-0.14 s of
+# packing (steps of 1.0 and 0.6 Rayleigh times) where the serial ones ran on (205 000 steps).
+# Engine.parallel = True still selects it (tests/physics/test_parallel_path.py, bench/).
+PARALLEL_MIN_3D = 2 ** 62
 
 # FIRE state slots (Engine.fire): step (s), mixing alpha, steps since P <= 0, stage time (s)
 # summed over the steps, restarts (P <= 0), power P (W) of the last step
