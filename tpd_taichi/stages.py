@@ -67,12 +67,21 @@ def load_step_fraction(sim) -> float:
     f_col = ((top.load or 0.0) + sim.weight) * (2.0 * r) ** (sim.dim - 1) / area
     if not f_col > 0:
         return FAST_PACK_STEP
-    overlap = resolve(NORMAL[sim.scene.contact["normal"]].overlap)
-    e_eff = float(np.max(sim.pair_modulus))
-    length = sim.scene.particles.length or 1.0
-    d0, d1 = (overlap(f, 0.5 * r, e_eff, 8.0 * r, length) for f in (f_col, 1.01 * f_col))
+    d0, d1 = (one_contact_overlap(sim, f, wall=False) for f in (f_col, 1.01 * f_col))
     omega = math.sqrt(0.01 * f_col / (d1 - d0) / float(sim.mass.min()))
     return min(FAST_PACK_STEP, LOAD_STEP_C[bool(sim.friction)] / (omega * sim.dt_rayleigh))
+
+
+def one_contact_overlap(sim, force: float, wall: bool) -> float:
+    """The overlap (m) at which one contact of a particle of mean radius carries force (N),
+    by the inverse of the scene's normal law (tpd_taichi.models.NORMAL): against the top wall
+    (R* = r, K = 4 r, the wall's E*) or against a particle like it (R* = r / 2, K = 8 r, the
+    pair E*); with several materials the stiffest modulus, which gives the least overlap."""
+    r = float(sim.bed.r.mean())
+    e_eff = float(np.max(sim.wall_modulus[sim.top] if wall else sim.pair_modulus))
+    r_eff, k_geo = (r, 4.0 * r) if wall else (0.5 * r, 8.0 * r)
+    overlap = resolve(NORMAL[sim.scene.contact["normal"]].overlap)
+    return overlap(force, r_eff, e_eff, k_geo, sim.scene.particles.length or 1.0)
 
 
 def stage_deposit(st) -> str:
@@ -258,17 +267,16 @@ class Mechanical(Stage):
         explicit = sim.scene.time["dt_mech"] != "auto" and st.step_fraction is None
         dt = sim.dt_mech if fire or frac is None or explicit else \
             frac * sim.dt_rayleigh
-        if resume is not None:  # state, forces and servo come from the checkpoint
-            sim._mode = "coupled"
-        else:
-            self.setup(sim, dt)
         if resume is None:
+            self.setup(sim, dt)
             e.damping[None] = st.damping
             sim._prime()
             if fire:
                 fire_start(e, sim.dt_mech)
-        elif fire:
-            fire_restore(e, resume["fire"])
+        else:  # state, forces and servo come from the checkpoint
+            sim._mode = "coupled"
+            if fire:
+                fire_restore(e, resume["fire"])
         thr = self.ke_threshold(sim)
         max_steps = int(math.ceil(st.max_time / dt))
         if sim.max_steps is not None:
@@ -448,12 +456,7 @@ def piston_speed(sim, dt: float) -> float:
     35 nm per step at 0.4 Rayleigh times against a 3.2 nm Hertz overlap) and the servo then
     chases the particle it kicked away."""
     top = sim.scene.walls["top"]
-    law = NORMAL[sim.scene.contact["normal"]]
-    r = float(sim.bed.r.mean())
-    e_eff = float(np.max(sim.wall_modulus[sim.top]))  # the stiffest material: the least overlap
-    length = sim.scene.particles.length or 1.0
-    delta_1 = resolve(law.overlap)(top.load, r, e_eff, 4.0 * r, length)
-    return min(top.max_speed, 0.25 * delta_1 / dt)
+    return min(top.max_speed, 0.25 * one_contact_overlap(sim, top.load, wall=True) / dt)
 
 
 def piston_mass(sim) -> float:
