@@ -93,8 +93,14 @@ class NeighborList:
 
     @ti.func
     def _prefix(self):
+        # A scan: each cell reads the start its predecessor just wrote, so the loop must run
+        # serially. Being inside the branch is not enough: in _build_kernel the flag is set
+        # one statement earlier, Taichi folds the branch away and the loop became a parallel
+        # top-level loop (a second thread started half-way through the cells from the start
+        # left by the previous build, and the cells just below the middle lost particles).
         if self.rebuild[None]:
-            for c in range(self.ncell):  # serial: inside a branch
+            ti.loop_config(serialize=True)
+            for c in range(self.ncell):
                 self.cell_start[c + 1] = self.cell_start[c] + self.cell_count[c]
 
     @ti.func

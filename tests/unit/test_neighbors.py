@@ -188,3 +188,36 @@ def test_find_pairs_equals_brute_force_3d():
     i, j = find_pairs(x, r, SKIN)
     bi, bj = brute_force_pairs(x, r, SKIN)
     assert len(bi) > 20 and np.array_equal(i, bi) and np.array_equal(j, bj)
+
+
+# ------------------------------------------------------------------ rebuilds on a large grid
+@pytest.mark.parametrize("dim", [2, 3])
+def test_rebuilds_on_a_large_grid_equal_the_reference(dim):
+    """Lists rebuilt back to back while the particles move between the halves of a grid large
+    enough that Taichi splits the loops over cells between threads: each rebuild starts from
+    the previous build's cell offsets, and the scan over cells must not read them. It did on
+    two threads (the scan ran as a parallel loop; the cells just below the middle of the grid
+    lost particles in 5-40 % of such rebuilds, the race behind the 3-D parallel pour's
+    blow-ups). The neighbour counts are checked afterwards against the sweep-and-prune
+    reference (tested against brute force above): a pause between rebuilds hides the race."""
+    rng = np.random.default_rng(5)
+    r0, skin = 1e-3, 0.3e-3
+    n, ext = (6000, (0.5, 0.5)) if dim == 2 else (3000, (0.08, 0.08, 0.08))
+    lst = NeighborList(n, 64, ext, 2 * r0 + skin, skin, friction=False)
+    assert lst.ncell > 30000   # split between threads (a grid of 7 000 cells was not, here)
+    x = ti.Vector.field(dim, ti.f64, n)
+    r = ti.field(ti.f64, n)
+    r.from_numpy(np.full(n, r0))
+    pos = rng.uniform(0.0, 1.0, (n, dim)) * np.array(ext)
+    built = []
+    for b in range(60):   # the bed fills the lower 70 % and the upper 70 % by turns
+        pos[:, -1] = ext[-1] * rng.uniform(0.0, 0.7, n) + (0.3 * ext[-1] if b % 2 else 0.0)
+        x.from_numpy(pos)
+        lst.build(x, r)
+        built.append((pos.copy(), lst.count.to_numpy()))
+    bad = []
+    for b, (p, count) in enumerate(built):
+        ref = np.bincount(np.concatenate(find_pairs(p, np.full(n, r0), skin)), minlength=n)
+        if not np.array_equal(count, ref):
+            bad.append((b, int(np.sum(ref - count))))
+    assert not bad, f"rebuilds that differ from the reference (build, entries missing): {bad}"
