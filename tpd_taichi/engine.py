@@ -46,15 +46,13 @@ PARALLEL_MIN = 20000          # coupled DEM: parallel wins clearly at 100k (1.5-
                               # reads between steps), 0.9-1.9e7 (median 1.3e7, 5 runs on the
                               # shared 2-core machine) against 0.5-1.1e7 serial
 FROZEN_PARALLEL_MIN = 200000  # frozen heat: serial passes still win at 100k on 2 cores
-# coupled DEM of spheres: serial whatever the size, until the parallel 3-D path is understood.
-# It is faster (20k frictional spheres: 4.7e6 particle-steps/s on 2 threads against about 2.5e6
-# serial, bench/vs_lammps.py bed) but not deterministic from run to run on the poured
-# packed_bed_3d (velocities differ by 2e-13 m/s after 5 000 pack steps, none after 4 000; the
-# 2-D paper bed's parallel runs equal the serial ones bit for bit), and three of three parallel
-# pours of that bed stopped with an overlap beyond contact.max_overlap at 0.10-0.14 s of
-# packing (steps of 1.0 and 0.6 Rayleigh times) where the serial ones ran on (205 000 steps).
-# Engine.parallel = True still selects it (tests/physics/test_parallel_path.py, bench/).
-PARALLEL_MIN_3D = 2 ** 62
+# coupled DEM of spheres: parallel from the same size (20k frictional spheres: 4.7e6
+# particle-steps/s on 2 threads against about 2.7e6 serial, bench/vs_lammps.py bed). It was
+# serial for a while: the poured packed_bed_3d differed from run to run and three of three
+# parallel pours stopped with an overlap beyond contact.max_overlap; the cause was the
+# neighbour list's scan over cells running as a parallel loop (neighbors.NeighborList._prefix),
+# fixed December 2026, after which 2-thread runs equal 1-thread runs of the same kernels.
+PARALLEL_MIN_3D = PARALLEL_MIN
 
 # FIRE state slots (Engine.fire): step (s), mixing alpha, steps since P <= 0, stage time (s)
 # summed over the steps, restarts (P <= 0), power P (W) of the last step
