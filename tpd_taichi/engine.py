@@ -534,7 +534,7 @@ class Engine:
             # 0.4 whatever the load (explicit stability needs < 2). That overlap is floored
             # at piston_dfloor (the loaded bed's top overlap, stages.piston_overlap_floor):
             # a loose particle alone under the piston keeps its overlap near zero (it gives
-            # way), and without the floor the servo crept behind it at nm/s.
+            # way), and without the floor the servo crept behind it.
             target = self.piston_target[None]
             err = (target - self.piston_fe[None]) / target
             vmax = self.piston_vmax[None]
@@ -1095,11 +1095,12 @@ class Engine:
     def pull(self, group: str) -> dict:
         """Copies of a group of fields as NumPy arrays, by name, in one launch. Groups:
         motion (x, v, f, omega, tau), heat (T, Q), walls (wall_pos, v_top, piston_on,
-        piston_target, piston_vmax, piston_dfloor, wall_force, piston_fe, piston_dsum, piston_cnt, wall_T,
-        wall_on, wall_q, wall_energy, step_no, damping), history (the Verlet list: nl_nbr,
-        nl_count, nl_x_ref, nl_rebuild, nl_builds, and with friction nl_xi, xi_w), setup (r,
-        m, inv_m, inv_I, inv_C, mat and the pair / wall tables), flags (the failure record,
-        the neighbour-list overflow, the FIRE minimiser's state)."""
+        piston_target, piston_vmax, piston_dfloor, wall_force, piston_fe, piston_dsum,
+        piston_cnt, wall_T, wall_on, wall_q, wall_energy, step_no, damping), history (the
+        Verlet list: nl_nbr, nl_count, nl_x_ref, nl_rebuild, nl_builds, and with friction
+        nl_xi, xi_w), setup (r, m, inv_m, inv_I, inv_C, mat and the pair / wall tables),
+        flags (the failure record, the neighbour-list overflow, the FIRE minimiser's
+        state)."""
         return self.io[group].pull()
 
     def push(self, group: str, arrays: dict) -> None:

@@ -465,10 +465,12 @@ def piston_overlap_floor(sim) -> float:
     the overlap at which one contact of the piston with a particle of mean radius carries
     its column's share of the load (load x (2 r_mean)^(dim-1) / the box's cross-section), the
     top overlap of the loaded bed. Below it the cap followed the mean top overlap down to a
-    loose particle's, which gives way and keeps it near zero: the piston crept behind one
-    such sphere of the poured 3-D bed at about 1e-7 m/s. With the floor the loop gain per step
-    still stays below 0.4 (K travel / target, K summed over the contacts, at most the loaded
-    bed's 1.5 target / floor for Hertz while the top overlaps are below the floor)."""
+    loose particle's, which gives way and keeps it near zero (steady state: the contact force
+    equals the drag m gamma v; for a sphere of the poured 3-D bed at damping 50 1/s that is
+    an overlap near 1e-13 m and a piston speed near 5e-8 m/s, an estimate; that bed's load
+    stage stalled at 2e-4 of the target). With the floor the loop gain per step still stays
+    below 0.4 (K travel / target, K summed over the top contacts, for Hertz at most the
+    loaded bed's 1.5 target / floor while the top overlaps are below the floor)."""
     top = sim.scene.walls["top"]
     r = float(sim.bed.r.mean())
     area = sim.bed.width if sim.dim == 2 else sim.bed.width * sim.bed.depth
