@@ -187,7 +187,6 @@ class Engine:
         self.piston_on = ti.field(ti.i32, ())       # 1: servo active
         self.piston_target = ti.field(ti.f64, ())   # target force on the bed (N)
         self.piston_vmax = ti.field(ti.f64, ())     # servo speed cap (m/s)
-        self.piston_dfloor = ti.field(ti.f64, ())   # least overlap the contact cap uses (m)
         self.wall_force = ti.Vector.field(D, ti.f64, nw)  # force of each wall on the bed (N)
         self.piston_fe = ti.field(ti.f64, ())       # elastic part of the top wall's force (N)
         self.piston_dsum = ti.field(ti.f64, ())     # sum of the top wall's overlaps (m)
@@ -214,7 +213,6 @@ class Engine:
             heat=Bundle(dict(T=self.T, Q=self.Q)),  # apart: samples read T alone
             walls=Bundle(dict(wall_pos=self.wall_pos, v_top=self.v_top, piston_on=self.piston_on,
                               piston_target=self.piston_target, piston_vmax=self.piston_vmax,
-                              piston_dfloor=self.piston_dfloor,
                               wall_force=self.wall_force, piston_fe=self.piston_fe,
                               piston_dsum=self.piston_dsum, piston_cnt=self.piston_cnt,
                               wall_T=self.wall_T, wall_on=self.wall_on, wall_q=self.wall_q,
@@ -531,17 +529,12 @@ class Engine:
             # dashpot coefficients) made the piston chatter between +-vmax at light loads.
             # The travel per step is also capped at a quarter of the mean top overlap, so the
             # loop gain per step (K travel / target, K = 1.5 F / delta for Hertz) stays near
-            # 0.4 whatever the load (explicit stability needs < 2). That overlap is floored
-            # at piston_dfloor (the loaded bed's top overlap, stages.piston_overlap_floor):
-            # a loose particle alone under the piston keeps its overlap near zero (it gives
-            # way), and without the floor the servo crept behind it.
+            # 0.4 whatever the load (explicit stability needs < 2).
             target = self.piston_target[None]
             err = (target - self.piston_fe[None]) / target
             vmax = self.piston_vmax[None]
             if self.piston_cnt[None] > 0 and dt > 0.0:
-                d = ti.max(self.piston_dsum[None] / self.piston_cnt[None],
-                           self.piston_dfloor[None])
-                vmax = ti.min(vmax, 0.25 * d / dt)
+                vmax = ti.min(vmax, 0.25 * self.piston_dsum[None] / self.piston_cnt[None] / dt)
             self.v_top[None] = -vmax * ti.min(ti.max(err, -1.0), 1.0)
 
     @ti.func
@@ -1095,12 +1088,11 @@ class Engine:
     def pull(self, group: str) -> dict:
         """Copies of a group of fields as NumPy arrays, by name, in one launch. Groups:
         motion (x, v, f, omega, tau), heat (T, Q), walls (wall_pos, v_top, piston_on,
-        piston_target, piston_vmax, piston_dfloor, wall_force, piston_fe, piston_dsum,
-        piston_cnt, wall_T, wall_on, wall_q, wall_energy, step_no, damping), history (the
-        Verlet list: nl_nbr, nl_count, nl_x_ref, nl_rebuild, nl_builds, and with friction
-        nl_xi, xi_w), setup (r, m, inv_m, inv_I, inv_C, mat and the pair / wall tables),
-        flags (the failure record, the neighbour-list overflow, the FIRE minimiser's
-        state)."""
+        piston_target, piston_vmax, wall_force, piston_fe, piston_dsum, piston_cnt, wall_T,
+        wall_on, wall_q, wall_energy, step_no, damping), history (the Verlet list: nl_nbr,
+        nl_count, nl_x_ref, nl_rebuild, nl_builds, and with friction nl_xi, xi_w), setup (r,
+        m, inv_m, inv_I, inv_C, mat and the pair / wall tables), flags (the failure record,
+        the neighbour-list overflow, the FIRE minimiser's state)."""
         return self.io[group].pull()
 
     def push(self, group: str, arrays: dict) -> None:
@@ -1119,15 +1111,10 @@ class Engine:
             out.update(self.pull(g))
         return out
 
-    # state added after run files were first written, with the value that reproduces the
-    # older runs (a checkpoint without it restores to this)
-    STATE_DEFAULTS = dict(piston_dfloor=0.0)
-
     def set_state(self, arrays: dict) -> None:
         """Restore :meth:`get_state` arrays (same bed, same capacity and laws)."""
         for g in self.STATE_GROUPS:
-            self.push(g, {k: arrays[k] if k in arrays or k not in self.STATE_DEFAULTS else
-                          self.STATE_DEFAULTS[k] for k in self.io[g].names})
+            self.push(g, {k: arrays[k] for k in self.io[g].names})
         self.clear_failure()
 
     def clear_failure(self) -> None:

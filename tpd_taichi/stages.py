@@ -402,7 +402,6 @@ class Load(Mechanical):
         e.v_top[None] = 0.0
         e.piston_target[None] = top.load
         e.piston_vmax[None] = piston_speed(sim, dt)
-        e.piston_dfloor[None] = piston_overlap_floor(sim)
         e.piston_on[None] = 0 if self.st.method == "fire" else 1  # FIRE moves it as a dof
 
     def finish(self, sim) -> None:
@@ -458,24 +457,6 @@ def piston_speed(sim, dt: float) -> float:
     chases the particle it kicked away."""
     top = sim.scene.walls["top"]
     return min(top.max_speed, 0.25 * one_contact_overlap(sim, top.load, wall=True) / dt)
-
-
-def piston_overlap_floor(sim) -> float:
-    """The least overlap (m) the servo's in-contact speed cap uses (Engine._finish_walls):
-    the overlap at which one contact of the piston with a particle of mean radius carries
-    its column's share of the load (load x (2 r_mean)^(dim-1) / the box's cross-section), the
-    top overlap of the loaded bed. Below it the cap followed the mean top overlap down to a
-    loose particle's, which gives way and keeps it near zero (steady state: the contact force
-    equals the drag m gamma v; for a sphere of the poured 3-D bed at damping 50 1/s that is
-    an overlap near 1e-13 m and a piston speed near 5e-8 m/s, an estimate; that bed's load
-    stage stalled at 2e-4 of the target). With the floor the loop gain per step still stays
-    below 0.4 (K travel / target, K summed over the top contacts, for Hertz at most the
-    loaded bed's 1.5 target / floor while the top overlaps are below the floor)."""
-    top = sim.scene.walls["top"]
-    r = float(sim.bed.r.mean())
-    area = sim.bed.width if sim.dim == 2 else sim.bed.width * sim.bed.depth
-    share = min((2.0 * r) ** (sim.dim - 1) / area, 1.0)
-    return one_contact_overlap(sim, top.load * share, wall=True)
 
 
 def piston_mass(sim) -> float:
@@ -545,7 +526,6 @@ class HeatCoupled(Heat):
                                                     for n in sim.stage_log]:
             e.piston_target[None] = top.load  # keep the load while heating
             e.piston_vmax[None] = piston_speed(sim, sim.dt_mech)
-            e.piston_dfloor[None] = piston_overlap_floor(sim)
             e.piston_on[None] = 1
         sim._prime()
         warn_no_contacts(self.st, *(len(lst["i"]) for lst in sim._contact_lists()))
