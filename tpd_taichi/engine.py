@@ -45,14 +45,13 @@ PARALLEL_MIN = 20000          # coupled DEM: parallel wins clearly at 100k (1.5-
                               # 1.05e7); at 20k, since a launch returns its own flags (no field
                               # reads between steps), 0.9-1.9e7 (median 1.3e7, 5 runs on the
                               # shared 2-core machine) against 0.5-1.1e7 serial
+# The same size holds for spheres (20k frictional spheres: 4.7e6 particle-steps/s on 2 threads
+# against about 2.7e6 serial, bench/vs_lammps.py bed). They ran serial for a while: the poured
+# packed_bed_3d differed from run to run and three of three parallel pours stopped with an
+# overlap beyond contact.max_overlap; the cause was the neighbour list's scan over cells
+# running as a parallel loop (neighbors.NeighborList._prefix), fixed December 2026, after
+# which 2-thread runs equal 1-thread runs of the same kernels.
 FROZEN_PARALLEL_MIN = 200000  # frozen heat: serial passes still win at 100k on 2 cores
-# coupled DEM of spheres: parallel from the same size (20k frictional spheres: 4.7e6
-# particle-steps/s on 2 threads against about 2.7e6 serial, bench/vs_lammps.py bed). It was
-# serial for a while: the poured packed_bed_3d differed from run to run and three of three
-# parallel pours stopped with an overlap beyond contact.max_overlap; the cause was the
-# neighbour list's scan over cells running as a parallel loop (neighbors.NeighborList._prefix),
-# fixed December 2026, after which 2-thread runs equal 1-thread runs of the same kernels.
-PARALLEL_MIN_3D = PARALLEL_MIN
 
 # FIRE state slots (Engine.fire): step (s), mixing alpha, steps since P <= 0, stage time (s)
 # summed over the steps, restarts (P <= 0), power P (W) of the last step
@@ -238,7 +237,7 @@ class Engine:
         :func:`engine_for`) is reused this way for a new bed of the same shape, and behaves
         exactly like a new one."""
         n, D = self.n, self.dim
-        self.parallel = n >= (PARALLEL_MIN if D == 2 else PARALLEL_MIN_3D)
+        self.parallel = n >= PARALLEL_MIN
         self.frozen_parallel = n >= FROZEN_PARALLEL_MIN
         self.network = None  # frozen network (CSR) and its integrators, built by freeze()
         if n == 0:
