@@ -53,6 +53,10 @@ PARALLEL_MIN = 20000          # coupled DEM: parallel wins clearly at 100k (1.5-
 # which 2-thread runs equal 1-thread runs of the same kernels.
 FROZEN_PARALLEL_MIN = 200000  # frozen heat: serial passes still win at 100k on 2 cores
 
+# Piston servo: growth per step of its in-contact travel cap while the force is below half the
+# target (Engine._finish_walls); x 2.7 in 100 steps, x 2e4 in 1 000
+BOOST_RATE = 1.01
+
 # FIRE state slots (Engine.fire): step (s), mixing alpha, steps since P <= 0, stage time (s)
 # summed over the steps, restarts (P <= 0), power P (W) of the last step
 FIRE_DT, FIRE_ALPHA, FIRE_NPOS, FIRE_TIME, FIRE_RESTARTS, FIRE_POWER = range(6)
@@ -188,7 +192,8 @@ class Engine:
         self.piston_vmax = ti.field(ti.f64, ())     # servo speed cap (m/s)
         self.wall_force = ti.Vector.field(D, ti.f64, nw)  # force of each wall on the bed (N)
         self.piston_fe = ti.field(ti.f64, ())       # elastic part of the top wall's force (N)
-        self.piston_dsum = ti.field(ti.f64, ())     # sum of the top wall's overlaps (m)
+        self.piston_fdsum = ti.field(ti.f64, ())    # sum of fe x overlap at the top wall (N m)
+        self.piston_boost = ti.field(ti.f64, ())    # growth of the servo's travel cap (1)
         self.piston_cnt = ti.field(ti.i32, ())      # particles touching the top wall
         self.wall_T = ti.field(ti.f64, nw)          # wall temperature (K)
         self.wall_on = ti.field(ti.i32, nw)         # 1: the wall passes heat
@@ -213,7 +218,8 @@ class Engine:
             walls=Bundle(dict(wall_pos=self.wall_pos, v_top=self.v_top, piston_on=self.piston_on,
                               piston_target=self.piston_target, piston_vmax=self.piston_vmax,
                               wall_force=self.wall_force, piston_fe=self.piston_fe,
-                              piston_dsum=self.piston_dsum, piston_cnt=self.piston_cnt,
+                              piston_fdsum=self.piston_fdsum, piston_cnt=self.piston_cnt,
+                              piston_boost=self.piston_boost,
                               wall_T=self.wall_T, wall_on=self.wall_on, wall_q=self.wall_q,
                               wall_energy=self.wall_energy, step_no=self.step_no,
                               damping=self.damping)),
@@ -526,14 +532,28 @@ class Engine:
             # The servo reads the elastic force only: the dashpot part is proportional to the
             # piston's own speed, and feeding it back (loop gain vmax D / target, D the summed
             # dashpot coefficients) made the piston chatter between +-vmax at light loads.
-            # The travel per step is also capped at a quarter of the mean top overlap, so the
-            # loop gain per step (K travel / target, K = 1.5 F / delta for Hertz) stays near
-            # 0.4 whatever the load (explicit stability needs < 2).
+            # The travel per step is also capped at a quarter of the top overlap (the mean
+            # weighted by the contact forces), so the loop gain per step (K travel / target,
+            # K = 1.5 F / delta for Hertz) stays near 0.4 whatever the load (explicit
+            # stability needs < 2). A particle that gives way (loose, or rolling off its
+            # support) keeps its overlap near zero however hard it is pushed: with only such
+            # contacts the cap alone crept at nm/s. So while the force is below half the
+            # target and the cap binds, the cap grows by BOOST_RATE per step (piston_boost,
+            # back to 1 once the force passes half the target): a bed that answers
+            # elastically reaches half the target within tens of steps (boost < 1.5), a
+            # loose particle is pushed at up to vmax within a few hundred.
             target = self.piston_target[None]
             err = (target - self.piston_fe[None]) / target
             vmax = self.piston_vmax[None]
-            if self.piston_cnt[None] > 0 and dt > 0.0:
-                vmax = ti.min(vmax, 0.25 * self.piston_dsum[None] / self.piston_cnt[None] / dt)
+            if self.piston_cnt[None] > 0 and dt > 0.0 and self.piston_fe[None] > 0.0:
+                cap = 0.25 * self.piston_boost[None] * self.piston_fdsum[None] / \
+                    self.piston_fe[None] / dt
+                if err > 0.5:
+                    if cap < vmax:
+                        self.piston_boost[None] *= BOOST_RATE
+                else:
+                    self.piston_boost[None] = 1.0
+                vmax = ti.min(vmax, cap)
             self.v_top[None] = -vmax * ti.min(ti.max(err, -1.0), 1.0)
 
     @ti.func
@@ -595,7 +615,7 @@ class Engine:
             self.wall_force[w] += Fw
             if w == self.top:
                 self.piston_fe[None] += c.fe
-                self.piston_dsum[None] += delta
+                self.piston_fdsum[None] += c.fe * delta
                 self.piston_cnt[None] += 1
             if ti.static(heat):
                 if self.wall_on[w]:
@@ -614,7 +634,7 @@ class Engine:
             self.wall_force[w] = ti.Vector([0.0] * self.dim)
             self.wall_q[w] = 0.0
         self.piston_fe[None] = 0.0
-        self.piston_dsum[None] = 0.0
+        self.piston_fdsum[None] = 0.0
         self.piston_cnt[None] = 0
         for i in range(self.n):
             xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
@@ -1087,7 +1107,7 @@ class Engine:
     def pull(self, group: str) -> dict:
         """Copies of a group of fields as NumPy arrays, by name, in one launch. Groups:
         motion (x, v, f, omega, tau), heat (T, Q), walls (wall_pos, v_top, piston_on,
-        piston_target, piston_vmax, wall_force, piston_fe, piston_dsum, piston_cnt, wall_T,
+        piston_target, piston_vmax, wall_force, piston_fe, piston_fdsum, piston_cnt, piston_boost, wall_T,
         wall_on, wall_q, wall_energy, step_no, damping), history (the Verlet list: nl_nbr,
         nl_count, nl_x_ref, nl_rebuild, nl_builds, and with friction nl_xi, xi_w), setup (r,
         m, inv_m, inv_I, inv_C, mat and the pair / wall tables), flags (the failure record,
@@ -1110,10 +1130,15 @@ class Engine:
             out.update(self.pull(g))
         return out
 
+    # state added after run files were first written, with the value a checkpoint without it
+    # restores (piston_fdsum is recomputed by the force pass before the servo reads it)
+    STATE_DEFAULTS = dict(piston_fdsum=0.0, piston_boost=1.0)
+
     def set_state(self, arrays: dict) -> None:
         """Restore :meth:`get_state` arrays (same bed, same capacity and laws)."""
         for g in self.STATE_GROUPS:
-            self.push(g, {k: arrays[k] for k in self.io[g].names})
+            self.push(g, {k: arrays[k] if k in arrays or k not in self.STATE_DEFAULTS else
+                          self.STATE_DEFAULTS[k] for k in self.io[g].names})
         self.clear_failure()
 
     def clear_failure(self) -> None:

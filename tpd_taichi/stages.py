@@ -402,6 +402,7 @@ class Load(Mechanical):
         e.v_top[None] = 0.0
         e.piston_target[None] = top.load
         e.piston_vmax[None] = piston_speed(sim, dt)
+        e.piston_boost[None] = 1.0
         e.piston_on[None] = 0 if self.st.method == "fire" else 1  # FIRE moves it as a dof
 
     def finish(self, sim) -> None:
@@ -450,7 +451,8 @@ def piston_speed(sim, dt: float) -> float:
     most a quarter of delta_1 per step, where delta_1 (m) is the overlap at which one contact
     of the piston with a particle of mean radius carries the whole load (the normal law's
     inverse, tpd_taichi.models). In contact the servo's travel per step is also capped at a
-    quarter of the mean top overlap (Engine._finish_walls); this cap covers the approach and a
+    quarter of the force-weighted mean top overlap, growing while the force stays below half
+    the target (Engine._finish_walls); this cap covers the approach and a
     particle that lost the piston: a kinematic wall arriving at max_speed pushes its first
     contact far beyond the load in one step (a 1 mN load on one cylinder at 0.05 m/s:
     35 nm per step at 0.4 Rayleigh times against a 3.2 nm Hertz overlap) and the servo then
@@ -526,6 +528,7 @@ class HeatCoupled(Heat):
                                                     for n in sim.stage_log]:
             e.piston_target[None] = top.load  # keep the load while heating
             e.piston_vmax[None] = piston_speed(sim, sim.dt_mech)
+            e.piston_boost[None] = 1.0
             e.piston_on[None] = 1
         sim._prime()
         warn_no_contacts(self.st, *(len(lst["i"]) for lst in sim._contact_lists()))
