@@ -32,6 +32,15 @@ R0 = 1.5875e-3   # m, d = 1/8 in
 L0 = 6.35e-3     # m
 
 
+# The longest file first: with the files spread over workers (pytest-xdist, --dist loadfile in
+# pyproject's addopts) a file that starts last sets the wall time of the whole run.
+FIRST = ("test_readme.py",)
+
+
+def pytest_collection_modifyitems(session, config, items):
+    items.sort(key=lambda item: item.path.name not in FIRST)   # stable: the rest keep order
+
+
 @pytest.fixture(scope="module", autouse=True)
 def taichi_cpu():
     """Initialise Taichi for each test module (CPU, f64) and drop its state afterwards: a

@@ -16,6 +16,8 @@ What runs, and how:
   ``tpd pack`` on a scene other than the quickstart (no scene, or scenes/quickstart.toml) get
   ``--max-steps 50`` appended unless they give ``--max-steps`` themselves. The paper bed takes
   8 minutes as written, its sweeps 20-50.
+  ``python bench/vs_lammps.py`` gets ``--sizes 2000 --steps 100`` appended (the last
+  ``--sizes`` wins): as written it runs 20k and 100k beds in both codes, minutes each.
 * In the fast set (:func:`test_readme_commands`), ``tpd sweep`` and ``tpd pack`` commands are
   only parsed (every argument valid for ``tpd``): each case starts a process of its own, about
   10 s even with the cap, and their code is tested in test_sweep.py.
@@ -88,10 +90,18 @@ def is_quickstart(words: list[str]) -> bool:
     return not scenes or all(Path(s).name == "quickstart.toml" for s in scenes)
 
 
+BENCH_CAP = {"bench/vs_lammps.py": ["--sizes", "2000", "--steps", "100"]}
+
+
 def prepared(cmd: str) -> str:
     """The command as the test runs it: ``--max-steps 50`` appended to ``tpd run|sweep|pack``
-    on a scene other than the quickstart (see the module docstring), else as written."""
+    on a scene other than the quickstart, ``--sizes 2000 --steps 100`` to the LAMMPS
+    comparison (see the module docstring), else as written."""
     w = _words(cmd)
+    if len(w) >= 2 and w[0] == "python" and w[1] in BENCH_CAP:
+        assert not SHELL_SPECIAL & set(cmd.split("#")[0]), \
+            f"{cmd!r}: a capped command must be a plain command line (no pipes or redirections)"
+        return shlex.join(w + BENCH_CAP[w[1]])
     if len(w) < 2 or w[0] != "tpd" or w[1] not in ("run", "sweep", "pack"):
         return cmd
     if is_quickstart(w) or "--max-steps" in w:
@@ -195,6 +205,8 @@ def test_commands_and_the_cap_rule():
     assert prepared("tpd run scenes/paper_bed.toml --max-steps 100 --no-output") == \
         "tpd run scenes/paper_bed.toml --max-steps 100 --no-output"
     assert prepared("tpd info outputs/paper_bed/run.h5") == "tpd info outputs/paper_bed/run.h5"
+    assert prepared("python bench/vs_lammps.py --dim 3 --sizes 20000 100000") == \
+        "python bench/vs_lammps.py --dim 3 --sizes 20000 100000 --sizes 2000 --steps 100"
 
 
 def test_runnable_blocks_have_no_placeholders():

@@ -1107,11 +1107,11 @@ class Engine:
     def pull(self, group: str) -> dict:
         """Copies of a group of fields as NumPy arrays, by name, in one launch. Groups:
         motion (x, v, f, omega, tau), heat (T, Q), walls (wall_pos, v_top, piston_on,
-        piston_target, piston_vmax, wall_force, piston_fe, piston_fdsum, piston_cnt, piston_boost, wall_T,
-        wall_on, wall_q, wall_energy, step_no, damping), history (the Verlet list: nl_nbr,
-        nl_count, nl_x_ref, nl_rebuild, nl_builds, and with friction nl_xi, xi_w), setup (r,
-        m, inv_m, inv_I, inv_C, mat and the pair / wall tables), flags (the failure record,
-        the neighbour-list overflow, the FIRE minimiser's state)."""
+        piston_target, piston_vmax, wall_force, piston_fe, piston_fdsum, piston_cnt,
+        piston_boost, wall_T, wall_on, wall_q, wall_energy, step_no, damping), history (the
+        Verlet list: nl_nbr, nl_count, nl_x_ref, nl_rebuild, nl_builds, and with friction
+        nl_xi, xi_w), setup (r, m, inv_m, inv_I, inv_C, mat and the pair / wall tables), flags
+        (the failure record, the neighbour-list overflow, the FIRE minimiser's state)."""
         return self.io[group].pull()
 
     def push(self, group: str, arrays: dict) -> None:
