@@ -33,9 +33,11 @@ the quickstart's fit on the run the commands just made, the slow full-length tes
 bed's fit and its sweep. Numbers must agree within 1 % (the README prints 3-4 digits), the
 words exactly. Regenerate with ``python bench/readme_figures.py --write``.
 
-The fast test takes about 3 minutes (2 min 48 s measured on this project's 2-core machine,
-shared with other jobs): four quickstart-sized runs and the 50-step paper bed, twice, the
-Python block once, and about 20 short commands.
+The fast test is the longest of the fast set: four quickstart-sized runs and the 50-step paper
+bed, twice, the LAMMPS comparison at 2 000 particles, the Python block once, and about 20
+short commands, each a process of its own; on 20 December 2026 it ended the 2-worker CI run
+(20.7 min of tests) although it started first (2 min 48 s when it was first timed, before the 3-D
+commands and the benchmark joined the README).
 """
 
 from __future__ import annotations
