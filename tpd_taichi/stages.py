@@ -396,14 +396,11 @@ class Load(Mechanical):
     load = True
 
     def setup(self, sim, dt: float) -> None:
-        e, top = sim.engine, sim.scene.walls["top"]
+        e = sim.engine
         x, r = e.pull("motion")["x"], sim.bed.r
         e.wall_pos[sim.top] = float(np.max(x[:, -1] + r))
         e.v_top[None] = 0.0
-        e.piston_target[None] = top.load
-        e.piston_vmax[None] = piston_speed(sim, dt)
-        e.piston_boost[None] = 1.0
-        e.piston_on[None] = 0 if self.st.method == "fire" else 1  # FIRE moves it as a dof
+        arm_piston(sim, dt, on=self.st.method != "fire")  # FIRE moves it as a dof
 
     def finish(self, sim) -> None:
         c, w = sim._contact_lists()
@@ -459,6 +456,16 @@ def piston_speed(sim, dt: float) -> float:
     chases the particle it kicked away."""
     top = sim.scene.walls["top"]
     return min(top.max_speed, 0.25 * one_contact_overlap(sim, top.load, wall=True) / dt)
+
+
+def arm_piston(sim, dt: float, on: bool) -> None:
+    """Set the piston servo up for a stage stepping by dt (s): the scene's load as its target
+    (N), its speed cap (:func:`piston_speed`), its travel-cap growth back to 1, on or off."""
+    e = sim.engine
+    e.piston_target[None] = sim.scene.walls["top"].load
+    e.piston_vmax[None] = piston_speed(sim, dt)
+    e.piston_boost[None] = 1.0
+    e.piston_on[None] = int(on)
 
 
 def piston_mass(sim) -> float:
@@ -526,10 +533,7 @@ class HeatCoupled(Heat):
             return self.run_steps(sim, advance, grid, resume)
         if top.mechanics == "piston" and "load" in [sim.stage_log.get(n, {}).get("kind")
                                                     for n in sim.stage_log]:
-            e.piston_target[None] = top.load  # keep the load while heating
-            e.piston_vmax[None] = piston_speed(sim, sim.dt_mech)
-            e.piston_boost[None] = 1.0
-            e.piston_on[None] = 1
+            arm_piston(sim, sim.dt_mech, on=True)  # keep the load while heating
         sim._prime()
         warn_no_contacts(self.st, *(len(lst["i"]) for lst in sim._contact_lists()))
         return self.run_steps(sim, advance, grid)
