@@ -101,16 +101,15 @@ def prepared(cmd: str) -> str:
     comparison (see the module docstring), else as written."""
     w = _words(cmd)
     if len(w) >= 2 and w[0] == "python" and w[1] in BENCH_CAP:
-        assert not SHELL_SPECIAL & set(cmd.split("#")[0]), \
-            f"{cmd!r}: a capped command must be a plain command line (no pipes or redirections)"
-        return shlex.join(w + BENCH_CAP[w[1]])
-    if len(w) < 2 or w[0] != "tpd" or w[1] not in ("run", "sweep", "pack"):
-        return cmd
-    if is_quickstart(w) or "--max-steps" in w:
+        cap = BENCH_CAP[w[1]]
+    elif len(w) >= 2 and w[0] == "tpd" and w[1] in ("run", "sweep", "pack") \
+            and not is_quickstart(w) and "--max-steps" not in w:
+        cap = CAP
+    else:
         return cmd
     assert not SHELL_SPECIAL & set(cmd.split("#")[0]), \
         f"{cmd!r}: a capped command must be a plain command line (no pipes or redirections)"
-    return shlex.join(w + CAP)
+    return shlex.join(w + cap)
 
 
 def _workspace(tmp: Path) -> tuple[Path, dict]:
