@@ -194,7 +194,6 @@ class Engine:
         self.piston_fe = ti.field(ti.f64, ())       # elastic part of the top wall's force (N)
         self.piston_fdsum = ti.field(ti.f64, ())    # sum of fe x overlap at the top wall (N m)
         self.piston_boost = ti.field(ti.f64, ())    # growth of the servo's travel cap (1)
-        self.piston_cnt = ti.field(ti.i32, ())      # particles touching the top wall
         self.wall_T = ti.field(ti.f64, nw)          # wall temperature (K)
         self.wall_on = ti.field(ti.i32, nw)         # 1: the wall passes heat
         self.wall_q = ti.field(ti.f64, nw)          # heat flow from each wall into the bed (W)
@@ -218,8 +217,7 @@ class Engine:
             walls=Bundle(dict(wall_pos=self.wall_pos, v_top=self.v_top, piston_on=self.piston_on,
                               piston_target=self.piston_target, piston_vmax=self.piston_vmax,
                               wall_force=self.wall_force, piston_fe=self.piston_fe,
-                              piston_fdsum=self.piston_fdsum, piston_cnt=self.piston_cnt,
-                              piston_boost=self.piston_boost,
+                              piston_fdsum=self.piston_fdsum, piston_boost=self.piston_boost,
                               wall_T=self.wall_T, wall_on=self.wall_on, wall_q=self.wall_q,
                               wall_energy=self.wall_energy, step_no=self.step_no,
                               damping=self.damping)),
@@ -545,7 +543,7 @@ class Engine:
             target = self.piston_target[None]
             err = (target - self.piston_fe[None]) / target
             vmax = self.piston_vmax[None]
-            if self.piston_cnt[None] > 0 and dt > 0.0 and self.piston_fe[None] > 0.0:
+            if dt > 0.0 and self.piston_fe[None] > 0.0:  # in contact
                 cap = 0.25 * self.piston_boost[None] * self.piston_fdsum[None] / \
                     self.piston_fe[None] / dt
                 if err > 0.5:
@@ -616,7 +614,6 @@ class Engine:
             if w == self.top:
                 self.piston_fe[None] += c.fe
                 self.piston_fdsum[None] += c.fe * delta
-                self.piston_cnt[None] += 1
             if ti.static(heat):
                 if self.wall_on[w]:
                     qw = c.H * (self.wall_T[w] - Ti)
@@ -635,7 +632,6 @@ class Engine:
             self.wall_q[w] = 0.0
         self.piston_fe[None] = 0.0
         self.piston_fdsum[None] = 0.0
-        self.piston_cnt[None] = 0
         for i in range(self.n):
             xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
             ri, mi, Ti = self.r[i], self.m[i], self.T[i]
@@ -1107,7 +1103,7 @@ class Engine:
     def pull(self, group: str) -> dict:
         """Copies of a group of fields as NumPy arrays, by name, in one launch. Groups:
         motion (x, v, f, omega, tau), heat (T, Q), walls (wall_pos, v_top, piston_on,
-        piston_target, piston_vmax, wall_force, piston_fe, piston_fdsum, piston_cnt,
+        piston_target, piston_vmax, wall_force, piston_fe, piston_fdsum,
         piston_boost, wall_T, wall_on, wall_q, wall_energy, step_no, damping), history (the
         Verlet list: nl_nbr, nl_count, nl_x_ref, nl_rebuild, nl_builds, and with friction
         nl_xi, xi_w), setup (r, m, inv_m, inv_I, inv_C, mat and the pair / wall tables), flags
