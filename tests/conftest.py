@@ -174,6 +174,15 @@ def launch_parallel(sim) -> None:
     sim.engine.parallel = True
 
 
+def force_pass(sim, heat: bool = True) -> dict:
+    """The force pass at the current state, springs not advanced (as before a first step):
+    per-particle f (N), tau (N m) and, with heat, Q (W) as the next step would use them."""
+    e = sim.engine
+    e.prime(0.0, heat)
+    m = e.pull("motion")
+    return dict(f=m["f"], tau=m["tau"], Q=e.pull("heat")["Q"])
+
+
 def servo_piston(sim, damping: float) -> None:
     """Switch the piston servo back on, with the background damping rate (1/s), for scripted
     :meth:`Simulation.step` calls after a load stage (a stage switches both off at its end;

@@ -31,6 +31,7 @@ Fields are f64 (SI units) throughout; temperatures and heat sums are always f64.
 import numpy as np
 import taichi as ti
 
+from . import runtime
 from .contact import tangential_mindlin, tangential_mindlin_3d, zero_tangent
 from .models import CONDUCTANCE, NORMAL, kernel_func as law
 from .neighbors import NeighborList
@@ -41,16 +42,17 @@ from .transfer import Bundle
 # than a whole serial step of a 20k bed's frozen heat pass; measured in bench/throughput.py.
 # Beds below these sizes run many steps per launch in one serial loop, larger ones one parallel
 # launch per step (coupled) or per thermal.FROZEN_UNROLL passes (frozen).
-PARALLEL_MIN = 20000          # coupled DEM: parallel wins clearly at 100k (1.5-2.1e7 vs
+PARALLEL_MIN = 15000          # coupled DEM: parallel wins clearly at 100k (1.5-2.1e7 vs
                               # 1.05e7); at 20k, since a launch returns its own flags (no field
                               # reads between steps), 0.9-1.9e7 (median 1.3e7, 5 runs on the
                               # shared 2-core machine) against 0.5-1.1e7 serial
-# The same size holds for spheres (20k frictional spheres: 4.7e6 particle-steps/s on 2 threads
-# against about 2.7e6 serial, bench/vs_lammps.py bed). They ran serial for a while: the poured
-# packed_bed_3d differed from run to run and three of three parallel pours stopped with an
-# overlap beyond contact.max_overlap; the cause was the neighbour list's scan over cells
-# running as a parallel loop (neighbors.NeighborList._prefix), fixed December 2026, after
-# which 2-thread runs equal 1-thread runs of the same kernels.
+# The same size holds for spheres. It was 20 000 until December 2026, which sent the 19 670-
+# sphere bed of bench/vs_lammps.py (its "20k") down the serial path: 1.6e6 particle-steps/s
+# there against 2.7e6 parallel (full list, 2 threads, one session). The parallel 3-D pass is
+# the same arithmetic in the same order as the serial one (the half list's slab sweep).
+# Taichi 1.7's smallest block of a parallel CPU loop (cpu_block_dim_adaptive): the half list's
+# slab sweep spaces its blocks this far apart in its loop so that each thread gets one
+SLAB_GRAIN = 512
 FROZEN_PARALLEL_MIN = 200000  # frozen heat: serial passes still win at 100k on 2 cores
 
 # Piston servo: growth per step of its in-contact travel cap while the force is below half the
@@ -207,7 +209,17 @@ class Engine:
         self.always_rebuild = False  # benchmark: rebuild the cell list every step (no skin reuse)
         cell = cell_size(r, self.skin)
         extent = (width, height) if D == 2 else (width, self.depth, height)
-        self.nl = NeighborList(max(n, 1), capacity, extent, cell, self.skin, self.friction)
+        # 3-D on the CPU: a half Verlet list, each pair evaluated once (see interact); a GPU
+        # keeps the full list (one thread per particle, no slab sweep)
+        self.half = D == 3 and runtime.current_arch() in ("x64", "arm64")
+        self.nl = NeighborList(max(n, 1), capacity, extent, cell, self.skin, self.friction,
+                               half=self.half,
+                               tasks=ti.lang.impl.current_cfg().cpu_max_num_threads)
+        # the half pass sums forces and torques into these in f64 (f32 storage: a copy)
+        self.fa, self.ta = self.f, self.tau
+        if self.half and real != ti.f64:
+            self.fa = ti.Vector.field(D, ti.f64, n)
+            self.ta = ti.Vector.field(3, ti.f64, n)
 
         # host copies go through a few bundles (one kernel each way per bundle, instead of
         # one per field: see tpd_taichi.transfer)
@@ -627,48 +639,131 @@ class Engine:
 
     @ti.func
     def interact(self, dt, heat: ti.template()):
+        """The force pass: every particle's force, torque and heat flow (f, tau, Q) from
+        gravity, the background damping, its walls and its pair contacts."""
         for w in ti.static(range(self.nw)):
             self.wall_force[w] = ti.Vector([0.0] * self.dim)
             self.wall_q[w] = 0.0
         self.piston_fe[None] = 0.0
         self.piston_fdsum[None] = 0.0
-        for i in range(self.n):
-            xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
-            ri, mi, Ti = self.r[i], self.m[i], self.T[i]
-            ma = self.mat[i]
-            F = ti.Vector([0.0] * (self.dim - 1) + [-self.gravity * mi]) - \
-                self.damping[None] * mi * vi
-            tq = self.zero_t()
-            q = 0.0
-            for k in range(self.nl.count[i]):
-                j = self.nl.nbr[i, k]
-                d, dist2, rsum = self.touching(xi_, ri, j)
-                if dist2 < rsum * rsum:
-                    c = self.pair_contact(ri, mi, ma, vi, wi, j, d, dist2, self.spring(i, k), dt,
-                                          heat)
-                    F += c.fn * c.n
-                    if ti.static(self.friction):
-                        self.nl.xi[i, k] = c.xi
-                        F += self.tangent_force(c)
-                        tq -= ri * self.lever(c)
-                    if ti.static(heat):
-                        q += c.H * (self.T[j] - Ti)
-                    if c.delta > self.max_overlap * ti.min(ri, self.r[j]):
-                        self.flag(FAIL_OVERLAP, i)
-                elif ti.static(self.friction):
-                    self.nl.xi[i, k] = self.zero_t()
-            if ti.static(self.dim == 2):  # unrolled: the arithmetic of the shipped 2-D results
-                for w in ti.static(range(self.nw)):
-                    F, tq, q = self._wall_term(i, w, xi_, ri, mi, ma, vi, wi, Ti, dt, F, tq, q,
-                                               heat)
-            else:  # a run-time loop over the six walls: the 3-D kernels compile 30 % faster
-                for w in range(self.nw):
-                    F, tq, q = self._wall_term(i, w, xi_, ri, mi, ma, vi, wi, Ti, dt, F, tq, q,
-                                               heat)
-            self.f[i] = ti.cast(F, self.real)
-            self.tau[i] = ti.cast(tq, self.real)
-            if ti.static(heat):
-                self.Q[i] = q
+        if ti.static(not self.half):
+            for i in range(self.n):
+                F, tq, q = self._gather_pairs(i, dt, self._body_force(i), self.zero_t(), 0.0,
+                                              heat)
+                F, tq, q = self._walls(i, dt, F, tq, q, heat)
+                self.f[i] = ti.cast(F, self.real)
+                self.tau[i] = ti.cast(tq, self.real)
+                if ti.static(heat):
+                    self.Q[i] = q
+        else:
+            for i in range(self.n):
+                F, tq, q = self._walls(i, dt, self._body_force(i), self.zero_t(), 0.0, heat)
+                self.fa[i] = F
+                self.ta[i] = tq
+                if ti.static(heat):
+                    self.Q[i] = q
+            # Each pair once, its reaction added to j by plain (non-atomic) writes: phase p
+            # runs the sweep blocks p, p + 2, ... in parallel, each block serially, and no
+            # two blocks of a phase write the same particle (NeighborList.block_range).
+            # The order of the sums is fixed whatever the thread count. One block per
+            # SLAB_GRAIN iterations: Taichi's CPU backend hands a parallel loop to its
+            # threads in blocks of at least 512 iterations, whatever loop_config asks.
+            for p in ti.static(range(min(2, self.nl.nblock))):
+                for t in range((self.nl.nblock - p + 1) // 2 * SLAB_GRAIN):
+                    if t % SLAB_GRAIN == 0:
+                        a, b = self.nl.block_range(p + 2 * (t // SLAB_GRAIN))
+                        for q_ in range(a, b):
+                            self._scatter_pairs(self.nl.slab_list[q_], dt, heat)
+            if ti.static(self.real != ti.f64):
+                for i in range(self.n):
+                    self.f[i] = ti.cast(self.fa[i], self.real)
+                    self.tau[i] = ti.cast(self.ta[i], self.real)
+
+    @ti.func
+    def _body_force(self, i):
+        """Gravity and the background damping of particle i (N)."""
+        mi = self.m[i]
+        return ti.Vector([0.0] * (self.dim - 1) + [-self.gravity * mi]) - \
+            self.damping[None] * mi * ti.cast(self.v[i], ti.f64)
+
+    @ti.func
+    def _walls(self, i, dt, F, tq, q, heat: ti.template()):
+        """Add the walls' contacts of particle i to its (F N, tau N m, Q W)."""
+        xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
+        ri, mi, Ti = self.r[i], self.m[i], self.T[i]
+        ma = self.mat[i]
+        if ti.static(self.dim == 2):  # unrolled: the arithmetic of the shipped 2-D results
+            for w in ti.static(range(self.nw)):
+                F, tq, q = self._wall_term(i, w, xi_, ri, mi, ma, vi, wi, Ti, dt, F, tq, q,
+                                           heat)
+        else:  # a run-time loop over the six walls: the 3-D kernels compile 30 % faster
+            for w in range(self.nw):
+                F, tq, q = self._wall_term(i, w, xi_, ri, mi, ma, vi, wi, Ti, dt, F, tq, q,
+                                           heat)
+        return F, tq, q
+
+    @ti.func
+    def _gather_pairs(self, i, dt, F, tq, q, heat: ti.template()):
+        """Full list: add every pair contact of particle i to its (F, tau, Q)."""
+        xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
+        ri, mi, Ti = self.r[i], self.m[i], self.T[i]
+        ma = self.mat[i]
+        for k in range(self.nl.count[i]):
+            j = self.nl.nbr[i, k]
+            d, dist2, rsum = self.touching(xi_, ri, j)
+            if dist2 < rsum * rsum:
+                c = self.pair_contact(ri, mi, ma, vi, wi, j, d, dist2, self.spring(i, k), dt,
+                                      heat)
+                F += c.fn * c.n
+                if ti.static(self.friction):
+                    self.nl.xi[i, k] = c.xi
+                    F += self.tangent_force(c)
+                    tq -= ri * self.lever(c)
+                if ti.static(heat):
+                    q += c.H * (self.T[j] - Ti)
+                if c.delta > self.max_overlap * ti.min(ri, self.r[j]):
+                    self.flag(FAIL_OVERLAP, i)
+            elif ti.static(self.friction):
+                self.nl.xi[i, k] = self.zero_t()
+        return F, tq, q
+
+    @ti.func
+    def _scatter_pairs(self, i, dt, heat: ti.template()):
+        """Half list: evaluate the pairs (i, j > i) of particle i once; add each to i and its
+        reaction to j (-F, the same torque lever scaled by r_j, -Q)."""
+        xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
+        ri, mi, Ti = self.r[i], self.m[i], self.T[i]
+        ma = self.mat[i]
+        F = ti.Vector([0.0] * self.dim)
+        tq = self.zero_t()
+        q = 0.0
+        for k in range(self.nl.count[i]):
+            j = self.nl.nbr[i, k]
+            d, dist2, rsum = self.touching(xi_, ri, j)
+            if dist2 < rsum * rsum:
+                c = self.pair_contact(ri, mi, ma, vi, wi, j, d, dist2, self.spring(i, k), dt,
+                                      heat)
+                Fc = c.fn * c.n
+                if ti.static(self.friction):
+                    self.nl.xi[i, k] = c.xi
+                    Fc += self.tangent_force(c)
+                    lv = self.lever(c)
+                    tq -= ri * lv
+                    self.ta[j] = self.ta[j] - self.r[j] * lv
+                F += Fc
+                self.fa[j] = self.fa[j] - Fc
+                if ti.static(heat):
+                    qc = c.H * (self.T[j] - Ti)
+                    q += qc
+                    self.Q[j] = self.Q[j] - qc
+                if c.delta > self.max_overlap * ti.min(ri, self.r[j]):
+                    self.flag(FAIL_OVERLAP, i)
+            elif ti.static(self.friction):
+                self.nl.xi[i, k] = self.zero_t()
+        self.fa[i] = self.fa[i] + F
+        self.ta[i] = self.ta[i] + tq
+        if ti.static(heat):
+            self.Q[i] = self.Q[i] + q
 
     @ti.kernel
     def _steps_serial(self, dt: ti.f64, nsteps: ti.i32, heat: ti.template()) -> ti.i32:
@@ -931,8 +1026,9 @@ class Engine:
                        wfd: ti.types.ndarray(), wft: ti.types.ndarray(),
                        wxi: ti.types.ndarray(), wa: ti.types.ndarray(),
                        wH: ti.types.ndarray()):
-        # every touching pair in both directions, particle i's rows at off[i]..off[i+1] in
-        # its neighbour-list order (sorted by j); every wall at (i, w), wt = 1 if touching
+        # every touching pair of the neighbour list (both directions; a half list: once),
+        # particle i's rows at off[i]..off[i+1] in its list order (sorted by j); every wall
+        # at (i, w), wt = 1 if touching
         for i in range(self.n):
             s = off[i]
             xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
@@ -992,6 +1088,16 @@ class Engine:
         k = int(off[-1])
         p = {key: v[:k] for key, v in p.items()}
         p["i"] = np.repeat(np.arange(n, dtype=np.int32), cnt)
+        if self.half:  # add the (j, i) rows: the law is antisymmetric in n, ft, xi, q
+            sign = {"ft": -1.0, "xi": -1.0, "q": -1.0}
+            full = {key: np.concatenate([v, sign.get(key, 1) * v]) for key, v in p.items()
+                    if key not in ("i", "j")}
+            full["i"] = np.concatenate([p["i"], p["j"]])
+            full["j"] = np.concatenate([p["j"], p["i"]])
+            order = np.lexsort((full["j"], full["i"]))
+            p = {key: v[order] for key, v in full.items()}
+            off = np.zeros(n + 1, np.int32)
+            np.cumsum(np.bincount(p["i"], minlength=n), out=off[1:])
         return dict(off=off, pairs=p, walls=w)
 
     def freeze(self) -> dict:
@@ -1132,10 +1238,33 @@ class Engine:
 
     def set_state(self, arrays: dict) -> None:
         """Restore :meth:`get_state` arrays (same bed, same capacity and laws)."""
+        if self.half and "nl_nbr" in arrays:
+            arrays = {**arrays, **self._halve_list(arrays)}
         for g in self.STATE_GROUPS:
             self.push(g, {k: arrays[k] if k in arrays or k not in self.STATE_DEFAULTS else
                           self.STATE_DEFAULTS[k] for k in self.io[g].names})
         self.clear_failure()
+
+    def _halve_list(self, arrays: dict) -> dict:
+        """A saved Verlet list as this engine keeps it: a full list (both directions, as 3-D
+        checkpoints before December 2026 and GPU runs store it) keeps only its j > i slots,
+        with their springs, in order; a half list comes back unchanged."""
+        nbr = np.array(arrays["nl_nbr"])
+        cnt = np.array(arrays["nl_count"])
+        slots = np.arange(nbr.shape[1])[None, :]
+        keep = (slots < cnt[:, None]) & (nbr > np.arange(len(nbr))[:, None])
+        pos = np.cumsum(keep, axis=1) - 1        # new slot of each kept entry
+        rows, cols = np.nonzero(keep)
+        out = dict(nl_count=keep.sum(axis=1).astype(cnt.dtype))
+        new = np.zeros_like(nbr)
+        new[rows, pos[rows, cols]] = nbr[rows, cols]
+        out["nl_nbr"] = new
+        if "nl_xi" in arrays:
+            xi = np.array(arrays["nl_xi"])
+            nxi = np.zeros_like(xi)
+            nxi[rows, pos[rows, cols]] = xi[rows, cols]
+            out["nl_xi"] = nxi
+        return out
 
     def clear_failure(self) -> None:
         """Forget a recorded failure (the state was replaced or forces are recomputed)."""

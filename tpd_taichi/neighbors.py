@@ -2,8 +2,11 @@
 
 The Verlet list is also the store of each contact's tangential history: particle i owns up to
 ``capacity`` slots (j, xi_ij), sorted by j, and a rebuild carries xi over to the new list for the
-pairs that survive. Both (i, j) and (j, i) are stored, so the force pass is a pure gather (no
-float atomics). A rebuild is triggered when any particle has moved more than skin / 2 since
+pairs that survive. A full list stores both (i, j) and (j, i), so the force pass is a pure
+gather (no float atomics); a half list (``half=True``, the 3-D CPU engine) stores each pair once,
+in the list of its lower index, and the force pass evaluates it once and adds its reaction to j
+without atomics by sweeping horizontal slabs of cells in three phases (see
+:meth:`NeighborList.slab_range`). A rebuild is triggered when any particle has moved more than skin / 2 since
 the last build (flag set by the integrator), which guarantees no contact is missed.
 
 Counting sort: count particles per cell (integer atomics), exclusive prefix sum, scatter. Each
@@ -32,16 +35,31 @@ class NeighborList:
             height) in 2-D, (width, depth, height) in 3-D.
         cell_size: smallest cell edge (m), >= 2 r_max + skin. skin: Verlet skin (m).
         friction: keep a tangential history per slot (a scalar in 2-D, a 3-vector in 3-D).
+        half: list each pair once, as j > i in the list of i (default: both directions).
+        tasks: with half, the parallel tasks of each phase of the slab sweep (the CPU
+            threads; see :meth:`block_range`).
     """
 
     def __init__(self, n: int, capacity: int, extent, cell_size: float,
-                 skin: float, friction: bool):
+                 skin: float, friction: bool, half: bool = False, tasks: int = 1):
         self.n, self.capacity, self.skin, self.friction = n, capacity, skin, friction
+        self.half = bool(half)
         self.dim = len(extent)
         self.nc = tuple(max(1, int(e // cell_size)) for e in extent)  # cells per axis
         self.inv_c = tuple(c / e for c, e in zip(self.nc, extent))
         self.ncx, self.ncy = self.nc[0], self.nc[1]
         ncell = self.ncell = int(np.prod(self.nc))
+        # a slab: the cells of one index along the last (vertical) axis, contiguous in the
+        # cell order (x fastest), so its particles are one run of ``sorted``
+        self.nslab, self.slab_cells = self.nc[-1], int(np.prod(self.nc[:-1]))
+        # the slab sweep: 2 x tasks blocks of >= 2 slabs each (fewer tasks on a short grid)
+        self.tasks = max(1, min(int(tasks), self.nslab // 4))
+        self.nblock = 2 * self.tasks if self.nslab >= 4 else 1
+        if self.half:  # the particles of each slab in index order (see block_range)
+            self.slab_start = ti.field(ti.i32, self.nslab + 1)
+            self.slab_fill = ti.field(ti.i32, self.nslab)
+            self.slab_list = ti.field(ti.i32, n)
+            self.block_slab = ti.field(ti.i32, self.nblock + 1)  # first slab of each block
         self.stencil = list(itertools.product(range(-1, 2), repeat=self.dim))
         self.cell_count = ti.field(ti.i32, ncell)
         self.cell_start = ti.field(ti.i32, ncell + 1)
@@ -127,7 +145,7 @@ class NeighborList:
                     c = self.cell_index(cc)
                     for s in range(self.cell_start[c], self.cell_start[c + 1]):
                         j = self.sorted[s]
-                        if j != i:
+                        if j != i and (not ti.static(self.half) or j > i):
                             d = xi_ - x[j]
                             reach = ri + r[j] + self.skin
                             if d.dot(d) < reach * reach:
@@ -173,6 +191,53 @@ class NeighborList:
             self.x_ref[i] = x[i]
 
     @ti.func
+    def _slabs(self):
+        # the particles of each slab in index order: a stable counting sort, serial (it runs
+        # once per rebuild; index order keeps a sweep's memory access close to sequential
+        # for beds generated layer by layer, and makes the order independent of the cell
+        # list's, which atomics fill in thread order); then the blocks' bounds, each block
+        # >= 2 slabs, cut where the particle count passes k n / nblock
+        if self.rebuild[None]:
+            ti.loop_config(serialize=True)
+            for s in range(self.nslab + 1):
+                self.slab_start[s] = 0
+            ti.loop_config(serialize=True)
+            for i in range(self.n):
+                self.slab_start[self.cell_of[i] // self.slab_cells + 1] += 1
+            ti.loop_config(serialize=True)
+            for s in range(self.nslab):
+                self.slab_start[s + 1] += self.slab_start[s]
+                self.slab_fill[s] = self.slab_start[s]
+            ti.loop_config(serialize=True)
+            for i in range(self.n):
+                s = self.cell_of[i] // self.slab_cells
+                self.slab_list[self.slab_fill[s]] = i
+                self.slab_fill[s] += 1
+            ti.loop_config(serialize=True)
+            for k in range(self.nblock + 1):
+                b = self.nslab
+                if k < self.nblock:
+                    b = 0
+                    if k > 0:  # after the previous bound, leaving 2 slabs per later block
+                        b = self.block_slab[k - 1] + 2
+                        want = k * self.n // self.nblock
+                        while b < self.nslab - 2 * (self.nblock - k) and \
+                                self.slab_start[b] < want:
+                            b += 1
+                self.block_slab[k] = b
+
+    @ti.func
+    def block_range(self, block):
+        """(first, end) positions in ``slab_list`` of the particles of sweep block ``block``:
+        its slabs (the cells of one index along the last axis, binned at the last build),
+        each in index order. Every neighbour of a particle in slab s was binned in slab
+        s - 1, s or s + 1 (the cell stencil) and a block holds >= 2 slabs, so the pairs of
+        blocks 0, 2, 4 ... (or 1, 3, 5 ...) never write the same particle: each phase of the
+        sweep runs its blocks in parallel, each block serially."""
+        return self.slab_start[self.block_slab[block]], \
+            self.slab_start[self.block_slab[block + 1]]
+
+    @ti.func
     def update(self, x: ti.template(), r: ti.template()):
         """Rebuild when the rebuild flag is set (each loop is gated, so a kernel may call this
         every step at the cost of a flag test per element)."""
@@ -180,6 +245,8 @@ class NeighborList:
         self._prefix()
         self._scatter()
         self._gather(x, r)
+        if ti.static(self.half):
+            self._slabs()
         self._commit(x)
         if self.rebuild[None]:
             self.builds_done[None] += 1

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 import tpd_taichi
-from conftest import R0, SS304, make_scene, particle_scene, simulation
+from conftest import (R0, SS304, force_pass, launch_parallel, make_scene, particle_scene,
+                      simulation)
 from tpd_taichi.contact import damping_coefficient
 from tpd_taichi.scene import SceneError
 from tpd_taichi.simulation import SimulationError
@@ -250,6 +251,59 @@ def test_mindlin_contact_output_in_3d():
     assert np.count_nonzero(np.linalg.norm(xi, axis=1)) > len(xi) // 2   # springs in play
     np.testing.assert_allclose(c["H"], 2.0 * K * (3 * fe * R / (4 * E_STAR)) ** (1 / 3),
                                rtol=1e-12)
+
+
+# the inward normal of each 3-D wall: left, right, front, back, bottom, top
+WALL_N = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
+
+
+@pytest.mark.parametrize("parallel", [False, True])
+def test_every_contact_counts_once_with_its_reaction(parallel):
+    """The 3-D force pass evaluates each touching pair once and adds the reaction to the
+    other sphere (a half neighbour list swept in slabs, in parallel on the parallel path).
+    Per sphere, its force, torque and heat flow equal the sums, taken here in NumPy, of the
+    contact listing (each pair once: +(fn + fd) n + ft on i and the opposite on j, torque
+    -r n x ft on both, q into i and -q into j) and of its wall contacts, plus gravity. The bed
+    is a column 18 fcc layers high, so the sweep has several slabs per thread, of spheres of
+    different radii."""
+    d = _scene3(**{"particles.generate": {"kind": "fcc", "nx": 3, "ny": 3, "nz": 18,
+                                          "spacing": 1.002, "jitter": 0.5},
+                   "particles.radius_spread": 0.05, "contact.max_overlap": 0.3})
+    sim = simulation(d)
+    if parallel:
+        launch_parallel(sim)
+    rng = np.random.default_rng(7)
+    p = sim.particles()
+    x = p["x"] * 0.96                               # neighbours overlap; some touch walls
+    x[:, 2] -= (x[:, 2] - p["r"]).min() + 0.005 * p["r"].min()  # the lowest press on the floor
+    sim.set_state(x=x, v=rng.normal(0, 0.02, x.shape), omega=rng.normal(0, 5.0, x.shape),
+                  T=rng.uniform(300.0, 360.0, sim.n))
+    sim.step(10, heat=True)        # springs loaded, some contacts sliding
+    # the listing first: both evaluate the law on the springs as they are (the force pass
+    # then stores a sliding contact's spring reset to the Coulomb cap)
+    p, c, w = sim.particles(), sim.contacts(), sim.wall_contacts()
+    got = force_pass(sim)
+    i, j, n = c["i"], c["j"], p["x"][c["i"]] - p["x"][c["j"]]
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    assert len(i) > sim.n and np.abs(c["ft"]).max() > 0 and len(w["i"]) > 0
+    F = np.zeros((sim.n, 3))
+    F[:, 2] = -p["m"] * sim.scene.gravity
+    tau, Q = np.zeros((sim.n, 3)), np.zeros(sim.n)
+    fc = (c["fn"] + c["fd"])[:, None] * n + c["ft"]
+    lever = np.cross(n, c["ft"])
+    for idx, sign, rad in ((i, 1.0, p["r"][i]), (j, -1.0, p["r"][j])):
+        np.add.at(F, idx, sign * fc)
+        np.add.at(tau, idx, -rad[:, None] * lever)
+        np.add.at(Q, idx, sign * c["q"])
+    nw = WALL_N[w["wall"]]
+    np.add.at(F, w["i"], (w["fn"] + w["fd"])[:, None] * nw + w["ft"])
+    np.add.at(tau, w["i"], -p["r"][w["i"], None] * np.cross(nw, w["ft"]))
+    np.add.at(Q, w["i"], w["q"])
+    scale = np.abs(fc).max()
+    np.testing.assert_allclose(got["f"], F, rtol=0, atol=1e-10 * scale)
+    np.testing.assert_allclose(got["tau"], tau, rtol=0, atol=1e-10 * scale * p["r"].max())
+    np.testing.assert_allclose(got["Q"], Q, rtol=0, atol=1e-10 * np.abs(c["q"]).max())
+    assert abs(got["Q"].sum() - w["q"].sum()) < 1e-9 * np.abs(c["q"]).sum()  # pairs cancel
 
 
 # ------------------------------------------------------------------ checks and bad input
