@@ -183,6 +183,15 @@ def force_pass(sim, heat: bool = True) -> dict:
     return dict(f=m["f"], tau=m["tau"], Q=e.pull("heat")["Q"])
 
 
+def restored_copy(sim):
+    """A new Simulation of sim's scene holding sim's engine state and stepping mode, restored
+    the way :meth:`Simulation.resume` restores a checkpoint (Engine.set_state)."""
+    new = tpd_taichi.Simulation(sim.scene)
+    new.engine.set_state(sim.engine.get_state())
+    new._mode = sim._mode
+    return new
+
+
 def servo_piston(sim, damping: float) -> None:
     """Switch the piston servo back on, with the background damping rate (1/s), for scripted
     :meth:`Simulation.step` calls after a load stage (a stage switches both off at its end;

@@ -1243,6 +1243,7 @@ class Engine:
         for g in self.STATE_GROUPS:
             self.push(g, {k: arrays[k] if k in arrays or k not in self.STATE_DEFAULTS else
                           self.STATE_DEFAULTS[k] for k in self.io[g].names})
+        self.nl.reslab()  # the half list's sweep must match the restored pairs
         self.clear_failure()
 
     def _halve_list(self, arrays: dict) -> dict:

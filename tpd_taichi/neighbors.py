@@ -192,39 +192,56 @@ class NeighborList:
 
     @ti.func
     def _slabs(self):
+        if self.rebuild[None]:
+            self._slab_sort()
+
+    @ti.func
+    def _slab_sort(self):
         # the particles of each slab in index order: a stable counting sort, serial (it runs
         # once per rebuild; index order keeps a sweep's memory access close to sequential
         # for beds generated layer by layer, and makes the order independent of the cell
         # list's, which atomics fill in thread order); then the blocks' bounds, each block
         # >= 2 slabs, cut where the particle count passes k n / nblock
-        if self.rebuild[None]:
-            ti.loop_config(serialize=True)
-            for s in range(self.nslab + 1):
-                self.slab_start[s] = 0
-            ti.loop_config(serialize=True)
-            for i in range(self.n):
-                self.slab_start[self.cell_of[i] // self.slab_cells + 1] += 1
-            ti.loop_config(serialize=True)
-            for s in range(self.nslab):
-                self.slab_start[s + 1] += self.slab_start[s]
-                self.slab_fill[s] = self.slab_start[s]
-            ti.loop_config(serialize=True)
-            for i in range(self.n):
-                s = self.cell_of[i] // self.slab_cells
-                self.slab_list[self.slab_fill[s]] = i
-                self.slab_fill[s] += 1
-            ti.loop_config(serialize=True)
-            for k in range(self.nblock + 1):
-                b = self.nslab
-                if k < self.nblock:
-                    b = 0
-                    if k > 0:  # after the previous bound, leaving 2 slabs per later block
-                        b = self.block_slab[k - 1] + 2
-                        want = k * self.n // self.nblock
-                        while b < self.nslab - 2 * (self.nblock - k) and \
-                                self.slab_start[b] < want:
-                            b += 1
-                self.block_slab[k] = b
+        ti.loop_config(serialize=True)
+        for s in range(self.nslab + 1):
+            self.slab_start[s] = 0
+        ti.loop_config(serialize=True)
+        for i in range(self.n):
+            self.slab_start[self.cell_of[i] // self.slab_cells + 1] += 1
+        ti.loop_config(serialize=True)
+        for s in range(self.nslab):
+            self.slab_start[s + 1] += self.slab_start[s]
+            self.slab_fill[s] = self.slab_start[s]
+        ti.loop_config(serialize=True)
+        for i in range(self.n):
+            s = self.cell_of[i] // self.slab_cells
+            self.slab_list[self.slab_fill[s]] = i
+            self.slab_fill[s] += 1
+        ti.loop_config(serialize=True)
+        for k in range(self.nblock + 1):
+            b = self.nslab
+            if k < self.nblock:
+                b = 0
+                if k > 0:  # after the previous bound, leaving 2 slabs per later block
+                    b = self.block_slab[k - 1] + 2
+                    want = k * self.n // self.nblock
+                    while b < self.nslab - 2 * (self.nblock - k) and \
+                            self.slab_start[b] < want:
+                        b += 1
+            self.block_slab[k] = b
+
+    @ti.kernel
+    def _reslab_kernel(self):
+        for i in range(self.n):
+            self.cell_of[i] = self.cell_index(self.cell_of_pos(self.x_ref[i]))
+        self._slab_sort()
+
+    def reslab(self) -> None:
+        """Recompute the sweep's slabs and blocks for a list restored from a checkpoint: from
+        the positions it was built at (x_ref), so that they match its pairs; the list itself
+        is left as it is (a restart stays bit-identical)."""
+        if self.half:
+            self._reslab_kernel()
 
     @ti.func
     def block_range(self, block):

@@ -14,7 +14,7 @@ import pytest
 
 import tpd_taichi
 from conftest import (R0, SS304, force_pass, launch_parallel, make_scene, particle_scene,
-                      simulation)
+                      restored_copy, simulation)
 from tpd_taichi.contact import damping_coefficient
 from tpd_taichi.scene import SceneError
 from tpd_taichi.simulation import SimulationError
@@ -304,6 +304,30 @@ def test_every_contact_counts_once_with_its_reaction(parallel):
     np.testing.assert_allclose(got["tau"], tau, rtol=0, atol=1e-10 * scale * p["r"].max())
     np.testing.assert_allclose(got["Q"], Q, rtol=0, atol=1e-10 * np.abs(c["q"]).max())
     assert abs(got["Q"].sum() - w["q"].sum()) < 1e-9 * np.abs(c["q"]).sum()  # pairs cancel
+
+
+def test_restored_state_steps_bit_identically():
+    """A 3-D state restored into a new Simulation (as a resume does) steps on exactly like the
+    original: the restored neighbour list is swept in the slab order of the positions it was
+    built at, not in that of the new Simulation's own first build (here a bed shifted up by
+    several cells from it)."""
+    d = _scene3(**{"particles.generate": {"kind": "fcc", "nx": 3, "ny": 3, "nz": 12,
+                                          "spacing": 1.002, "jitter": 0.5},
+                   "box.height": 0.06})
+    a = simulation(d)
+    p = a.particles()
+    x = p["x"] * (1.0 - 3e-3)
+    x[:, 2] += 8.0 * p["r"].max()
+    a.set_state(x=x, v=np.random.default_rng(2).normal(0, 0.02, x.shape),
+                T=np.linspace(300.0, 360.0, a.n))
+    a.step(30, heat=True)
+    b = restored_copy(a)
+    for sim in (a, b):
+        sim.step(60, heat=True)
+    pa, pb = a.particles(), b.particles()
+    assert np.abs(pa["v"]).max() > 0
+    for k in ("x", "v", "omega", "T"):
+        np.testing.assert_array_equal(pa[k], pb[k], err_msg=k)
 
 
 # ------------------------------------------------------------------ checks and bad input
