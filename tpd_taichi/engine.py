@@ -648,8 +648,7 @@ class Engine:
         self.piston_fdsum[None] = 0.0
         if ti.static(not self.half):
             for i in range(self.n):
-                F, tq, q = self._gather_pairs(i, dt, self._body_force(i), self.zero_t(), 0.0,
-                                              heat)
+                F, tq, q = self._pairs(i, dt, self._body_force(i), self.zero_t(), 0.0, heat)
                 F, tq, q = self._walls(i, dt, F, tq, q, heat)
                 self.f[i] = ti.cast(F, self.real)
                 self.tau[i] = ti.cast(tq, self.real)
@@ -703,8 +702,10 @@ class Engine:
         return F, tq, q
 
     @ti.func
-    def _gather_pairs(self, i, dt, F, tq, q, heat: ti.template()):
-        """Full list: add every pair contact of particle i to its (F, tau, Q)."""
+    def _pairs(self, i, dt, F, tq, q, heat: ti.template()):
+        """Add the pair contacts in particle i's neighbour list to its (F N, tau N m, Q W).
+        The half list also adds each contact's reaction to j (-F, the torque lever scaled by
+        r_j, -Q): it holds each pair once, in the list of its lower index."""
         xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
         ri, mi, Ti = self.r[i], self.m[i], self.T[i]
         ma = self.mat[i]
@@ -714,13 +715,28 @@ class Engine:
             if dist2 < rsum * rsum:
                 c = self.pair_contact(ri, mi, ma, vi, wi, j, d, dist2, self.spring(i, k), dt,
                                       heat)
-                F += c.fn * c.n
                 if ti.static(self.friction):
                     self.nl.xi[i, k] = c.xi
-                    F += self.tangent_force(c)
-                    tq -= ri * self.lever(c)
-                if ti.static(heat):
-                    q += c.H * (self.T[j] - Ti)
+                if ti.static(not self.half):
+                    F += c.fn * c.n
+                    if ti.static(self.friction):
+                        F += self.tangent_force(c)
+                        tq -= ri * self.lever(c)
+                    if ti.static(heat):
+                        q += c.H * (self.T[j] - Ti)
+                else:
+                    Fc = c.fn * c.n
+                    if ti.static(self.friction):
+                        Fc += self.tangent_force(c)
+                        lv = self.lever(c)
+                        tq -= ri * lv
+                        self.ta[j] = self.ta[j] - self.r[j] * lv
+                    F += Fc
+                    self.fa[j] = self.fa[j] - Fc
+                    if ti.static(heat):
+                        qc = c.H * (self.T[j] - Ti)
+                        q += qc
+                        self.Q[j] = self.Q[j] - qc
                 if c.delta > self.max_overlap * ti.min(ri, self.r[j]):
                     self.flag(FAIL_OVERLAP, i)
             elif ti.static(self.friction):
@@ -729,37 +745,8 @@ class Engine:
 
     @ti.func
     def _scatter_pairs(self, i, dt, heat: ti.template()):
-        """Half list: evaluate the pairs (i, j > i) of particle i once; add each to i and its
-        reaction to j (-F, the same torque lever scaled by r_j, -Q)."""
-        xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
-        ri, mi, Ti = self.r[i], self.m[i], self.T[i]
-        ma = self.mat[i]
-        F = ti.Vector([0.0] * self.dim)
-        tq = self.zero_t()
-        q = 0.0
-        for k in range(self.nl.count[i]):
-            j = self.nl.nbr[i, k]
-            d, dist2, rsum = self.touching(xi_, ri, j)
-            if dist2 < rsum * rsum:
-                c = self.pair_contact(ri, mi, ma, vi, wi, j, d, dist2, self.spring(i, k), dt,
-                                      heat)
-                Fc = c.fn * c.n
-                if ti.static(self.friction):
-                    self.nl.xi[i, k] = c.xi
-                    Fc += self.tangent_force(c)
-                    lv = self.lever(c)
-                    tq -= ri * lv
-                    self.ta[j] = self.ta[j] - self.r[j] * lv
-                F += Fc
-                self.fa[j] = self.fa[j] - Fc
-                if ti.static(heat):
-                    qc = c.H * (self.T[j] - Ti)
-                    q += qc
-                    self.Q[j] = self.Q[j] - qc
-                if c.delta > self.max_overlap * ti.min(ri, self.r[j]):
-                    self.flag(FAIL_OVERLAP, i)
-            elif ti.static(self.friction):
-                self.nl.xi[i, k] = self.zero_t()
+        """Half list: particle i's pairs (j > i) once, each added to i and to j."""
+        F, tq, q = self._pairs(i, dt, ti.Vector([0.0] * self.dim), self.zero_t(), 0.0, heat)
         self.fa[i] = self.fa[i] + F
         self.ta[i] = self.ta[i] + tq
         if ti.static(heat):

@@ -5,9 +5,10 @@ The Verlet list is also the store of each contact's tangential history: particle
 pairs that survive. A full list stores both (i, j) and (j, i), so the force pass is a pure
 gather (no float atomics); a half list (``half=True``, the 3-D CPU engine) stores each pair once,
 in the list of its lower index, and the force pass evaluates it once and adds its reaction to j
-without atomics by sweeping horizontal slabs of cells in three phases (see
-:meth:`NeighborList.slab_range`). A rebuild is triggered when any particle has moved more than skin / 2 since
-the last build (flag set by the integrator), which guarantees no contact is missed.
+without atomics by sweeping blocks of horizontal cell slabs in two phases (see
+:meth:`NeighborList.block_range`). A rebuild is triggered when any particle has moved more
+than skin / 2 since the last build (flag set by the integrator), which guarantees no contact
+is missed.
 
 Counting sort: count particles per cell (integer atomics), exclusive prefix sum, scatter. Each
 particle's list is then sorted by j so that runs are deterministic whatever the thread count.
