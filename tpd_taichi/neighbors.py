@@ -50,8 +50,8 @@ class NeighborList:
         self.inv_c = tuple(c / e for c, e in zip(self.nc, extent))
         self.ncx, self.ncy = self.nc[0], self.nc[1]
         ncell = self.ncell = int(np.prod(self.nc))
-        # a slab: the cells of one index along the last (vertical) axis, contiguous in the
-        # cell order (x fastest), so its particles are one run of ``sorted``
+        # a slab: the cells of one index along the last (vertical) axis (the half list's
+        # sweep, see block_range)
         self.nslab, self.slab_cells = self.nc[-1], int(np.prod(self.nc[:-1]))
         # the slab sweep: 2 x tasks blocks of >= 2 slabs each (fewer tasks on a short grid)
         self.tasks = max(1, min(int(tasks), self.nslab // 4))
