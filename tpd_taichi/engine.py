@@ -1052,7 +1052,8 @@ class Engine:
 
     def _listing(self) -> dict:
         """Run :meth:`_list_contacts` on the current neighbour list: NumPy columns of the
-        pair rows (off: CSR offsets, owner i, j, fn, fd, ft, xi, a, H, q) and the dense
+        pair rows of the list (both directions; a half list: each pair once, i < j; see
+        :meth:`_both_ways`) (off: CSR offsets, owner i, j, fn, fd, ft, xi, a, H, q) and the dense
         (N, 2 dim) wall arrays (touch, fn, fd, ft, xi, a, H; zero where not touching)."""
         n, nw, D = self.n, self.nw, self.dim
         cnt = np.zeros(n, np.int32)
@@ -1075,17 +1076,25 @@ class Engine:
         k = int(off[-1])
         p = {key: v[:k] for key, v in p.items()}
         p["i"] = np.repeat(np.arange(n, dtype=np.int32), cnt)
-        if self.half:  # add the (j, i) rows: the law is antisymmetric in n, ft, xi, q
-            sign = {"ft": -1.0, "xi": -1.0, "q": -1.0}
-            full = {key: np.concatenate([v, sign.get(key, 1) * v]) for key, v in p.items()
-                    if key not in ("i", "j")}
-            full["i"] = np.concatenate([p["i"], p["j"]])
-            full["j"] = np.concatenate([p["j"], p["i"]])
-            order = np.lexsort((full["j"], full["i"]))
-            p = {key: v[order] for key, v in full.items()}
-            off = np.zeros(n + 1, np.int32)
-            np.cumsum(np.bincount(p["i"], minlength=n), out=off[1:])
         return dict(off=off, pairs=p, walls=w)
+
+    def _both_ways(self, lst: dict) -> tuple[np.ndarray, dict]:
+        """(CSR offsets, pair rows) of a :meth:`_listing` with every pair in both directions,
+        sorted by (i, j): a half list's rows plus their (j, i) mirrors (the law is
+        antisymmetric in n, ft, xi and q)."""
+        off, p = lst["off"], lst["pairs"]
+        if not self.half:
+            return off, p
+        sign = {"ft": -1.0, "xi": -1.0, "q": -1.0}
+        full = {key: np.concatenate([v, sign.get(key, 1) * v]) for key, v in p.items()
+                if key not in ("i", "j")}
+        full["i"] = np.concatenate([p["i"], p["j"]])
+        full["j"] = np.concatenate([p["j"], p["i"]])
+        order = np.lexsort((full["j"], full["i"]))
+        full = {key: v[order] for key, v in full.items()}
+        off = np.zeros(self.n + 1, np.int32)
+        np.cumsum(np.bincount(full["i"], minlength=self.n), out=off[1:])
+        return off, full
 
     def freeze(self) -> dict:
         """Compile the touching pairs into a fixed network of conductances (CSR).
@@ -1096,7 +1105,8 @@ class Engine:
         n = self.n
         self.nl.build(self.x, self.r)
         lst = self._listing()
-        off, j, H, wall_H = lst["off"], lst["pairs"]["j"], lst["pairs"]["H"], lst["walls"]["H"]
+        off, p = self._both_ways(lst)
+        j, H, wall_H = p["j"], p["H"], lst["walls"]["H"]
         nnz = max(len(j), 1)
         fields = dict(off=ti.field(ti.i32, n + 1), j=ti.field(ti.i32, nnz),
                       H=ti.field(ti.f64, nnz), wall_H=ti.field(ti.f64, (n, self.nw)))
@@ -1170,7 +1180,7 @@ class Engine:
     @staticmethod
     def _pairs_of(lst: dict) -> dict:
         p = lst["pairs"]
-        keep = p["j"] > p["i"]   # rows are sorted by (i, j) already
+        keep = p["j"] > p["i"]   # rows are sorted by (i, j) already (a half list: all kept)
         return {k: p[k][keep] for k in ("i", "j", "fn", "fd", "ft", "xi", "a", "H", "q")}
 
     def _walls_of(self, lst: dict, wall_temperature, wall_active) -> dict:
