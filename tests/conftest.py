@@ -183,10 +183,18 @@ def force_pass(sim, heat: bool = True) -> dict:
     return dict(f=m["f"], tau=m["tau"], Q=e.pull("heat")["Q"])
 
 
-def restored_copy(sim):
+def restored_copy(sim, full_list: bool = False):
     """A new Simulation of sim's scene holding sim's engine state and stepping mode, restored
-    the way :meth:`Simulation.resume` restores a checkpoint (Engine.set_state)."""
-    new = tpd_taichi.Simulation(sim.scene)
+    the way :meth:`Simulation.resume` restores a checkpoint (Engine.set_state). full_list:
+    the new engine keeps the full neighbour list (both directions, a GPU's) on the CPU."""
+    from tpd_taichi import engine
+
+    old, engine.HALF_LIST = engine.HALF_LIST, (False if full_list else engine.HALF_LIST)
+    try:
+        new = tpd_taichi.Simulation(sim.scene)
+    finally:
+        engine.HALF_LIST = old
+    assert new.engine.half != full_list
     new.engine.set_state(sim.engine.get_state())
     new._mode = sim._mode
     return new

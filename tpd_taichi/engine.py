@@ -48,11 +48,14 @@ PARALLEL_MIN = 15000          # coupled DEM: parallel wins clearly at 100k (1.5-
                               # shared 2-core machine) against 0.5-1.1e7 serial
 # The same size holds for spheres. It was 20 000 until December 2026, which sent the 19 670-
 # sphere bed of bench/vs_lammps.py (its "20k") down the serial path: 1.6e6 particle-steps/s
-# there against 2.7e6 parallel (full list, 2 threads, one session). The parallel 3-D pass is
+# there against 2.7e6 parallel (full list, 2 threads, one session). The parallel pass is
 # the same arithmetic in the same order as the serial one (the half list's slab sweep).
 # Taichi 1.7's smallest block of a parallel CPU loop (cpu_block_dim_adaptive): the half list's
 # slab sweep spaces its blocks this far apart in its loop so that each thread gets one
 SLAB_GRAIN = 512
+# None: the half Verlet list on the CPU, the full one on a GPU; False: the full list on the
+# CPU too (the tests restore half-list checkpoints into it, as a GPU run would)
+HALF_LIST = None
 FROZEN_PARALLEL_MIN = 200000  # frozen heat: serial passes still win at 100k on 2 cores
 
 # Piston servo: growth per step of its in-contact travel cap while the force is below half the
@@ -209,9 +212,9 @@ class Engine:
         self.always_rebuild = False  # benchmark: rebuild the cell list every step (no skin reuse)
         cell = cell_size(r, self.skin)
         extent = (width, height) if D == 2 else (width, self.depth, height)
-        # 3-D on the CPU: a half Verlet list, each pair evaluated once (see interact); a GPU
-        # keeps the full list (one thread per particle, no slab sweep)
-        self.half = D == 3 and runtime.current_arch() in ("x64", "arm64")
+        # on the CPU a half Verlet list, each pair evaluated once (see interact; 2-D too since
+        # 20 December 2026); a GPU keeps the full list (one thread per particle, no sweep)
+        self.half = runtime.current_arch() in ("x64", "arm64") and HALF_LIST is not False
         self.nl = NeighborList(max(n, 1), capacity, extent, cell, self.skin, self.friction,
                                half=self.half,
                                tasks=ti.lang.impl.current_cfg().cpu_max_num_threads)
@@ -219,7 +222,7 @@ class Engine:
         self.fa, self.ta = self.f, self.tau
         if self.half and real != ti.f64:
             self.fa = ti.Vector.field(D, ti.f64, n)
-            self.ta = ti.Vector.field(3, ti.f64, n)
+            self.ta = ti.field(ti.f64, n) if D == 2 else ti.Vector.field(3, ti.f64, n)
 
         # host copies go through a few bundles (one kernel each way per bundle, instead of
         # one per field: see tpd_taichi.transfer)
@@ -1081,11 +1084,14 @@ class Engine:
     def _both_ways(self, lst: dict) -> tuple[np.ndarray, dict]:
         """(CSR offsets, pair rows) of a :meth:`_listing` with every pair in both directions,
         sorted by (i, j): a half list's rows plus their (j, i) mirrors (the law is
-        antisymmetric in n, ft, xi and q)."""
+        antisymmetric in n and q, and in the 3-D vectors ft and xi)."""
         off, p = lst["off"], lst["pairs"]
         if not self.half:
             return off, p
-        sign = {"ft": -1.0, "xi": -1.0, "q": -1.0}
+        # 2-D: ft and xi are scalars along t = (-n_y, n_x), which turns with n: the same
+        # in j's frame; 3-D: vectors, reversed
+        flip = 1.0 if self.dim == 2 else -1.0
+        sign = {"ft": flip, "xi": flip, "q": -1.0}
         full = {key: np.concatenate([v, sign.get(key, 1) * v]) for key, v in p.items()
                 if key not in ("i", "j")}
         full["i"] = np.concatenate([p["i"], p["j"]])
@@ -1235,8 +1241,9 @@ class Engine:
 
     def set_state(self, arrays: dict) -> None:
         """Restore :meth:`get_state` arrays (same bed, same capacity and laws)."""
-        if self.half and "nl_nbr" in arrays:
-            arrays = {**arrays, **self._halve_list(arrays)}
+        if "nl_nbr" in arrays:
+            arrays = {**arrays, **(self._halve_list(arrays) if self.half else
+                                   self._full_list(arrays))}
         for g in self.STATE_GROUPS:
             self.push(g, {k: arrays[k] if k in arrays or k not in self.STATE_DEFAULTS else
                           self.STATE_DEFAULTS[k] for k in self.io[g].names})
@@ -1244,7 +1251,7 @@ class Engine:
         self.clear_failure()
 
     def _halve_list(self, arrays: dict) -> dict:
-        """A saved Verlet list as this engine keeps it: a full list (both directions, as 3-D
+        """A saved Verlet list as this engine keeps it: a full list (both directions, as
         checkpoints before December 2026 and GPU runs store it) keeps only its j > i slots,
         with their springs, in order; a half list comes back unchanged."""
         nbr = np.array(arrays["nl_nbr"])
@@ -1261,6 +1268,43 @@ class Engine:
             xi = np.array(arrays["nl_xi"])
             nxi = np.zeros_like(xi)
             nxi[rows, pos[rows, cols]] = xi[rows, cols]
+            out["nl_xi"] = nxi
+        return out
+
+    def _full_list(self, arrays: dict) -> dict:
+        """A saved Verlet list as a full-list engine (a GPU) keeps it: a half list (each pair
+        once, in the list of its lower index: CPU runs since December 2026) gets the (j, i)
+        mirror of each slot, its spring the same (2-D: a scalar along the tangent, which
+        turns with n) or reversed (3-D: a vector), each row sorted by j; a full list (a
+        slot with j < i exists wherever any pair does) comes back unchanged."""
+        nbr = np.array(arrays["nl_nbr"])
+        cnt = np.array(arrays["nl_count"])
+        n, cap = nbr.shape
+        slots = np.arange(cap)[None, :]
+        used = slots < cnt[:, None]
+        if np.any(used & (nbr < np.arange(n)[:, None])):
+            return {}
+        rows, cols = np.nonzero(used)
+        i = np.concatenate([rows, nbr[rows, cols]])
+        j = np.concatenate([nbr[rows, cols], rows])
+        order = np.lexsort((j, i))
+        i, j = i[order], j[order]
+        count = np.bincount(i, minlength=n)
+        if count.size and count.max() > cap:
+            raise ValueError(f"the saved neighbour list needs {int(count.max())} slots for a "
+                             f"particle in both directions, this engine has {cap}")
+        start = np.concatenate([[0], np.cumsum(count)[:-1]])
+        pos = np.arange(len(i)) - start[i]
+        out = dict(nl_count=count.astype(cnt.dtype))
+        new = np.zeros_like(nbr)
+        new[i, pos] = j
+        out["nl_nbr"] = new
+        if "nl_xi" in arrays:
+            xi = np.array(arrays["nl_xi"])
+            sign = 1.0 if self.dim == 2 else -1.0
+            both = np.concatenate([xi[rows, cols], sign * xi[rows, cols]])[order]
+            nxi = np.zeros_like(xi)
+            nxi[i, pos] = both
             out["nl_xi"] = nxi
         return out
 
@@ -1297,7 +1341,7 @@ def _pool_key(kw: dict) -> tuple:
     cell = cell_size(r, float(kw["skin"]))
     rest = tuple(sorted((k, str(v) if k == "real" else repr(v))
                         for k, v in kw.items() if k not in _ARRAYS))
-    return (len(r), np.asarray(kw["pair"]["E"]).shape, repr(cell)) + rest
+    return (len(r), np.asarray(kw["pair"]["E"]).shape, repr(cell), HALF_LIST) + rest
 
 
 def engine_for(**kw) -> Engine:

@@ -3,7 +3,7 @@
 The Verlet list is also the store of each contact's tangential history: particle i owns up to
 ``capacity`` slots (j, xi_ij), sorted by j, and a rebuild carries xi over to the new list for the
 pairs that survive. A full list stores both (i, j) and (j, i), so the force pass is a pure
-gather (no float atomics); a half list (``half=True``, the 3-D CPU engine) stores each pair once,
+gather (no float atomics); a half list (``half=True``, the CPU engine) stores each pair once,
 in the list of its lower index, and the force pass evaluates it once and adds its reaction to j
 without atomics by sweeping blocks of horizontal cell slabs in two phases (see
 :meth:`NeighborList.block_range`). A rebuild is triggered when any particle has moved more

@@ -241,7 +241,8 @@ PRECISION_KEYS = {
 NEIGHBOR_KEYS = {
     "skin": _f("Verlet skin as a fraction of the mean radius", 0.3, "-", gt=0, le=2),
     "capacity": Key("int", "neighbour slots per particle (overflow is an error naming the "
-                    "particle); at most 4096 (a disk 19 times larger than its neighbours, the "
+                    "particle; on the CPU each pair takes one slot, in the list of its lower "
+                    "index, a GPU's list holds both directions); at most 4096 (a disk 19 times larger than its neighbours, the "
                     "widest radius_spread, touches about 60); the run needs about "
                     "capacity x 60 bytes per particle", 16, ge=4, le=4096),
 }

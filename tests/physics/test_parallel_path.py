@@ -84,3 +84,87 @@ def test_parallel_failure_names_the_same_step_and_particle():
     assert (errs[0].step, errs[0].particle) == (errs[1].step, errs[1].particle)
     assert errs[0].step > 1
     _same(sims[0].particles(), sims[1].particles())  # both stopped after the same step
+
+
+# the inward normal of each 2-D wall: left, right, bottom, top
+WALL_N2 = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+
+
+@pytest.mark.parametrize("parallel", [False, True])
+def test_every_2d_contact_counts_once_with_its_reaction(parallel):
+    """Per cylinder, the force, torque and heat flow of a 2-D force pass equal the sums, taken
+    here in NumPy, of the contact listing (each pair once: +(fn + fd) n + ft t on i and the
+    opposite on j, t = (-n_y, n_x); torque -r ft on both; q into i and -q into j) and of the
+    wall contacts, plus gravity; on the serial path and on the parallel one (the pass sweeps
+    slabs of cells; this column of 30 rows gives each thread several). Mixed radii, springs
+    loaded, some contacts sliding."""
+    from conftest import force_pass
+    d = _scene(2, **{"particles.generate": {"kind": "hex", "nx": 4, "ny": 30, "spacing": 1.002,
+                                            "jitter": 0.5},
+                     "particles.radius_spread": 0.05, "contact.max_overlap": 0.3})
+    sim = tp.Simulation(tp.Scene.from_dict(d))
+    if parallel:
+        launch_parallel(sim)
+    rng = np.random.default_rng(7)
+    p = sim.particles()
+    x = p["x"] * 0.94                               # neighbours overlap; some touch walls
+    x[:, 1] -= (x[:, 1] - p["r"]).min() + 0.005 * p["r"].min()  # the lowest press on the floor
+    sim.set_state(x=x, v=rng.normal(0, 0.02, x.shape), omega=rng.normal(0, 5.0, sim.n),
+                  T=rng.uniform(300.0, 360.0, sim.n))
+    sim.step(10, heat=True)        # springs loaded, some contacts sliding
+    # the listing first: a sliding contact's spring is reset to the cap by the force pass
+    p, c, w = sim.particles(), sim.contacts(), sim.wall_contacts()
+    got = force_pass(sim)
+    i, j = c["i"], c["j"]
+    n = p["x"][i] - p["x"][j]
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    t = np.stack([-n[:, 1], n[:, 0]], axis=1)
+    assert len(i) > sim.n and np.abs(c["ft"]).max() > 0 and len(w["i"]) > 0
+    assert np.any(np.abs(c["ft"]) >= 0.999 * 0.3 * (c["fn"] + c["fd"]))   # some slide
+    F = np.zeros((sim.n, 2))
+    F[:, 1] = -p["m"] * sim.scene.gravity
+    tau, Q = np.zeros(sim.n), np.zeros(sim.n)
+    fc = (c["fn"] + c["fd"])[:, None] * n + c["ft"][:, None] * t
+    for idx, sign, rad in ((i, 1.0, p["r"][i]), (j, -1.0, p["r"][j])):
+        np.add.at(F, idx, sign * fc)
+        np.add.at(tau, idx, -rad * c["ft"])
+        np.add.at(Q, idx, sign * c["q"])
+    nw = WALL_N2[w["wall"]]
+    tw = np.stack([-nw[:, 1], nw[:, 0]], axis=1)
+    np.add.at(F, w["i"], (w["fn"] + w["fd"])[:, None] * nw + w["ft"][:, None] * tw)
+    np.add.at(tau, w["i"], -p["r"][w["i"]] * w["ft"])
+    np.add.at(Q, w["i"], w["q"])
+    scale = np.abs(fc).max()
+    np.testing.assert_allclose(got["f"], F, rtol=0, atol=1e-10 * scale)
+    np.testing.assert_allclose(got["tau"], tau, rtol=0, atol=1e-10 * scale * p["r"].max())
+    np.testing.assert_allclose(got["Q"], Q, rtol=0, atol=1e-10 * np.abs(c["q"]).max())
+    assert abs(got["Q"].sum() - w["q"].sum()) < 1e-9 * np.abs(c["q"]).sum()  # pairs cancel
+
+
+@pytest.mark.parametrize("dim", DIMS)
+def test_checkpoint_moves_between_half_and_full_lists(dim):
+    """A CPU run keeps each pair once (a half list), a GPU run both directions (a full list);
+    a checkpoint of either restores into the other. Restored into a full-list engine, a
+    half-list state lists the same contacts with the same springs and steps on like the
+    original to round-off (the sums come in another order); halved again, it steps on bit
+    for bit like the original."""
+    from conftest import restored_copy
+    a = tp.Simulation(tp.Scene.from_dict(_scene(dim)))
+    x = a.particles()["x"] * (1.0 - 3e-3)
+    rng = np.random.default_rng(5)
+    a.set_state(x=x, v=rng.normal(0.0, 0.05, x.shape), T=np.linspace(300.0, 360.0, a.n))
+    a.step(20, heat=True)                     # springs loaded
+    b = restored_copy(a, full_list=True)
+    c = restored_copy(b)
+    ca, cb = a.contacts(), b.contacts()
+    assert len(ca["i"]) > a.n and np.abs(ca["xi"]).max() > 0
+    for k in ("i", "j", "xi", "ft", "q"):
+        np.testing.assert_allclose(cb[k], ca[k], rtol=1e-12, atol=1e-15 * np.abs(ca[k]).max(),
+                                   err_msg=k)
+    for s in (a, b, c):
+        s.step(200, heat=True)
+    pa, pb, pc = (s.particles() for s in (a, b, c))
+    for k in ("x", "v", "omega", "T"):
+        np.testing.assert_array_equal(pc[k], pa[k], err_msg=k)
+        np.testing.assert_allclose(pb[k], pa[k], rtol=1e-9, atol=1e-12 * np.abs(pa[k]).max(),
+                                   err_msg=k)

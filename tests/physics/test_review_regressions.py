@@ -41,7 +41,7 @@ def test_failure_names_the_exact_step(tmp_path):
 
 
 def test_neighbour_overflow_is_a_scene_error(tmp_path):
-    d = make_scene({"neighbors.capacity": 4, "neighbors.skin": 1.0})
+    d = make_scene({"neighbors.capacity": 4, "neighbors.skin": 2.0})
     with pytest.raises(tpd_taichi.SceneError, match="neighbors.capacity"):
         simulation(d)
 
