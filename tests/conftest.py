@@ -159,6 +159,50 @@ def harmonic_k(k1, k2):
     return 2.0 * k1 * k2 / (k1 + k2)
 
 
+# the inward normal of each wall: 2-D left, right, bottom, top; 3-D left, right, front, back,
+# bottom, top
+WALL_NORMALS = {2: np.array([[1, 0], [-1, 0], [0, 1], [0, -1]], float),
+                3: np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1],
+                             [0, 0, -1]], float)}
+
+
+def sums_of_listings(p: dict, c: dict, w: dict, gravity: float) -> dict:
+    """Per particle force f (N), torque tau (N m) and heat flow Q (W) summed in NumPy from the
+    listings (``particles()``, ``contacts()``, ``wall_contacts()``) and gravity: each pair
+    once, +(fn + fd) n + F_t on i and the opposite on j (n from j to i; F_t = ft t with
+    t = (-n_y, n_x) in 2-D, the vector ft in 3-D), torque -r F_t-lever on both (2-D: ft,
+    3-D: n x ft), q into i and -q into j; each wall contact likewise with the wall's inward
+    normal. Also scale: the largest pair force component (N)."""
+    x, r = p["x"], p["r"]
+    dim = x.shape[1]
+
+    def tangential(n, ft):  # (the force vector, the lever of the torque)
+        if dim == 2:
+            return ft[:, None] * np.stack([-n[:, 1], n[:, 0]], axis=1), ft
+        return ft, np.cross(n, ft)
+
+    i, j = c["i"], c["j"]
+    n = x[i] - x[j]
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    ftv, lever = tangential(n, c["ft"])
+    F = np.zeros_like(x)
+    F[:, -1] = -p["m"] * gravity
+    tau = np.zeros(len(r)) if dim == 2 else np.zeros((len(r), 3))
+    Q = np.zeros(len(r))
+    fc = (c["fn"] + c["fd"])[:, None] * n + ftv
+    for idx, sign, rad in ((i, 1.0, r[i]), (j, -1.0, r[j])):
+        np.add.at(F, idx, sign * fc)
+        np.add.at(tau, idx, -(rad if dim == 2 else rad[:, None]) * lever)
+        np.add.at(Q, idx, sign * c["q"])
+    nw = WALL_NORMALS[dim][w["wall"]]
+    ftw, leverw = tangential(nw, w["ft"])
+    rw = r[w["i"]] if dim == 2 else r[w["i"], None]
+    np.add.at(F, w["i"], (w["fn"] + w["fd"])[:, None] * nw + ftw)
+    np.add.at(tau, w["i"], -rw * leverw)
+    np.add.at(Q, w["i"], w["q"])
+    return dict(f=F, tau=tau, Q=Q, scale=np.abs(fc).max())
+
+
 # ---------------------------------------------------------------- internals (this block only)
 # Tests use the public Simulation API. The few checks that need more reach the engine (or a
 # private Simulation attribute) here and nowhere else, so a change inside the engine touches

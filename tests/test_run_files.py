@@ -46,6 +46,16 @@ def _status(path: Path) -> str:
         return str(f.attrs["status"])
 
 
+def _has_frame(path: Path) -> bool:
+    """Whether the run file being written at path holds a frame yet (read without HDF5's
+    file lock, which the writer holds; a read that catches it mid-write is retried)."""
+    try:
+        with h5py.File(path, "r", locking=False) as f:
+            return len(f["frames"]) >= 1
+    except Exception:  # noqa: BLE001 - not there yet, or caught between two writes
+        return False
+
+
 def _spawn(args, **kw) -> subprocess.Popen:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     return subprocess.Popen([sys.executable, "-m", "tpd_taichi", *args], cwd=ROOT, env=env,
@@ -105,7 +115,8 @@ def test_second_run_into_the_same_file_is_refused_and_sigterm_interrupts(tmp_pat
         err = capsys.readouterr().err
         assert code == 2
         assert "another run is writing" in err and f"pid {proc.pid}" in err
-        time.sleep(2.0)  # let it run a little
+        # let it write a frame (a machine compiling the kernels afresh takes a while)
+        _wait_for(lambda: _has_frame(out / "run.h5.part"), proc)
         proc.send_signal(signal.SIGTERM)
         stdout, stderr = proc.communicate(timeout=120)
     finally:

@@ -14,7 +14,7 @@ import pytest
 
 import tpd_taichi
 from conftest import (R0, SS304, force_pass, launch_parallel, make_scene, particle_scene,
-                      restored_copy, simulation)
+                      restored_copy, simulation, sums_of_listings)
 from tpd_taichi.contact import damping_coefficient
 from tpd_taichi.scene import SceneError
 from tpd_taichi.simulation import SimulationError
@@ -253,10 +253,6 @@ def test_mindlin_contact_output_in_3d():
                                rtol=1e-12)
 
 
-# the inward normal of each 3-D wall: left, right, front, back, bottom, top
-WALL_N = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
-
-
 @pytest.mark.parametrize("parallel", [False, True])
 def test_every_contact_counts_once_with_its_reaction(parallel):
     """The 3-D force pass evaluates each touching pair once and adds the reaction to the
@@ -283,26 +279,13 @@ def test_every_contact_counts_once_with_its_reaction(parallel):
     # then stores a sliding contact's spring reset to the Coulomb cap)
     p, c, w = sim.particles(), sim.contacts(), sim.wall_contacts()
     got = force_pass(sim)
-    i, j, n = c["i"], c["j"], p["x"][c["i"]] - p["x"][c["j"]]
-    n /= np.linalg.norm(n, axis=1)[:, None]
-    assert len(i) > sim.n and np.abs(c["ft"]).max() > 0 and len(w["i"]) > 0
-    F = np.zeros((sim.n, 3))
-    F[:, 2] = -p["m"] * sim.scene.gravity
-    tau, Q = np.zeros((sim.n, 3)), np.zeros(sim.n)
-    fc = (c["fn"] + c["fd"])[:, None] * n + c["ft"]
-    lever = np.cross(n, c["ft"])
-    for idx, sign, rad in ((i, 1.0, p["r"][i]), (j, -1.0, p["r"][j])):
-        np.add.at(F, idx, sign * fc)
-        np.add.at(tau, idx, -rad[:, None] * lever)
-        np.add.at(Q, idx, sign * c["q"])
-    nw = WALL_N[w["wall"]]
-    np.add.at(F, w["i"], (w["fn"] + w["fd"])[:, None] * nw + w["ft"])
-    np.add.at(tau, w["i"], -p["r"][w["i"], None] * np.cross(nw, w["ft"]))
-    np.add.at(Q, w["i"], w["q"])
-    scale = np.abs(fc).max()
-    np.testing.assert_allclose(got["f"], F, rtol=0, atol=1e-10 * scale)
-    np.testing.assert_allclose(got["tau"], tau, rtol=0, atol=1e-10 * scale * p["r"].max())
-    np.testing.assert_allclose(got["Q"], Q, rtol=0, atol=1e-10 * np.abs(c["q"]).max())
+    assert len(c["i"]) > sim.n and np.abs(c["ft"]).max() > 0 and len(w["i"]) > 0
+    want = sums_of_listings(p, c, w, sim.scene.gravity)
+    scale = want["scale"]
+    np.testing.assert_allclose(got["f"], want["f"], rtol=0, atol=1e-10 * scale)
+    np.testing.assert_allclose(got["tau"], want["tau"], rtol=0,
+                               atol=1e-10 * scale * p["r"].max())
+    np.testing.assert_allclose(got["Q"], want["Q"], rtol=0, atol=1e-10 * np.abs(c["q"]).max())
     assert abs(got["Q"].sum() - w["q"].sum()) < 1e-9 * np.abs(c["q"]).sum()  # pairs cancel
 
 

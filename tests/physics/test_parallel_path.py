@@ -86,10 +86,6 @@ def test_parallel_failure_names_the_same_step_and_particle():
     _same(sims[0].particles(), sims[1].particles())  # both stopped after the same step
 
 
-# the inward normal of each 2-D wall: left, right, bottom, top
-WALL_N2 = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
-
-
 @pytest.mark.parametrize("parallel", [False, True])
 def test_every_2d_contact_counts_once_with_its_reaction(parallel):
     """Per cylinder, the force, torque and heat flow of a 2-D force pass equal the sums, taken
@@ -98,7 +94,7 @@ def test_every_2d_contact_counts_once_with_its_reaction(parallel):
     wall contacts, plus gravity; on the serial path and on the parallel one (the pass sweeps
     slabs of cells; this column of 30 rows gives each thread several). Mixed radii, springs
     loaded, some contacts sliding."""
-    from conftest import force_pass
+    from conftest import force_pass, sums_of_listings
     d = _scene(2, **{"particles.generate": {"kind": "hex", "nx": 4, "ny": 30, "spacing": 1.002,
                                             "jitter": 0.5},
                      "particles.radius_spread": 0.05, "contact.max_overlap": 0.3})
@@ -115,29 +111,14 @@ def test_every_2d_contact_counts_once_with_its_reaction(parallel):
     # the listing first: a sliding contact's spring is reset to the cap by the force pass
     p, c, w = sim.particles(), sim.contacts(), sim.wall_contacts()
     got = force_pass(sim)
-    i, j = c["i"], c["j"]
-    n = p["x"][i] - p["x"][j]
-    n /= np.linalg.norm(n, axis=1)[:, None]
-    t = np.stack([-n[:, 1], n[:, 0]], axis=1)
-    assert len(i) > sim.n and np.abs(c["ft"]).max() > 0 and len(w["i"]) > 0
+    assert len(c["i"]) > sim.n and np.abs(c["ft"]).max() > 0 and len(w["i"]) > 0
     assert np.any(np.abs(c["ft"]) >= 0.999 * 0.3 * (c["fn"] + c["fd"]))   # some slide
-    F = np.zeros((sim.n, 2))
-    F[:, 1] = -p["m"] * sim.scene.gravity
-    tau, Q = np.zeros(sim.n), np.zeros(sim.n)
-    fc = (c["fn"] + c["fd"])[:, None] * n + c["ft"][:, None] * t
-    for idx, sign, rad in ((i, 1.0, p["r"][i]), (j, -1.0, p["r"][j])):
-        np.add.at(F, idx, sign * fc)
-        np.add.at(tau, idx, -rad * c["ft"])
-        np.add.at(Q, idx, sign * c["q"])
-    nw = WALL_N2[w["wall"]]
-    tw = np.stack([-nw[:, 1], nw[:, 0]], axis=1)
-    np.add.at(F, w["i"], (w["fn"] + w["fd"])[:, None] * nw + w["ft"][:, None] * tw)
-    np.add.at(tau, w["i"], -p["r"][w["i"]] * w["ft"])
-    np.add.at(Q, w["i"], w["q"])
-    scale = np.abs(fc).max()
-    np.testing.assert_allclose(got["f"], F, rtol=0, atol=1e-10 * scale)
-    np.testing.assert_allclose(got["tau"], tau, rtol=0, atol=1e-10 * scale * p["r"].max())
-    np.testing.assert_allclose(got["Q"], Q, rtol=0, atol=1e-10 * np.abs(c["q"]).max())
+    want = sums_of_listings(p, c, w, sim.scene.gravity)
+    scale = want["scale"]
+    np.testing.assert_allclose(got["f"], want["f"], rtol=0, atol=1e-10 * scale)
+    np.testing.assert_allclose(got["tau"], want["tau"], rtol=0,
+                               atol=1e-10 * scale * p["r"].max())
+    np.testing.assert_allclose(got["Q"], want["Q"], rtol=0, atol=1e-10 * np.abs(c["q"]).max())
     assert abs(got["Q"].sum() - w["q"].sum()) < 1e-9 * np.abs(c["q"]).sum()  # pairs cancel
 
 
