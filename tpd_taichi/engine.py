@@ -1292,7 +1292,8 @@ class Engine:
         count = np.bincount(i, minlength=n)
         if count.size and count.max() > cap:
             raise ValueError(f"the saved neighbour list needs {int(count.max())} slots for a "
-                             f"particle in both directions, this engine has {cap}")
+                             f"particle in both directions (a full list), this engine has "
+                             f"{cap}: raise neighbors.capacity to resume here")
         start = np.concatenate([[0], np.cumsum(count)[:-1]])
         pos = np.arange(len(i)) - start[i]
         out = dict(nl_count=count.astype(cnt.dtype))
