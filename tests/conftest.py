@@ -227,6 +227,24 @@ def force_pass(sim, heat: bool = True) -> dict:
     return dict(f=m["f"], tau=m["tau"], Q=e.pull("heat")["Q"])
 
 
+def check_force_pass_against_listings(sim) -> tuple[dict, dict]:
+    """Assert that the force pass at sim's state gives per particle the force, torque and heat
+    flow of :func:`sums_of_listings` (to 1e-10 of the largest pair force, its torque and
+    heat flow), and that the pair heat flows cancel. The listings are taken first: both
+    evaluate the law on the springs as they are (the force pass then stores a sliding
+    contact's spring reset to the Coulomb cap). Returns (contacts, wall_contacts)."""
+    p, c, w = sim.particles(), sim.contacts(), sim.wall_contacts()
+    got = force_pass(sim)
+    want = sums_of_listings(p, c, w, sim.scene.gravity)
+    scale = want["scale"]
+    np.testing.assert_allclose(got["f"], want["f"], rtol=0, atol=1e-10 * scale)
+    np.testing.assert_allclose(got["tau"], want["tau"], rtol=0,
+                               atol=1e-10 * scale * p["r"].max())
+    np.testing.assert_allclose(got["Q"], want["Q"], rtol=0, atol=1e-10 * np.abs(c["q"]).max())
+    assert abs(got["Q"].sum() - w["q"].sum()) < 1e-9 * np.abs(c["q"]).sum()  # pairs cancel
+    return c, w
+
+
 def restored_copy(sim, full_list: bool = False):
     """A new Simulation of sim's scene holding sim's engine state and stepping mode, restored
     the way :meth:`Simulation.resume` restores a checkpoint (Engine.set_state). full_list:

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import tpd_taichi
-from conftest import (R0, SS304, force_pass, launch_parallel, make_scene, particle_scene,
-                      restored_copy, simulation, sums_of_listings)
+from conftest import (R0, SS304, check_force_pass_against_listings, launch_parallel,
+                      make_scene, particle_scene, restored_copy, simulation)
 from tpd_taichi.contact import damping_coefficient
 from tpd_taichi.scene import SceneError
 from tpd_taichi.simulation import SimulationError
@@ -275,18 +275,8 @@ def test_every_contact_counts_once_with_its_reaction(parallel):
     sim.set_state(x=x, v=rng.normal(0, 0.02, x.shape), omega=rng.normal(0, 5.0, x.shape),
                   T=rng.uniform(300.0, 360.0, sim.n))
     sim.step(10, heat=True)        # springs loaded, some contacts sliding
-    # the listing first: both evaluate the law on the springs as they are (the force pass
-    # then stores a sliding contact's spring reset to the Coulomb cap)
-    p, c, w = sim.particles(), sim.contacts(), sim.wall_contacts()
-    got = force_pass(sim)
+    c, w = check_force_pass_against_listings(sim)
     assert len(c["i"]) > sim.n and np.abs(c["ft"]).max() > 0 and len(w["i"]) > 0
-    want = sums_of_listings(p, c, w, sim.scene.gravity)
-    scale = want["scale"]
-    np.testing.assert_allclose(got["f"], want["f"], rtol=0, atol=1e-10 * scale)
-    np.testing.assert_allclose(got["tau"], want["tau"], rtol=0,
-                               atol=1e-10 * scale * p["r"].max())
-    np.testing.assert_allclose(got["Q"], want["Q"], rtol=0, atol=1e-10 * np.abs(c["q"]).max())
-    assert abs(got["Q"].sum() - w["q"].sum()) < 1e-9 * np.abs(c["q"]).sum()  # pairs cancel
 
 
 def test_restored_state_steps_bit_identically():

@@ -94,7 +94,7 @@ def test_every_2d_contact_counts_once_with_its_reaction(parallel):
     wall contacts, plus gravity; on the serial path and on the parallel one (the pass sweeps
     slabs of cells; this column of 30 rows gives each thread several). Mixed radii, springs
     loaded, some contacts sliding."""
-    from conftest import force_pass, sums_of_listings
+    from conftest import check_force_pass_against_listings
     d = _scene(2, **{"particles.generate": {"kind": "hex", "nx": 4, "ny": 30, "spacing": 1.002,
                                             "jitter": 0.5},
                      "particles.radius_spread": 0.05, "contact.max_overlap": 0.3})
@@ -108,18 +108,9 @@ def test_every_2d_contact_counts_once_with_its_reaction(parallel):
     sim.set_state(x=x, v=rng.normal(0, 0.02, x.shape), omega=rng.normal(0, 5.0, sim.n),
                   T=rng.uniform(300.0, 360.0, sim.n))
     sim.step(10, heat=True)        # springs loaded, some contacts sliding
-    # the listing first: a sliding contact's spring is reset to the cap by the force pass
-    p, c, w = sim.particles(), sim.contacts(), sim.wall_contacts()
-    got = force_pass(sim)
+    c, w = check_force_pass_against_listings(sim)
     assert len(c["i"]) > sim.n and np.abs(c["ft"]).max() > 0 and len(w["i"]) > 0
     assert np.any(np.abs(c["ft"]) >= 0.999 * 0.3 * (c["fn"] + c["fd"]))   # some slide
-    want = sums_of_listings(p, c, w, sim.scene.gravity)
-    scale = want["scale"]
-    np.testing.assert_allclose(got["f"], want["f"], rtol=0, atol=1e-10 * scale)
-    np.testing.assert_allclose(got["tau"], want["tau"], rtol=0,
-                               atol=1e-10 * scale * p["r"].max())
-    np.testing.assert_allclose(got["Q"], want["Q"], rtol=0, atol=1e-10 * np.abs(c["q"]).max())
-    assert abs(got["Q"].sum() - w["q"].sum()) < 1e-9 * np.abs(c["q"]).sum()  # pairs cancel
 
 
 @pytest.mark.parametrize("dim", DIMS)
