@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,27 @@ except ModuleNotFoundError:  # Python 3.10 (pyproject.toml installs tomli there)
     import tomli as tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
+
+# The suite compiles its kernels without Taichi's control-flow-graph optimisation pass (store
+# forwarding and dead-store elimination across a kernel): the suite is mostly compilation,
+# and this halves it (the fast set with a cold kernel cache on the 2-core machine: 22 min 46 s
+# -> 10 min 12 s; quickstart --max-steps 10: 17-20 s -> 9-10 s) at an equal run speed (20k
+# cylinders, 1 thread: 1.31e7 particle-steps/s either way). The arithmetic moves in the last
+# bits (fast-math contractions follow the IR), so the suite's results agree with a user's
+# run to tolerance, not bit for bit: every comparison within the suite compiles both sides
+# alike, and the README test runs its commands (whose figures the README quotes) without it.
+# A variable the user set is left alone; TPD_TEST_SET_ENV names those this file set (read
+# by suite_only_env() in this process, the xdist workers and any later import of this file).
+TEST_ENV = {"TI_CFG_OPTIMIZATION": "0"}
+if "TPD_TEST_SET_ENV" not in os.environ:
+    os.environ["TPD_TEST_SET_ENV"] = ",".join(k for k in TEST_ENV if k not in os.environ)
+    for _k, _v in TEST_ENV.items():
+        os.environ.setdefault(_k, _v)
+
+
+def suite_only_env() -> list[str]:
+    """The environment variables set by this suite, not by the user (see TEST_ENV)."""
+    return [k for k in os.environ.get("TPD_TEST_SET_ENV", "").split(",") if k]
 
 # 304 stainless steel (the ss304 preset, written out so the tests do not depend on it)
 SS304 = dict(density=8000.0, youngs_modulus=193e9, poisson_ratio=0.29, friction=0.3,

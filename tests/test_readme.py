@@ -53,7 +53,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, suite_only_env
 
 README = ROOT / "README.md"
 CAP = ["--max-steps", "50"]
@@ -132,6 +132,8 @@ def _workspace(tmp: Path) -> tuple[Path, dict]:
                                        if os.environ.get("PYTHONPATH") else ""),
                TPD_PROGRESS_EVERY="60")
     env.pop("DISPLAY", None)
+    for k in suite_only_env():  # the suite's compile setting: the README's commands as written
+        env.pop(k, None)
     return work, env
 
 
