@@ -140,3 +140,19 @@ def test_checkpoint_moves_between_half_and_full_lists(dim):
         np.testing.assert_array_equal(pc[k], pa[k], err_msg=k)
         np.testing.assert_allclose(pb[k], pa[k], rtol=1e-9, atol=1e-12 * np.abs(pa[k]).max(),
                                    err_msg=k)
+
+
+def test_half_list_checkpoint_too_full_for_a_full_list_engine_names_the_key():
+    """A half-list checkpoint whose pairs fit neighbors.capacity in one direction but not in
+    both (a GPU resuming a CPU run at a tight capacity) is refused with the key to raise: a
+    hex bed compressed after its start, 3 later neighbours per cylinder against 6 in all."""
+    from conftest import restored_copy
+    d = _scene(2, **{"neighbors.capacity": 4,
+                     "particles.generate": {"kind": "hex", "nx": 12, "ny": 8, "spacing": 1.8,
+                                            "jitter": 0.0}})
+    a = tp.Simulation(tp.Scene.from_dict(d))
+    x = a.particles()["x"]
+    a.set_state(x=x * (0.999 / 1.8))   # a lattice of overlapping cylinders: 6 neighbours each
+    assert len(a.contacts()["i"]) > 2 * a.n
+    with pytest.raises(ValueError, match=r"needs \d+ slots.*raise neighbors\.capacity"):
+        restored_copy(a, full_list=True)
