@@ -62,7 +62,11 @@ def _spawn(args, **kw) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
-def _wait_for(pred, proc=None, timeout=120.0):
+def _wait_for(pred, proc=None, timeout=300.0):
+    """Poll pred until it holds (the run's process must still be alive). The limit is
+    generous: with a cold kernel cache on a loaded 2-core machine the run compiles for
+    minutes first (a 120 s limit once ran out in a CI-like run); the wait ends as soon as
+    pred holds."""
     t0 = time.monotonic()
     while not pred():
         if proc is not None and proc.poll() is not None:
