@@ -493,52 +493,91 @@ def _rsa(r, widths, fh: float, rng) -> tuple[np.ndarray, int]:
     """Random sequential addition (Widom 1966) of non-overlapping disks or spheres of radii r
     (m) into [0, widths...] x [0, fh] (the vertical last), in the order of r: candidate centres
     are drawn uniformly and the first that overlaps no placed particle is kept. Candidates are
-    drawn and tested in batches (a cell grid of edge 2 r_max, tested with NumPy), the batch
-    growing while a particle finds no room; at most 200 n + 1000 candidates in all. Returns
-    (positions (n, dim) m, how many were placed)."""
+    drawn in batches (NumPy), the batch growing while a particle finds no room, and tested one
+    by one, up to the first free one, against the particles in the neighbouring cells of a
+    grid of edge 2 r_max (plain Python floats: a candidate needs tens of tests, and testing
+    whole batches with NumPy cost more in calls than in arithmetic: the 20 000 spheres of a
+    fill like scenes/packed_bed_3d.toml's took 10-11 s that way, 5 s this way, placed at the
+    same points). At most 200 n + 1000 candidates in all. Returns (positions (n, dim) m, how
+    many were placed)."""
     n, d = len(r), len(widths) + 1
     r = np.asarray(r, np.float64)
+    rl = r.tolist()
     cs = 2.0 * float(r.max())
     nc = np.array([max(int(w / cs), 1) for w in (*widths, fh)])
+    ncl = nc.tolist()
     stride = np.cumprod(np.concatenate(([1], nc[:-1])))
-    cap = 4
-    members = np.full((int(np.prod(nc)), cap), -1, np.int64)  # particle ids per cell
-    fill = np.zeros(len(members), np.int64)
-    offs = np.array(list(itertools.product((-1, 0, 1), repeat=d)))      # (3^d, d)
-    x = np.zeros((n + 1, d))       # row n: a far-away dummy for empty member slots
-    x[n] = np.inf
+    sl = stride.tolist()
+    # the cell itself first, then those sharing a face, an edge, a corner: a rejected candidate
+    # (most of them, near the end of a dense fill) is usually rejected by its own cell
+    offs = sorted(itertools.product((-1, 0, 1), repeat=d), key=lambda o: sum(map(abs, o)))
+    deltas = [sum(o * s for o, s in zip(off, sl)) for off in offs]  # an inner cell's neighbours
+
+    def near_edge(ce: list) -> list:
+        """The ids of the neighbour cells (itself included) of a cell on the grid's edge."""
+        out = []
+        for off in offs:
+            w = [v + o for v, o in zip(ce, off)]
+            if all(0 <= a < m for a, m in zip(w, ncl)):
+                out.append(sum(a * s for a, s in zip(w, sl)))
+        return out
+
+    edge: dict[int, list] = {}            # near_edge of the edge cells met so far
+    members: dict[int, list] = {}         # particle ids per occupied cell
+    pos: list = []                        # the placed centres
+    x = np.zeros((n, d))
     lo = np.zeros(d)
     placed, drawn, budget, batch = 0, 0, 200 * n + 1000, 8
     while placed < n and drawn < budget:
         ri = r[placed]
+        rf = rl[placed]
         k = int(min(batch, budget - drawn))
         hi = np.array([w - ri for w in widths] + [max(fh - ri, ri)])
         lo[:] = ri
         c = lo + (hi - lo) * rng.random((k, d))                         # (k, d)
         drawn += k
         cell = np.minimum((c / cs).astype(np.int64), nc - 1)
-        nb = cell[:, None, :] + offs[None, :, :]                         # (k, 3^d, d)
-        inside = np.all((nb >= 0) & (nb < nc), axis=2)
-        ids = np.where(inside, (nb * stride).sum(axis=2), 0)
-        m = np.where(inside[:, :, None], members[ids], -1).reshape(k, -1)  # (k, 3^d cap)
-        m = np.where(m < 0, n, m)
-        dx = x[m] - c[:, None, :]
-        rs = ri + np.where(m < n, r[np.minimum(m, n - 1)], 0.0)
-        free = ~np.any(np.einsum("kmd,kmd->km", dx, dx) < rs * rs, axis=1)
-        if not free.any():
+        cl, cids = c.tolist(), (cell * stride).sum(axis=1).tolist()
+        inner = np.all((cell > 0) & (cell < nc - 1), axis=1).tolist()
+        q = -1
+        for t in range(k):
+            cid = cids[t]
+            if inner[t]:
+                ids = [cid + dl for dl in deltas]
+            else:
+                ids = edge.get(cid)
+                if ids is None:
+                    ids = edge[cid] = near_edge(cell[t].tolist())
+            ct = cl[t]
+            free = True
+            for cj in ids:
+                for j in members.get(cj, ()):
+                    pj = pos[j]
+                    rs = rf + rl[j]
+                    if d == 3:
+                        a0, a1, a2 = pj[0] - ct[0], pj[1] - ct[1], pj[2] - ct[2]
+                        dd = a0 * a0 + a1 * a1 + a2 * a2
+                    else:
+                        a0, a1 = pj[0] - ct[0], pj[1] - ct[1]
+                        dd = a0 * a0 + a1 * a1
+                    if dd < rs * rs:
+                        free = False
+                        break
+                if not free:
+                    break
+            if free:
+                q = t
+                break
+        if q < 0:
             batch = min(2 * batch, 1024)
             continue
-        q = int(np.argmax(free))
         drawn -= k - q - 1          # the candidates after the kept one were not needed
         x[placed] = c[q]
-        cid = int((cell[q] * stride).sum())
-        if fill[cid] == members.shape[1]:
-            members = np.concatenate([members, np.full_like(members, -1)], axis=1)
-        members[cid, fill[cid]] = placed
-        fill[cid] += 1
+        pos.append(cl[q])
+        members.setdefault(cids[q], []).append(placed)
         placed += 1
         batch = int(min(max(8, 2 * (q + 1)), 1024))  # about twice what this one needed
-    return x[:n].copy(), placed
+    return x, placed
 
 
 def _random_fill_3d(scene: Scene, rng) -> Bed:
