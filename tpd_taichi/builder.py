@@ -496,9 +496,9 @@ def _rsa(r, widths, fh: float, rng) -> tuple[np.ndarray, int]:
     drawn in batches (NumPy), the batch growing while a particle finds no room, and tested one
     by one, up to the first free one, against the particles in the neighbouring cells of a
     grid of edge 2 r_max (plain Python floats: a candidate needs tens of tests, and testing
-    whole batches with NumPy cost more in calls than in arithmetic: the 20 000 spheres of a
-    fill like scenes/packed_bed_3d.toml's took 10-11 s that way, 5 s this way, placed at the
-    same points). At most 200 n + 1000 candidates in all. Returns (positions (n, dim) m, how
+    whole batches with NumPy cost more in calls than in arithmetic: `tpd validate
+    scenes/packed_bed_3d.toml`, 20 000 spheres, took 27.5 s that way and 8.8 s this way,
+    placing them at the same points). At most 200 n + 1000 candidates in all. Returns (positions (n, dim) m, how
     many were placed)."""
     n, d = len(r), len(widths) + 1
     r = np.asarray(r, np.float64)
