@@ -24,8 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .models import TANGENTIAL
+from .conduction import pair_conductivity
+from .contact import effective_modulus, effective_shear_modulus
+from .models import NORMAL, TANGENTIAL, resolve
 from .scene import NEIGHBOR_KEYS, Scene, SceneError, wall_names
+from .timescales import rayleigh_time
 
 #: Random sequential addition of equal disks in 2-D jams at an area fraction of about 0.547
 #: (Feder, J. Theor. Biol. 87:237, 1980; Hinrichsen, Feder & Jossang, J. Stat. Phys. 44:793,
@@ -262,7 +265,7 @@ def estimate_disk(scene: Scene, n: int, r_min: float | None = None) -> dict:
 
     Returns: dict(frames, series, total, frame_bytes, n_frames, samples), floats.
     """
-    from .timescales import rayleigh_time
+
 
     out = scene.output
     per = n * 3 * 8 + 4 * 8
@@ -312,6 +315,109 @@ def disk_limit(directory) -> tuple[float, str]:
         return float(shutil.disk_usage(p).free), f"free on {p}"
     except OSError:
         return math.inf, "free space unknown"
+
+
+def mechanical_step(scene: Scene, bed) -> tuple[float, float]:
+    """(dt_mech, Rayleigh time) in s for a scene and its bed; refuses a step above the Rayleigh
+    time of the smallest particle unless time.force (SceneError naming time.dt_mech)."""
+    mat = scene.materials[scene.particles.material]
+    r_min = float(bed.r.min()) if len(bed.r) else 1.0
+    e_model = mat.youngs_modulus * scene.contact["softening"]  # the forces' modulus
+    dt_r = rayleigh_time(r_min, mat.density, e_model, mat.poisson_ratio)
+    t = scene.time
+    dt = t["mech_fraction"] * dt_r if t["dt_mech"] == "auto" else float(t["dt_mech"])
+    if dt > dt_r and not t["force"]:
+        raise SceneError([f"{scene.source}: time.dt_mech: got {dt:.4g} s; expected <= the "
+                          f"Rayleigh-wave time {dt_r:.4g} s (r = {r_min:.4g} m); set "
+                          "time.force = true to run anyway"])
+    return dt, dt_r
+
+
+
+def contact_row(scene: Scene, tab: dict, idx, ma, mb) -> None:
+    """Row idx of a pair or wall table (see :class:`~tpd_taichi.engine.Engine`) for materials
+    ma, mb: E* of the forces (Pa, softened by contact.softening) and the real one (contact
+    radii and conductances), (E*_model / E*_real)^(1/3), G* (Pa), the friction coefficient
+    sqrt(mu_a mu_b), the normal law's damping coefficient calibrated to the restitution
+    sqrt(e_a e_b) and the pair conductivity (W/(m K))."""
+    soft = scene.contact["softening"]
+    e = effective_modulus(ma.youngs_modulus, ma.poisson_ratio, mb.youngs_modulus,
+                          mb.poisson_ratio)
+    tab["E"][idx] = e * soft        # the forces' modulus
+    tab["Er"][idx] = e              # the real one: contact radii and conductances
+    tab["As"][idx] = soft ** (1.0 / 3.0)  # (E*_model / E*_real)^(1/3)
+    tab["G"][idx] = soft * effective_shear_modulus(ma.shear_modulus, ma.poisson_ratio,
+                                                   mb.shear_modulus, mb.poisson_ratio)
+    tab["mu"][idx] = math.sqrt(ma.friction * mb.friction)
+    e_rest = math.sqrt(ma.restitution * mb.restitution)
+    tab["c"][idx] = resolve(NORMAL[scene.contact["normal"]].damping)(e_rest)
+    tab["kh"][idx] = pair_conductivity(ma.conductivity, mb.conductivity)
+
+
+TABLE_KEYS = ("E", "Er", "As", "G", "mu", "c", "kh")
+
+
+@dataclass
+class Model:
+    """The static model of a scene, SI units: its bed and what the engine needs of it that a
+    run does not change. Per particle: mass (kg; rho pi r^2 L for a cylinder, rho 4/3 pi r^3
+    for a sphere), inertia (kg m^2; m r^2 / 2, 2 m r^2 / 5), heat capacity (J/K) and material
+    index. pair: (materials, materials) and wall: (walls, materials) tables of
+    :func:`contact_row`. friction: whether any contact keeps a tangential spring. dt_mech, dt_rayleigh
+    (s): :func:`mechanical_step`. skin (m): the Verlet skin (neighbors.skin x mean radius)."""
+
+    bed: Bed
+    dim: int
+    wall_names: list
+    material_names: list
+    mass: np.ndarray
+    inertia: np.ndarray
+    heat_capacity: np.ndarray
+    mat: np.ndarray
+    pair: dict
+    wall: dict
+    friction: bool
+    dt_mech: float
+    dt_rayleigh: float
+    skin: float
+
+
+def build_model(scene: Scene) -> Model:
+    """The bed (:func:`build_bed`) and the static model of a validated scene (SceneError when
+    the bed cannot be built or the mechanical step is above its limit)."""
+    sc = scene
+    bed = build_bed(sc)
+    names = list(sc.materials)
+    mats = [sc.materials[k] for k in names]
+    n = len(bed.r)
+    mat_p = sc.materials[sc.particles.material]
+    dim = sc.dimension
+    walls = wall_names(dim)
+    if dim == 2:
+        mass = mat_p.density * math.pi * bed.r ** 2 * sc.particles.length  # kg, rho pi r^2 L
+        inertia = 0.5 * mass * bed.r ** 2                               # kg m^2, solid cylinder
+    else:
+        mass = mat_p.density * 4.0 / 3.0 * math.pi * bed.r ** 3          # kg, sphere
+        inertia = 0.4 * mass * bed.r ** 2                               # kg m^2, solid sphere
+    M = len(mats)
+    pair = {k: np.zeros((M, M)) for k in TABLE_KEYS}
+    for a, ma in enumerate(mats):
+        for b, mb in enumerate(mats):
+            contact_row(sc, pair, (a, b), ma, mb)
+    wall = {k: np.zeros((2 * dim, M)) for k in TABLE_KEYS}
+    for w, wn in enumerate(walls):
+        mw = sc.materials[sc.walls[wn].material]
+        for a, ma in enumerate(mats):
+            contact_row(sc, wall, (w, a), ma, mw)
+    friction = TANGENTIAL[sc.contact["tangential"]].springs and \
+        (pair["mu"].max() > 0 or wall["mu"].max() > 0)
+    dt, dt_r = mechanical_step(sc, bed)
+    r_mean = float(bed.r.mean()) if n else 1.0
+    return Model(bed=bed, dim=dim, wall_names=walls, material_names=names, mass=mass,
+                 inertia=inertia, heat_capacity=mass * mat_p.heat_capacity,
+                 mat=np.full(n, names.index(sc.particles.material), np.int32), pair=pair,
+                 wall=wall, friction=bool(friction), dt_mech=dt, dt_rayleigh=dt_r,
+                 skin=sc.neighbors["skin"] * r_mean)
 
 
 def check_disk(scene: Scene, bed: Bed, directory=None) -> dict:

@@ -289,7 +289,7 @@ def cmd_validate(a) -> int:
         from .builder import build_bed
 
         bed = build_bed(scene)
-        from .simulation import mechanical_step
+        from .builder import mechanical_step
 
         dt, dt_r = mechanical_step(scene, bed)
         from .builder import check_disk

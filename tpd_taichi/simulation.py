@@ -25,8 +25,9 @@ warning (recorded as ``converged = False`` in the run file). Instability (NaN, a
 bounds set by the initial and wall temperatures) raises :class:`SimulationError` naming the step
 and the particle.
 
-Layout: this module builds the model from the scene (:func:`mechanical_step`,
-``Simulation._build``) and is the orchestrator and the Python API; each stage kind has a
+Layout: :func:`tpd_taichi.builder.build_model` builds the static model from the scene (the
+bed, masses, the pair and wall tables, the mechanical step); this module makes the engine for
+it and is the orchestrator and the Python API; each stage kind has a
 runner in :mod:`tpd_taichi.stages` (with the time-mark scheduler they share), the checks
 that record or stop a run are in :mod:`tpd_taichi.diagnostics`, and the run file, the
 callbacks and the progress bars in :mod:`tpd_taichi.recorder`.
@@ -43,33 +44,14 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__, runtime
-from .builder import build_bed
-from .contact import effective_modulus, effective_shear_modulus
-from .conduction import pair_conductivity
-from .models import CONDUCTANCE, NORMAL, TANGENTIAL, resolve
+from .builder import build_model, mechanical_step
+from .models import CONDUCTANCE
 from .diagnostics import SimulationError, Where, check_failure, force_scale, residual_force
 from .recorder import Recorder
-from .scene import Scene, SceneError, wall_names
+from .scene import Scene, SceneError
 from .stages import runner
-from .timescales import rayleigh_time
 
 __all__ = ["Simulation", "SimulationError", "mechanical_step"]
-
-
-def mechanical_step(scene: Scene, bed) -> tuple[float, float]:
-    """(dt_mech, Rayleigh time) in s for a scene and its bed; refuses a step above the Rayleigh
-    time of the smallest particle unless time.force (SceneError naming time.dt_mech)."""
-    mat = scene.materials[scene.particles.material]
-    r_min = float(bed.r.min()) if len(bed.r) else 1.0
-    e_model = mat.youngs_modulus * scene.contact["softening"]  # the forces' modulus
-    dt_r = rayleigh_time(r_min, mat.density, e_model, mat.poisson_ratio)
-    t = scene.time
-    dt = t["mech_fraction"] * dt_r if t["dt_mech"] == "auto" else float(t["dt_mech"])
-    if dt > dt_r and not t["force"]:
-        raise SceneError([f"{scene.source}: time.dt_mech: got {dt:.4g} s; expected <= the "
-                          f"Rayleigh-wave time {dt_r:.4g} s (r = {r_min:.4g} m); set "
-                          "time.force = true to run anyway"])
-    return dt, dt_r
 
 
 def _warn_biot(bi: float) -> None:
@@ -135,48 +117,21 @@ class Simulation:
     # ------------------------------------------------------------------ building
     def _build(self, threads) -> None:
         sc = self.scene
-        bed = build_bed(sc)
-        self.bed = bed
-        names = list(sc.materials)
-        self.material_names = names
-        mats = [sc.materials[n] for n in names]
-        pm = names.index(sc.particles.material)
-        n = len(bed.r)
-        mat_p = sc.materials[sc.particles.material]
-        self.dim = sc.dimension
-        self.wall_names = wall_names(self.dim)
+        m = build_model(sc)
+        bed = self.bed = m.bed
+        self.material_names, self.dim, self.wall_names = m.material_names, m.dim, m.wall_names
         self.top = 2 * self.dim - 1     # the top wall's index (the piston)
-        if self.dim == 2:
-            L = sc.particles.length
-            self.mass = mat_p.density * math.pi * bed.r ** 2 * L        # kg, rho pi r^2 L
-            self.inertia = 0.5 * self.mass * bed.r ** 2                 # kg m^2, solid cylinder
-        else:
-            self.mass = mat_p.density * 4.0 / 3.0 * math.pi * bed.r ** 3  # kg, sphere
-            self.inertia = 0.4 * self.mass * bed.r ** 2                 # kg m^2, solid sphere
-        self.heat_capacity = self.mass * mat_p.heat_capacity            # J/K
-        self.mat = np.full(n, pm, np.int32)
-        M = len(mats)
-        pair = {k: np.zeros((M, M)) for k in ("E", "Er", "As", "G", "mu", "c", "kh")}
-        for a, ma in enumerate(mats):
-            for b, mb in enumerate(mats):
-                self._fill(pair, (a, b), ma, mb)
-        wall = {k: np.zeros((2 * self.dim, M)) for k in ("E", "Er", "As", "G", "mu", "c", "kh")}
-        for w, wn in enumerate(self.wall_names):
-            mw = sc.materials[sc.walls[wn].material]
-            for a, ma in enumerate(mats):
-                self._fill(wall, (w, a), ma, mw)
-        self.pair_modulus = pair["E"]   # (materials, materials) E* of the pair forces (Pa)
-        self.wall_modulus = wall["E"]   # (walls, materials) E* of the wall contacts' forces (Pa)
-        self.friction = TANGENTIAL[sc.contact["tangential"]].springs and \
-            (pair["mu"].max() > 0 or wall["mu"].max() > 0)
-
-        dt, dt_r = mechanical_step(sc, bed)
-        self.dt_mech = dt
-        self.checks.update(dt_mech=dt, dt_rayleigh=dt_r, dt_mech_over_rayleigh=dt / dt_r)
-        r_mean = float(bed.r.mean()) if n else 1.0
-        skin = sc.neighbors["skin"] * r_mean
+        self.mass, self.inertia, self.heat_capacity = m.mass, m.inertia, m.heat_capacity
+        self.mat = m.mat
+        self.pair_modulus = m.pair["E"]   # (materials, materials) E* of the pair forces (Pa)
+        self.wall_modulus = m.wall["E"]   # (walls, materials) E* of the wall contacts' (Pa)
+        self.friction = m.friction
+        self.dt_mech = m.dt_mech
+        self.checks.update(dt_mech=m.dt_mech, dt_rayleigh=m.dt_rayleigh,
+                           dt_mech_over_rayleigh=m.dt_mech / m.dt_rayleigh)
+        n = len(bed.r)
         try:
-            self.engine = self._engine(bed, pair, wall, skin)
+            self.engine = self._engine(bed, m.pair, m.wall, m.skin)
         except OverflowError as ex:
             raise SceneError([f"{sc.source}: neighbors.capacity: {ex}"]) from None
         self.n = n
@@ -216,22 +171,6 @@ class Simulation:
         sc = self.scene
         fixed = [sc.walls[w].temperature for w in self.wall_names if sc.walls[w].thermal == "fixed"]
         self.T_bounds = (min([float(T0.min()), *fixed]), max([float(T0.max()), *fixed]))
-
-    def _fill(self, tab, idx, ma, mb) -> None:
-        """Row idx of a pair table (see :class:`~tpd_taichi.engine.Engine`) for materials ma,
-        mb; the damping coefficient is the normal law's calibration of the restitution."""
-        soft = self.scene.contact["softening"]
-        e = effective_modulus(ma.youngs_modulus, ma.poisson_ratio, mb.youngs_modulus,
-                              mb.poisson_ratio)
-        tab["E"][idx] = e * soft        # the forces' modulus
-        tab["Er"][idx] = e              # the real one: contact radii and conductances
-        tab["As"][idx] = soft ** (1.0 / 3.0)  # (E*_model / E*_real)^(1/3)
-        tab["G"][idx] = soft * effective_shear_modulus(ma.shear_modulus, ma.poisson_ratio,
-                                                       mb.shear_modulus, mb.poisson_ratio)
-        tab["mu"][idx] = math.sqrt(ma.friction * mb.friction)
-        e_rest = math.sqrt(ma.restitution * mb.restitution)
-        tab["c"][idx] = resolve(NORMAL[self.scene.contact["normal"]].damping)(e_rest)
-        tab["kh"][idx] = pair_conductivity(ma.conductivity, mb.conductivity)
 
     # ------------------------------------------------------------------ the run file
     def _open_output(self, path: Path, force: bool) -> None:
