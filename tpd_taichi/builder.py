@@ -265,8 +265,6 @@ def estimate_disk(scene: Scene, n: int, r_min: float | None = None) -> dict:
 
     Returns: dict(frames, series, total, frame_bytes, n_frames, samples), floats.
     """
-
-
     out = scene.output
     per = n * 3 * 8 + 4 * 8
     if out["velocities"]:
@@ -333,7 +331,6 @@ def mechanical_step(scene: Scene, bed) -> tuple[float, float]:
     return dt, dt_r
 
 
-
 def contact_row(scene: Scene, tab: dict, idx, ma, mb) -> None:
     """Row idx of a pair or wall table (see :class:`~tpd_taichi.engine.Engine`) for materials
     ma, mb: E* of the forces (Pa, softened by contact.softening) and the real one (contact
@@ -363,8 +360,9 @@ class Model:
     run does not change. Per particle: mass (kg; rho pi r^2 L for a cylinder, rho 4/3 pi r^3
     for a sphere), inertia (kg m^2; m r^2 / 2, 2 m r^2 / 5), heat capacity (J/K) and material
     index. pair: (materials, materials) and wall: (walls, materials) tables of
-    :func:`contact_row`. friction: whether any contact keeps a tangential spring. dt_mech, dt_rayleigh
-    (s): :func:`mechanical_step`. skin (m): the Verlet skin (neighbors.skin x mean radius)."""
+    :func:`contact_row`. friction: whether any contact keeps a tangential spring. dt_mech,
+    dt_rayleigh (s): :func:`mechanical_step`. skin (m): the Verlet skin (neighbors.skin x mean
+    radius)."""
 
     bed: Bed
     dim: int
@@ -604,8 +602,8 @@ def _rsa(r, widths, fh: float, rng) -> tuple[np.ndarray, int]:
     grid of edge 2 r_max (plain Python floats: a candidate needs tens of tests, and testing
     whole batches with NumPy cost more in calls than in arithmetic: `tpd validate
     scenes/packed_bed_3d.toml`, 20 000 spheres, took 27.5 s that way and 8.8 s this way,
-    placing them at the same points). At most 200 n + 1000 candidates in all. Returns (positions (n, dim) m, how
-    many were placed)."""
+    placing them at the same points). At most 200 n + 1000 candidates in all. Returns (the
+    placed centres (placed, dim) in m, how many were placed)."""
     n, d = len(r), len(widths) + 1
     r = np.asarray(r, np.float64)
     rl = r.tolist()
@@ -631,7 +629,6 @@ def _rsa(r, widths, fh: float, rng) -> tuple[np.ndarray, int]:
     edge: dict[int, list] = {}            # near_edge of the edge cells met so far
     members: dict[int, list] = {}         # particle ids per occupied cell
     pos: list = []                        # the placed centres
-    x = np.zeros((n, d))
     lo = np.zeros(d)
     placed, drawn, budget, batch = 0, 0, 200 * n + 1000, 8
     while placed < n and drawn < budget:
@@ -678,12 +675,11 @@ def _rsa(r, widths, fh: float, rng) -> tuple[np.ndarray, int]:
             batch = min(2 * batch, 1024)
             continue
         drawn -= k - q - 1          # the candidates after the kept one were not needed
-        x[placed] = c[q]
         pos.append(cl[q])
         members.setdefault(cids[q], []).append(placed)
         placed += 1
         batch = int(min(max(8, 2 * (q + 1)), 1024))  # about twice what this one needed
-    return x, placed
+    return np.array(pos, np.float64).reshape(placed, d), placed
 
 
 def _random_fill_3d(scene: Scene, rng) -> Bed:
