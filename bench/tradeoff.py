@@ -43,7 +43,12 @@ from tpd_taichi import analysis, runtime  # noqa: E402
 from tpd_taichi.thermal import reference_solution  # noqa: E402
 
 SCENES = {"quickstart": ROOT / "scenes" / "quickstart.toml",
-          "paper": ROOT / "scenes" / "paper_bed.toml"}
+          "paper": ROOT / "scenes" / "paper_bed.toml",
+          "poured3d": ROOT / "scenes" / "packed_bed_3d.toml"}
+#: beds made from a shipped scene by overrides: the poured 3-D bed in a 40 x 40 mm box
+#: (3 200 spheres instead of 20 000: the same pour, a few minutes per route and seed)
+OVERRIDES = {"poured3d": {"particles.generate.count": 3200, "box.width": 0.04,
+                          "box.depth": 0.04}}
 
 THERMAL = [  # (label, stage keys, time keys)
     ("euler f=0.9", {"integrator": "euler"}, {"heat_fraction": 0.9}),
@@ -245,6 +250,8 @@ STATIC = {  # label -> {stage kind: keys set on that stage}; "fast" is the defau
     "fire-nodrop": {"pack": {"method": "fire", "damping": 0.0, "deposit": "none"},
                     "load": {"method": "fire", "damping": 0.0}},
     "drop": {"pack": {"method": "dynamic", "deposit": "drop"}, "load": {"method": "dynamic"}},
+    "roll": {"pack": {"method": "fast", "deposit": "roll"}, "load": {"method": "fast"}},
+    "fast-drop": {"pack": {"method": "fast", "deposit": "drop"}, "load": {"method": "fast"}},
     # = fast, spelled out (the runs of the docs were made with it before fast was named)
     "drop+steps": {"pack": {"method": "dynamic", "deposit": "drop", "step_fraction": 1.0},
                    "load": {"method": "dynamic", "step_fraction": 0.6}},
@@ -259,7 +266,7 @@ def static_case(bed: str, label: str, seed: int, out: Path) -> dict:
     if path.is_file():
         return dict(json.loads(path.read_text()), _fn=str(path.with_suffix(".fn.npy")))
     path.parent.mkdir(parents=True, exist_ok=True)
-    scene = tp.load_scene(SCENES[bed])
+    scene = tp.load_scene(SCENES[bed]).with_overrides(OVERRIDES.get(bed, {}))
     stages = []
     for s in scene.resolved["stages"]:
         s = {k: v for k, v in s.items() if v is not None}

@@ -26,6 +26,7 @@ import numpy as np
 
 from .conduction import pair_conductivity
 from .contact import effective_modulus, effective_shear_modulus
+from .deposit import drop  # noqa: F401  (builder.drop, its home before deposit.py)
 from .models import NORMAL, TANGENTIAL, resolve
 from .scene import NEIGHBOR_KEYS, Scene, SceneError, wall_names
 from .timescales import rayleigh_time
@@ -992,38 +993,3 @@ def check_packing(bed: Bed, source: str, tol: float = 1e-9,
         problems.append(f"{source}: {len(i) - 5} more overlapping pairs")
     if problems:
         raise SceneError(problems)
-
-
-def drop(x: np.ndarray, r: np.ndarray, floor: float = 0.0) -> np.ndarray:
-    """Geometric deposition: every particle moves straight down, lowest first, until it rests
-    on the floor (centre at floor + r) or touches a particle already placed; none moves up or
-    sideways. The bed then starts next to its final height (each particle touches one below)
-    and a pack stage only has to roll the particles into their nests, not let the whole bed
-    fall through its gaps. 2-D and 3-D (the vertical is the last axis).
-
-    Returns the new positions (N, dim) m; no two particles overlap (to round-off)."""
-    x = np.array(x, np.float64)
-    n, dim = x.shape
-    if n == 0:
-        return x
-    r = np.asarray(r, np.float64)
-    cell = 2.0 * float(r.max())
-    h = x[:, :-1]                         # horizontal coordinates
-    key = np.floor(h / cell).astype(np.int64)
-    grid: dict[tuple, list[int]] = {}
-    offsets = [(a,) for a in (-1, 0, 1)] if dim == 2 else \
-        [(a, b) for a in (-1, 0, 1) for b in (-1, 0, 1)]
-    for i in np.argsort(x[:, -1], kind="stable"):
-        z = floor + r[i]
-        k = tuple(key[i])
-        near = [j for o in offsets for j in grid.get(tuple(a + b for a, b in zip(k, o)), ())]
-        if near:
-            near = np.array(near)
-            d2 = np.sum((h[near] - h[i]) ** 2, axis=1)
-            rs = r[near] + r[i]
-            hit = d2 < rs * rs
-            if hit.any():
-                z = max(z, float(np.max(x[near[hit], -1] + np.sqrt(rs[hit] ** 2 - d2[hit]))))
-        x[i, -1] = min(z, x[i, -1])
-        grid.setdefault(k, []).append(int(i))
-    return x

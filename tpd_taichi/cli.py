@@ -596,7 +596,8 @@ def _quiet(p, what: str = "no progress bars or summary") -> None:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="tpd", description="Thermal Particle Dynamics in Taichi: DEM mechanics and "
-        "contact conduction of a monolayer of cylinders (Vargas & McCarthy 2001).",
+        "contact conduction (Vargas & McCarthy 2001) of beds of cylinders (2-D) or "
+        "spheres (3-D).",
         epilog=_examples("tpd run                                   # the quickstart scene",
                          "tpd analyze outputs/quickstart/run.h5     # its EMA fit",
                          "tpd run --help                            # options of one verb"),
@@ -608,7 +609,7 @@ def build_parser() -> argparse.ArgumentParser:
     r = _verb(sub, "run", "run a scene (default: the quickstart scene)",
               "Run every stage of a scene and write its run file (run.h5).",
               ("tpd run                                   # scenes/quickstart.toml",
-               "tpd run scenes/paper_bed.toml --force     # the paper's bed, about 8 min",
+               "tpd run scenes/paper_bed.toml --force     # the paper's bed, about 1 min",
                "tpd run scenes/quickstart.toml --set walls.top.load_kg=30 "
                "-o outputs/quickstart_30kg --force",
                "tpd run scenes/paper_bed.toml --max-steps 100 --no-output   # smoke test"))

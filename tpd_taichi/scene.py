@@ -293,9 +293,14 @@ STAGE_KEYS = {
                    "particle straight down, lowest first, until it rests on the floor or on a "
                    "particle already placed (a geometric deposition: the bed starts next to its "
                    "final height, so the stage only rolls particles into their nests instead of "
-                   "letting the bed fall through its gaps at the damped terminal speed); auto = "
-                   "drop for the fast and fire methods, none for dynamic", "auto",
-                   choices=("auto", "none", "drop")),
+                   "letting the bed fall through its gaps at the damped terminal speed); roll = "
+                   "drop, then roll every particle over those already placed until it rests "
+                   "stably on the floor or on supports that hold it with compressive forces "
+                   "alone (sequential deposition with rolling, Visscher & Bolsterli, Nature "
+                   "239:504, 1972: the bed starts next to a stable packing, so the stage only "
+                   "settles the elastic overlaps); auto = drop for the fast and fire methods, "
+                   "none for dynamic", "auto",
+                   choices=("auto", "none", "drop", "roll")),
     "step_fraction": _f("pack/load: the mechanical step as a fraction of the Rayleigh-wave "
                         "time of the smallest particle (the stability limit); fast and "
                         "dynamic: the stage's constant step (default fast: pack 1, load 0.10 "

@@ -31,7 +31,7 @@ import math
 
 import numpy as np
 
-from .builder import drop
+from .deposit import drop, roll
 from .diagnostics import (Where, allowed_bounds, bounds_error, check_bounds, check_failure,
                           check_frozen_overlaps, contact_checks, explicit_limit, frozen_checks,
                           warn_no_contacts, warn_overshoot)
@@ -379,8 +379,24 @@ class Pack(Mechanical):
 
     def setup(self, sim, dt: float) -> None:
         e = sim.engine
-        if stage_deposit(self.st) == "drop":
-            x = drop(e.pull("motion")["x"], sim.bed.r, float(e.wall_pos[2 * sim.dim - 2]))
+        how = stage_deposit(self.st)
+        if how in ("drop", "roll"):
+            x, floor = e.pull("motion")["x"], float(e.wall_pos[2 * sim.dim - 2])
+            if how == "drop":
+                x = drop(x, sim.bed.r, floor)
+            else:
+                side = [float(e.wall_pos[w]) for w in range(2 * sim.dim - 2)]
+                x, unsettled = roll(x, sim.bed.r, side[0::2], side[1::2], floor,
+                                    seed=sim.scene.seed)
+                sim.checks[f"{self.st.name}_deposit_unsettled"] = unsettled
+                top = float(np.max(x[:, -1] + sim.bed.r))
+                if top > sim.bed.height:  # a rolled bed is looser than some generated ones
+                    k = [s.name for s in sim.scene.stages].index(self.st.name)
+                    raise SceneError([
+                        f"{sim.scene.source}: stages[{k}].deposit: got 'roll', but the rolled "
+                        f"bed reaches {top:.6g} m, above the box top at {sim.bed.height:.6g} "
+                        "m (sequential deposition packs looser than the generated "
+                        "lattice); expected a taller box (box.height) or deposit = 'drop'"])
             sim.set_state(x=x, v=np.zeros_like(x))
         e.piston_on[None] = 0
         e.v_top[None] = 0.0

@@ -130,3 +130,51 @@ def test_step_fraction_sets_the_dynamic_stage_step():
     info = sim.run_stage("pack")
     assert info["dt"] == pytest.approx(0.5 * sim.checks["dt_rayleigh"], rel=1e-12)
     assert sim.time == pytest.approx(100 * info["dt"], rel=1e-12)
+
+
+def _loose_spheres(n=300, width=0.015, top=0.06, seed=5):
+    rng = np.random.default_rng(seed)
+    r = R0 * rng.uniform(0.95, 1.05, n)
+    x = np.concatenate([rng.uniform(1.1 * R0, width - 1.1 * R0, (n, 2)),
+                        rng.uniform(1.1 * R0, top, (n, 1))], axis=1)
+    keep = [0]
+    for i in range(1, n):
+        if np.all(np.linalg.norm(x[keep] - x[i], axis=1) > r[keep] + r[i]):
+            keep.append(i)
+    return x[keep], r[keep]
+
+
+def test_roll_deposit_starts_a_poured_3d_bed_at_rest(tmp_path):
+    """deposit = roll: the spheres rest stably before the first step (each on the floor or on
+    supports that hold it), so the pack only settles the elastic overlaps: a few hundred
+    steps where a dropped pour rolls into its nests for thousands; the walls carry the bed."""
+    x, r = _loose_spheres()
+    steps = {}
+    for how in ("roll", "drop"):
+        st = {"kind": "pack", "method": "fast", "deposit": how, "max_time": 0.01,
+              "damping": 50.0, "ke_threshold": 1e-10}
+        d = particle_scene(tmp_path, x, r, width=0.015, depth=0.015, height=0.07, gravity=G,
+                           material=dict(SS304, restitution=0.3), stages=[st])
+        sim = simulation(d, threads=1)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            info = sim.run_stage("pack")
+        steps[how] = (info["converged"], sim.stage_log["pack"]["steps"])
+        if how == "roll":
+            assert info["converged"], info["reason"]
+            assert sim.checks["pack_deposit_unsettled"] == 0
+            wf = sim.walls()["force"]
+            assert wf[:, -1].sum() == pytest.approx(sim.weight, rel=1e-2)
+    assert steps["roll"][1] * 5 < steps["drop"][1], steps
+
+
+def test_roll_deposit_that_does_not_fit_the_box_names_the_key():
+    # a dense hex lattice with a radius spread (its box 10 % above its top): rolled one by
+    # one, the disks pack looser than the lattice (measured: 0.0313 m against 0.0311 m)
+    d = make_scene({"particles.generate.nx": 30, "particles.generate.ny": 10,
+                    "particles.generate.spacing": 1.001, "particles.radius_spread": 0.01,
+                    "stages": [{"kind": "pack", "deposit": "roll", "max_time": 0.01}]})
+    sim = simulation(d, threads=1)
+    with pytest.raises(tpd_taichi.SceneError, match=r"stages\[0\]\.deposit: got 'roll'.*box "
+                       r"top.*box\.height"):
+        sim.run_stage("pack")
