@@ -62,6 +62,11 @@ def _warn_biot(bi: float) -> None:
 
 
 
+def _of_model(name: str, doc: str) -> property:
+    """A read-only view of the Simulation's static model (builder.Model)."""
+    return property(lambda self: getattr(self.model, name), doc=doc)
+
+
 class Simulation:
     """One bed, built from a :class:`~tpd_taichi.scene.Scene`.
 
@@ -114,19 +119,38 @@ class Simulation:
         if output is not None:
             self._open_output(Path(output), force)
 
+    # the static model (builder.build_model): what a run does not change
+    bed = _of_model("bed", "The initial bed (builder.Bed: x, r, T, the box; SI units).")
+    dim = _of_model("dim", "The dimension: 2 (cylinders) or 3 (spheres).")
+    wall_names = _of_model("wall_names", "The box walls, in the engine's order.")
+    material_names = _of_model("material_names", "The scene's materials, by index.")
+    mass = _of_model("mass", "Particle masses (kg).")
+    inertia = _of_model("inertia", "Particle moments of inertia (kg m^2).")
+    heat_capacity = _of_model("heat_capacity", "Particle heat capacities rho c V (J/K).")
+    mat = _of_model("mat", "Particle material indices.")
+    friction = _of_model("friction", "Whether any contact keeps a tangential spring.")
+    dt_mech = _of_model("dt_mech", "The mechanical step (s).")
+
+    @property
+    def top(self) -> int:
+        """The top wall's index (the piston)."""
+        return 2 * self.dim - 1
+
+    @property
+    def pair_modulus(self) -> np.ndarray:
+        """(materials, materials) E* of the pair forces (Pa)."""
+        return self.model.pair["E"]
+
+    @property
+    def wall_modulus(self) -> np.ndarray:
+        """(walls, materials) E* of the wall contacts (Pa)."""
+        return self.model.wall["E"]
+
     # ------------------------------------------------------------------ building
     def _build(self, threads) -> None:
         sc = self.scene
-        m = build_model(sc)
-        bed = self.bed = m.bed
-        self.material_names, self.dim, self.wall_names = m.material_names, m.dim, m.wall_names
-        self.top = 2 * self.dim - 1     # the top wall's index (the piston)
-        self.mass, self.inertia, self.heat_capacity = m.mass, m.inertia, m.heat_capacity
-        self.mat = m.mat
-        self.pair_modulus = m.pair["E"]   # (materials, materials) E* of the pair forces (Pa)
-        self.wall_modulus = m.wall["E"]   # (walls, materials) E* of the wall contacts' (Pa)
-        self.friction = m.friction
-        self.dt_mech = m.dt_mech
+        m = self.model = build_model(sc)
+        bed = m.bed
         self.checks.update(dt_mech=m.dt_mech, dt_rayleigh=m.dt_rayleigh,
                            dt_mech_over_rayleigh=m.dt_mech / m.dt_rayleigh)
         n = len(bed.r)
