@@ -252,6 +252,10 @@ STATIC = {  # label -> {stage kind: keys set on that stage}; "fast" is the defau
     "drop": {"pack": {"method": "dynamic", "deposit": "drop"}, "load": {"method": "dynamic"}},
     "roll": {"pack": {"method": "fast", "deposit": "roll"}, "load": {"method": "fast"}},
     "fast-drop": {"pack": {"method": "fast", "deposit": "drop"}, "load": {"method": "fast"}},
+    # roll with the rattlers' spin damped and the piston at 0.2 m/s ("set": scene overrides)
+    "roll-spin": {"pack": {"method": "fast", "deposit": "roll", "spin_damping": 50.0},
+                  "load": {"method": "fast", "spin_damping": 50.0},
+                  "set": {"walls.top.max_speed": 0.2}},
     # = fast, spelled out (the runs of the docs were made with it before fast was named)
     "drop+steps": {"pack": {"method": "dynamic", "deposit": "drop", "step_fraction": 1.0},
                    "load": {"method": "dynamic", "step_fraction": 0.6}},
@@ -272,7 +276,7 @@ def static_case(bed: str, label: str, seed: int, out: Path) -> dict:
         s = {k: v for k, v in s.items() if v is not None}
         s.update(STATIC[label].get(s["kind"], {}))
         stages.append(s)
-    sc = scene.replace(seed=seed, stages=stages)
+    sc = scene.replace(seed=seed, stages=stages).with_overrides(STATIC[label].get("set", {}))
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as warned:
         warnings.simplefilter("always")

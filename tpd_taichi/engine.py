@@ -208,6 +208,7 @@ class Engine:
         self.fail_step = ti.field(ti.i64, ())
         self.step_no = ti.field(ti.i64, ())         # coupled steps done (the failure clock)
         self.damping = ti.field(ti.f64, ())         # background viscous damping rate (1/s)
+        self.spin_damping = ti.field(ti.f64, ())    # its rotational twin (1/s)
         self.fire = ti.field(ti.f64, FIRE_SLOTS)    # FIRE minimiser state (see fire_steps)
         self.always_rebuild = False  # benchmark: rebuild the cell list every step (no skin reuse)
         cell = cell_size(r, self.skin)
@@ -235,7 +236,7 @@ class Engine:
                               piston_fdsum=self.piston_fdsum, piston_boost=self.piston_boost,
                               wall_T=self.wall_T, wall_on=self.wall_on, wall_q=self.wall_q,
                               wall_energy=self.wall_energy, step_no=self.step_no,
-                              damping=self.damping)),
+                              damping=self.damping, spin_damping=self.spin_damping)),
             history=Bundle(self._history_fields()),
             setup=Bundle(dict(r=self.r, m=self.m, inv_m=self.inv_m, inv_I=self.inv_I,
                               inv_C=self.inv_C, mat=self.mat, pE=self.pE, pEr=self.pEr,
@@ -651,7 +652,8 @@ class Engine:
         self.piston_fdsum[None] = 0.0
         if ti.static(not self.half):
             for i in range(self.n):
-                F, tq, q = self._pairs(i, dt, self._body_force(i), self.zero_t(), 0.0, heat)
+                F, tq, q = self._pairs(i, dt, self._body_force(i), self._body_torque(i), 0.0,
+                                       heat)
                 F, tq, q = self._walls(i, dt, F, tq, q, heat)
                 self.f[i] = ti.cast(F, self.real)
                 self.tau[i] = ti.cast(tq, self.real)
@@ -659,7 +661,8 @@ class Engine:
                     self.Q[i] = q
         else:
             for i in range(self.n):
-                F, tq, q = self._walls(i, dt, self._body_force(i), self.zero_t(), 0.0, heat)
+                F, tq, q = self._walls(i, dt, self._body_force(i), self._body_torque(i), 0.0,
+                                       heat)
                 self.fa[i] = F
                 self.ta[i] = tq
                 if ti.static(heat):
@@ -687,6 +690,15 @@ class Engine:
         mi = self.m[i]
         return ti.Vector([0.0] * (self.dim - 1) + [-self.gravity * mi]) - \
             self.damping[None] * mi * ti.cast(self.v[i], ti.f64)
+
+    @ti.func
+    def _body_torque(self, i):
+        """The background rotational damping of particle i (N m): -gamma_s I omega (exactly
+        0 when it is off, so the sums are those without it)."""
+        tq = self.zero_t()
+        if self.spin_damping[None] > 0.0:
+            tq = -self.spin_damping[None] * ti.cast(self.omega[i], ti.f64) / self.inv_I[i]
+        return tq
 
     @ti.func
     def _walls(self, i, dt, F, tq, q, heat: ti.template()):
@@ -1237,7 +1249,7 @@ class Engine:
 
     # state added after run files were first written, with the value a checkpoint without it
     # restores (piston_fdsum is recomputed by the force pass before the servo reads it)
-    STATE_DEFAULTS = dict(piston_fdsum=0.0, piston_boost=1.0)
+    STATE_DEFAULTS = dict(piston_fdsum=0.0, piston_boost=1.0, spin_damping=0.0)
 
     def set_state(self, arrays: dict) -> None:
         """Restore :meth:`get_state` arrays (same bed, same capacity and laws)."""

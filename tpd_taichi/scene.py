@@ -272,6 +272,13 @@ STAGE_KEYS = {
                    0.5, "s", gt=0),
     "damping": _f("pack/load: background viscous damping rate gamma (force -gamma m v); it "
                   "vanishes at rest, so the static force network is unchanged", 0.0, "1/s", ge=0),
+    "spin_damping": _f("pack/load: background rotational damping rate gamma_s (torque "
+                       "-gamma_s I omega, the rotational twin of damping); it vanishes at rest "
+                       "like damping. Frictional spheres that hold no load (rattlers in their "
+                       "cages, loose spheres under the piston) otherwise keep spinning: in a "
+                       "poured 3-D bed a few of them carry almost all the kinetic energy long "
+                       "after the bed is loaded (docs/speed-accuracy.md, section 5). 0 = off",
+                       0.0, "1/s", ge=0),
     "method": Key("str", "pack/load: how the static equilibrium is reached. fast = a pack first "
                   "drops the bed geometrically (see deposit), then both stages run the real "
                   "dynamics with the background damping at a larger step (step_fraction: a "
@@ -450,6 +457,7 @@ class Stage:
     tolerance: float
     max_time: float
     damping: float
+    spin_damping: float
     method: str
     deposit: str
     step_fraction: float | None
@@ -1097,7 +1105,8 @@ def _check_stages(ck: _Checker, d: dict, walls: dict) -> tuple[list, list]:
             ck.err(f"{sp}.deposit", f"got {_show(s['deposit'])}; only a pack stage deposits the "
                    "bed")
         if sv["kind"] == "heat":
-            for k in ("method", "step_fraction", "force_tolerance", "deposit"):
+            for k in ("method", "step_fraction", "force_tolerance", "deposit",
+                      "spin_damping"):
                 if not _absent(s, k) and sv[k] != STAGE_KEYS[k].default:  # resolved scenes
                     # (run files, bench) carry every default
                     ck.err(f"{sp}.{k}", f"got {_show(s[k])}; only pack and load stages have "

@@ -277,6 +277,7 @@ class Mechanical(Stage):
             sim._mode = "coupled"
             if fire:
                 fire_restore(e, resume["fire"])
+        e.spin_damping[None] = st.spin_damping  # a constant of the stage, resumed or not
         thr = self.ke_threshold(sim)
         max_steps = int(math.ceil(st.max_time / dt))
         if sim.max_steps is not None:
@@ -349,6 +350,7 @@ class Mechanical(Stage):
             e.omega.fill(0.0)
             e.v_top[None] = 0.0
         e.damping[None] = 0.0
+        e.spin_damping[None] = 0.0
         sim._mode = None  # the forces still hold the stage's damping: recompute before stepping
         self.finish(sim)
         return dict(converged=done or (sim.max_steps is not None and k >= sim.max_steps),

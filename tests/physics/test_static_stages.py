@@ -178,3 +178,33 @@ def test_roll_deposit_that_does_not_fit_the_box_names_the_key():
     with pytest.raises(tpd_taichi.SceneError, match=r"stages\[0\]\.deposit: got 'roll'.*box "
                        r"top.*box\.height"):
         sim.run_stage("pack")
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_spin_damping_decays_a_free_spin_exponentially(tmp_path, dim):
+    """A lone particle spinning in an empty box (no gravity, no contact): with spin_damping
+    gamma_s its spin decays as exp(-gamma_s t) (the torque -gamma_s I omega), its velocity
+    only by the translational damping; with spin_damping 0 (the default) the spin is kept
+    exactly."""
+    x = np.full((1, dim), 0.01)
+    w0 = 40.0 if dim == 2 else np.array([[10.0, -30.0, 20.0]])
+    for gamma in (0.0, 500.0):
+        st = {"kind": "pack", "deposit": "none", "method": "dynamic", "max_time": 0.01,
+              "damping": 0.0, "spin_damping": gamma, "ke_threshold": 1e-300}
+        d = particle_scene(tmp_path, x, np.array([R0]), width=0.02, depth=0.02, height=0.02,
+                           stages=[st])
+        sim = simulation(d, threads=1, max_steps=2000)
+        sim.set_state(omega=np.full(1, w0) if dim == 2 else w0,
+                      v=np.full((1, dim), 1e-3))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sim.run_stage("pack")
+        dt = sim.stage_log["pack"]["dt"]
+        t = sim.stage_log["pack"]["steps"] * dt
+        p = sim.particles()
+        want = np.asarray(w0, float).ravel() * math.exp(-gamma * t)
+        # the torque is evaluated from the half-kicked spin: an error of order gamma_s dt
+        # per unit of decay (measured 5.7e-5 here, gamma_s t = 0.35, gamma_s dt = 1.8e-4)
+        assert gamma * t > 0.3 or gamma == 0
+        assert np.allclose(np.ravel(p["omega"]), want, rtol=gamma * dt, atol=0), (gamma, t)
+        assert np.all(np.abs(p["v"] - 1e-3) < 1e-15)          # no translational damping
