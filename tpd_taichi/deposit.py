@@ -162,7 +162,7 @@ class _Roller:
         return f
 
     # ------------------------------------------------------------------ the gaps of a path
-    def gaps(self, i, ri, base, u, v, rad, reach, sup, walls=True):
+    def gaps(self, ri, base, u, v, rad, reach, sup):
         """Gap functions P cos t + Q sin t + S (m) of a centre moving on the circle
         p(t) = base + rad (u cos t + v sin t) against every placed particle near it, the floor
         and the side walls not in sup. Returns (keys, P, Q, S)."""
@@ -182,19 +182,18 @@ class _Roller:
         P.append([rad * u[-1]])
         Q.append([rad * v[-1]])
         S.append([base[-1] - self.floor - ri])
-        if walls:
-            for k in range(2 * (self.dim - 1)):
-                if ("w", k) in sup:
-                    continue
-                n, off = self.wall_plane(k, ri)
-                keys.append(("w", k))
-                P.append([rad * (n @ u)])
-                Q.append([rad * (n @ v)])
-                S.append([n @ base - off])
+        for k in range(2 * (self.dim - 1)):
+            if ("w", k) in sup:
+                continue
+            n, off = self.wall_plane(k, ri)
+            keys.append(("w", k))
+            P.append([rad * (n @ u)])
+            Q.append([rad * (n @ v)])
+            S.append([n @ base - off])
         return keys, np.concatenate(P), np.concatenate(Q), np.concatenate(S)
 
     # ------------------------------------------------------------------ the moves
-    def fall(self, i, p, ri, first: bool):
+    def fall(self, p, ri, first: bool):
         """Fall straight down from p: (new p, the support hit or None for the floor)."""
         js = self.near(p, ri + float(self.r.max()), column=True)
         z, hit = self.floor + ri, None
@@ -216,7 +215,7 @@ class _Roller:
         q[-1] = z if first else min(z, p[-1])
         return q, hit
 
-    def roll_one(self, i, p, ri, s):
+    def roll_one(self, p, ri, s):
         """Roll over one particle s downhill in the vertical plane through both centres until
         a new contact or the equator. Returns (p, new support or None (fell off), floor?)."""
         c = self.x[s[1]]
@@ -231,14 +230,14 @@ class _Roller:
             hn = np.linalg.norm(h)
         u = h / hn
         t0 = math.atan2(hn, d[-1])
-        keys, P, Q, S = self.gaps(i, ri, c, self.ez, u, R, R + ri + float(self.r.max()), [s])
+        keys, P, Q, S = self.gaps(ri, c, self.ez, u, R, R + ri + float(self.r.max()), [s])
         k, t = _first_entry(P, Q, S, t0, 0.5 * math.pi, 1e-9 * ri)
         q = c + R * (self.ez * math.cos(t) + u * math.sin(t))
         if k is None:
             return q, None, False
         return q, keys[k], keys[k][0] == "f"
 
-    def roll_two(self, i, p, ri, s1, s2):
+    def roll_two(self, p, ri, s1, s2):
         """Roll downhill along the circle of centres touching both supports (3-D) until a new
         contact, the lowest point, or the place where one support would have to pull.
         Returns (p, supports after the move, done?)."""
@@ -286,8 +285,7 @@ class _Roller:
             if np.min(self.forces([s1, s2], q, ri, tg)) < 0:
                 t_leave = tc
                 break
-        keys, P, Q, S = self.gaps(i, ri, o, e1, e2, rad, rad + ri + float(self.r.max()),
-                                  [s1, s2])
+        keys, P, Q, S = self.gaps(ri, o, e1, e2, rad, rad + ri + float(self.r.max()), [s1, s2])
         k, t = _first_entry(P, Q, S, 0.0, t_leave, 1e-9 * ri)
         q = o + rad * (e1 * math.cos(t) + e2 * math.sin(t))
         if k is not None:
@@ -312,7 +310,7 @@ class _Roller:
         first = True
         for _ in range(MAX_MOVES):
             if not sup:
-                p, hit = self.fall(i, p, ri, first)
+                p, hit = self.fall(p, ri, first)
                 first = False
                 if hit is None:
                     self.x[i] = p
@@ -323,7 +321,7 @@ class _Roller:
                 if sup[0][0] == "w":
                     sup = []
                     continue
-                p, new, on_floor = self.roll_one(i, p, ri, sup[0])
+                p, new, on_floor = self.roll_one(p, ri, sup[0])
                 if on_floor:
                     self.x[i] = p
                     return True
@@ -331,7 +329,7 @@ class _Roller:
                 if len(sup) == 2 and self.dim == 3:
                     continue
             if self.dim == 3 and len(sup) == 2:
-                p, sup, done = self.roll_two(i, p, ri, sup[0], sup[1])
+                p, sup, done = self.roll_two(p, ri, sup[0], sup[1])
                 if done and not sup:
                     self.x[i] = p            # on the floor
                     return True
