@@ -224,12 +224,12 @@ class _Roller:
         h = d.copy()
         h[-1] = 0.0
         hn = np.linalg.norm(h)
+        t0 = math.atan2(hn, d[-1])   # the angle from the top, before any choice below
         if hn < 1e-9 * R:  # balanced on top: roll off in a random direction
             h = np.zeros(self.dim)
             h[:-1] = self.rng.normal(size=self.dim - 1)
             hn = np.linalg.norm(h)
         u = h / hn
-        t0 = math.atan2(hn, d[-1])
         keys, P, Q, S = self.gaps(ri, c, self.ez, u, R, R + ri + float(self.r.max()), [s])
         k, t = _first_entry(P, Q, S, t0, 0.5 * math.pi, 1e-9 * ri)
         q = c + R * (self.ez * math.cos(t) + u * math.sin(t))
@@ -265,8 +265,11 @@ class _Roller:
         e2 = np.cross(a, e1)
         if e2[-1] > 0:
             e2 = -e2
-        if e2[-1] > -1e-12:                              # at the bottom already
-            return p, [s1, s2], True
+        if e2[-1] > -1e-12:     # the tangent is level: at the bottom, or balanced on top
+            if e1[-1] < 0:
+                return p, [s1, s2], True
+            if self.rng.random() < 0.5:  # on top (a saddle): roll off either way
+                e2 = -e2
         t_low = math.atan2(-e2[-1], -e1[-1]) % (2 * math.pi)
         # where a support's force may pass zero: ez . (t x n_other) = 0, t the tangent; for a
         # particle support t x (p - c) = +-(s u - rad a), u the radial unit, s = (o - c) . a

@@ -301,9 +301,9 @@ STAGE_KEYS = {
                    "particle already placed (a geometric deposition: the bed starts next to its "
                    "final height, so the stage only rolls particles into their nests instead of "
                    "letting the bed fall through its gaps at the damped terminal speed); roll = "
-                   "drop, then roll every particle over those already placed until it rests "
-                   "stably on the floor or on supports that hold it with compressive forces "
-                   "alone (sequential deposition with rolling, Visscher & Bolsterli, Nature "
+                   "every particle, lowest first, falls onto what is already placed (above "
+                   "its start if that overlaps it) and rolls over it until it rests stably on "
+                   "the floor or on supports that hold it with compressive forces alone (sequential deposition with rolling, Visscher & Bolsterli, Nature "
                    "239:504, 1972: the bed starts next to a stable packing, so the stage only "
                    "settles the elastic overlaps); auto = drop for the fast and fire methods, "
                    "none for dynamic", "auto",

@@ -28,10 +28,11 @@ or stop a run are in :mod:`tpd_taichi.diagnostics`.
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 
-from .deposit import drop, roll
+from .deposit import MAX_MOVES, drop, roll
 from .diagnostics import (Where, allowed_bounds, bounds_error, check_bounds, check_failure,
                           check_frozen_overlaps, contact_checks, explicit_limit, frozen_checks,
                           warn_no_contacts, warn_overshoot)
@@ -391,6 +392,11 @@ class Pack(Mechanical):
                 x, unsettled = roll(x, sim.bed.r, side[0::2], side[1::2], floor,
                                     seed=sim.scene.seed)
                 sim.checks[f"{self.st.name}_deposit_unsettled"] = unsettled
+                if unsettled:
+                    warnings.warn(f"stage '{self.st.name}': the rolled deposit left "
+                                  f"{unsettled} particle(s) short of a stable place after "
+                                  f"{MAX_MOVES} moves each; the stage settles them",
+                                  RuntimeWarning, stacklevel=2)
                 top = float(np.max(x[:, -1] + sim.bed.r))
                 if top > sim.bed.height:  # a rolled bed is looser than some generated ones
                     k = [s.name for s in sim.scene.stages].index(self.st.name)

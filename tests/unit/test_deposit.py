@@ -61,6 +61,33 @@ def test_a_wall_is_a_support():
     assert np.linalg.norm(y[1] - y[0]) == pytest.approx(2.0)
 
 
+def test_sphere_balanced_on_top_of_another_rolls_off_without_crossing_anything():
+    # an unjittered simple-cubic stack: every sphere lands exactly on top of one below and
+    # must roll off in some direction, checking every contact on its way from the top
+    g = np.arange(4) * 2.05 + 1.1
+    x = np.array([(a, b, 1.0 + 2.05 * c) for c in range(6) for b in g for a in g])
+    r = np.ones(len(x))
+    y, unsettled = roll(x, r, [0.0, 0.0], [8.2, 8.2], seed=3)
+    assert unsettled == 0
+    gap = np.linalg.norm(y[:, None] - y[None], axis=2) - 2.0
+    np.fill_diagonal(gap, np.inf)
+    assert gap.min() > -1e-9
+    assert np.all((y[:, :2] >= 1.0 - 1e-12) & (y[:, :2] <= 7.2 + 1e-12))
+    assert np.all(y[:, 2] >= 1.0 - 1e-12)
+
+
+def test_sphere_on_the_saddle_of_two_touching_spheres_does_not_stay_there():
+    # dropped exactly above the middle of two touching spheres: on both, compressive forces,
+    # but at the top of its circle (unstable); it rolls off along the circle to the floor
+    x = np.array([[4.0, 5.0, 1.0], [6.0, 5.0, 1.0], [5.0, 5.0, 10.0]])
+    y, unsettled = roll(x, np.ones(3), [0.0, 0.0], [10.0, 10.0], seed=1)
+    assert unsettled == 0
+    assert y[2, 2] == pytest.approx(1.0)
+    assert y[2, 0] == pytest.approx(5.0)
+    assert abs(y[2, 1] - 5.0) == pytest.approx(math.sqrt(3.0))
+    assert np.allclose(np.linalg.norm(y[:2] - y[2], axis=1), 2.0)
+
+
 def _loose_fill(rng, n, dim, width, top):
     r = rng.uniform(0.9, 1.1, n)
     x = np.concatenate([rng.uniform(1.1, width - 1.1, (n, dim - 1)),
@@ -100,7 +127,6 @@ def test_random_fill_rolls_into_a_stable_packing_without_overlap(dim):
     assert np.all(y[:, :-1] - r[:, None] > -1e-12)
     assert np.all(width - y[:, :-1] - r[:, None] > -1e-12)
     assert np.all(y[:, -1] - r > -1e-12)
-    assert np.all(y[:, -1] <= x[:, -1] + 1e-12)                   # nothing climbs
     tol = 1e-9
     for i in range(len(r)):
         if y[i, -1] - r[i] < tol:
