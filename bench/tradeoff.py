@@ -46,9 +46,13 @@ SCENES = {"quickstart": ROOT / "scenes" / "quickstart.toml",
           "paper": ROOT / "scenes" / "paper_bed.toml",
           "poured3d": ROOT / "scenes" / "packed_bed_3d.toml"}
 #: beds made from a shipped scene by overrides: the poured 3-D bed in a 40 x 40 mm box
-#: (3 200 spheres instead of 20 000: the same pour, a few minutes per route and seed)
+#: (3 200 spheres instead of 20 000: the same pour, a few minutes per route and seed), with
+#: the scene's own route choices (rolled deposit, spin damping, a 0.2 m/s piston) reset to
+#: the defaults, so that every route states what it changes
 OVERRIDES = {"poured3d": {"particles.generate.count": 3200, "box.width": 0.04,
-                          "box.depth": 0.04}}
+                          "box.depth": 0.04, "stages[0].deposit": "auto",
+                          "stages[0].spin_damping": 0.0, "stages[1].spin_damping": 0.0,
+                          "walls.top.max_speed": 0.05}}
 
 THERMAL = [  # (label, stage keys, time keys)
     ("euler f=0.9", {"integrator": "euler"}, {"heat_fraction": 0.9}),

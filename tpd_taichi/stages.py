@@ -28,6 +28,8 @@ or stop a run are in :mod:`tpd_taichi.diagnostics`.
 from __future__ import annotations
 
 import math
+import sys
+import time
 import warnings
 
 import numpy as np
@@ -389,8 +391,15 @@ class Pack(Mechanical):
                 x = drop(x, sim.bed.r, floor)
             else:
                 side = [float(e.wall_pos[w]) for w in range(2 * sim.dim - 2)]
+                t0 = time.perf_counter()
+                if sim.progress:  # about 1 ms per particle: say so before the wait
+                    print(f"{self.st.name:8s}: rolling {sim.n} particles into place "
+                          "(deposit = roll) ...", file=sys.stderr, flush=True)
                 x, unsettled = roll(x, sim.bed.r, side[0::2], side[1::2], floor,
                                     seed=sim.scene.seed)
+                if sim.progress:
+                    print(f"{self.st.name:8s}: rolled in {time.perf_counter() - t0:.1f} s",
+                          file=sys.stderr, flush=True)
                 sim.checks[f"{self.st.name}_deposit_unsettled"] = unsettled
                 if unsettled:
                     warnings.warn(f"stage '{self.st.name}': the rolled deposit left "
