@@ -142,7 +142,8 @@ class Engine:
 
     def __init__(self, *, x, r, T, mass, inertia, heat_cap, mat, pair, wall, width, height,
                  gravity, friction, conductance, skin, capacity, max_overlap, normal="hertz",
-                 length=1.0, power_C=0.0, power_N=1.0, real=ti.f64, dim=2, depth=None):
+                 length=1.0, power_C=0.0, power_N=1.0, real=ti.f64, dim=2, depth=None,
+                 spin_damping=False):
         n = len(r)
         self.n = n
         D = self.dim = int(dim)
@@ -151,6 +152,8 @@ class Engine:
         self.Contact = Contact if D == 2 else Contact3
         self.depth = float(depth) if depth is not None else 0.0
         self.friction = bool(friction)
+        # compile the rotational background damping only for a scene that uses it
+        self.spin = bool(spin_damping)
         self.normal, self.cond, self.real = normal, conductance, real
         self.length, self.power_C, self.power_N = float(length), float(power_C), float(power_N)
         self.width, self.height, self.gravity = float(width), float(height), float(gravity)
@@ -208,7 +211,6 @@ class Engine:
         self.fail_step = ti.field(ti.i64, ())
         self.step_no = ti.field(ti.i64, ())         # coupled steps done (the failure clock)
         self.damping = ti.field(ti.f64, ())         # background viscous damping rate (1/s)
-        self.spin_damping = ti.field(ti.f64, ())    # its rotational twin (1/s)
         self.fire = ti.field(ti.f64, FIRE_SLOTS)    # FIRE minimiser state (see fire_steps)
         self.always_rebuild = False  # benchmark: rebuild the cell list every step (no skin reuse)
         cell = cell_size(r, self.skin)
@@ -225,6 +227,10 @@ class Engine:
             self.fa = ti.Vector.field(D, ti.f64, n)
             self.ta = ti.field(ti.f64, n) if D == 2 else ti.Vector.field(3, ti.f64, n)
 
+        # the rotational twin of damping (1/s), allocated after the hot fields: next to
+        # damping, the 2-D coupled step (20k, 1 thread, its kernels unchanged) measured 7 %
+        # slower in alternating runs, here within the noise (24 Dec 2026)
+        self.spin_damping = ti.field(ti.f64, ())
         # host copies go through a few bundles (one kernel each way per bundle, instead of
         # one per field: see tpd_taichi.transfer)
         self.io = dict(
@@ -652,8 +658,7 @@ class Engine:
         self.piston_fdsum[None] = 0.0
         if ti.static(not self.half):
             for i in range(self.n):
-                F, tq, q = self._pairs(i, dt, self._body_force(i), self._body_torque(i), 0.0,
-                                       heat)
+                F, tq, q = self._pairs(i, dt, self._body_force(i), self._torque0(i), 0.0, heat)
                 F, tq, q = self._walls(i, dt, F, tq, q, heat)
                 self.f[i] = ti.cast(F, self.real)
                 self.tau[i] = ti.cast(tq, self.real)
@@ -661,8 +666,7 @@ class Engine:
                     self.Q[i] = q
         else:
             for i in range(self.n):
-                F, tq, q = self._walls(i, dt, self._body_force(i), self._body_torque(i), 0.0,
-                                       heat)
+                F, tq, q = self._walls(i, dt, self._body_force(i), self._torque0(i), 0.0, heat)
                 self.fa[i] = F
                 self.ta[i] = tq
                 if ti.static(heat):
@@ -692,13 +696,14 @@ class Engine:
             self.damping[None] * mi * ti.cast(self.v[i], ti.f64)
 
     @ti.func
-    def _body_torque(self, i):
-        """The background rotational damping of particle i (N m): -gamma_s I omega (exactly
-        0 when it is off, so the sums are those without it)."""
-        tq = self.zero_t()
-        if self.spin_damping[None] > 0.0:
-            tq = -self.spin_damping[None] * ti.cast(self.omega[i], ti.f64) / self.inv_I[i]
-        return tq
+    def _torque0(self, i):
+        """The torque particle i's force pass starts from (N m): 0, or with a stage's
+        rotational background damping (compiled only when a stage of the scene uses it,
+        Engine spin_damping) -gamma_s I omega."""
+        if ti.static(self.spin):
+            return -self.spin_damping[None] * ti.cast(self.omega[i], ti.f64) / self.inv_I[i]
+        else:
+            return self.zero_t()
 
     @ti.func
     def _walls(self, i, dt, F, tq, q, heat: ti.template()):

@@ -184,6 +184,7 @@ class Simulation:
                        power_C=c["power_C"] or 0.0, power_N=c["power_N"] or 1.0,
                        skin=skin, capacity=sc.neighbors["capacity"],
                        max_overlap=c["max_overlap"],
+                       spin_damping=any(st.spin_damping > 0 for st in sc.stages),
                        real=ti.f32 if sc.precision["mechanics"] == "f32" else ti.f64)
         # the engine goes back to the pool (fields and compiled kernels kept) with this object
         weakref.finalize(self, release_engine, e, runtime.generation())
