@@ -255,7 +255,6 @@ STATIC = {  # label -> {stage kind: keys set on that stage}; "fast" is the defau
                     "load": {"method": "fire", "damping": 0.0}},
     "drop": {"pack": {"method": "dynamic", "deposit": "drop"}, "load": {"method": "dynamic"}},
     "roll": {"pack": {"method": "fast", "deposit": "roll"}, "load": {"method": "fast"}},
-    "fast-drop": {"pack": {"method": "fast", "deposit": "drop"}, "load": {"method": "fast"}},
     # roll with the rattlers' spin damped and the piston at 0.2 m/s ("set": scene overrides)
     "roll-spin": {"pack": {"method": "fast", "deposit": "roll", "spin_damping": 50.0},
                   "load": {"method": "fast", "spin_damping": 50.0},

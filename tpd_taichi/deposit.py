@@ -280,13 +280,14 @@ class _Roller:
                 cand += _roots(sa * e1[-1], sa * e2[-1], -rad * a[-1], t_low)
             else:
                 cand += _roots(e1[-1], e2[-1], 0.0, t_low)
-        t_leave = t_low
+        t_leave, f_leave = t_low, None
         for tc in sorted(cand):
             tt = min(tc + 1e-7, t_low)
             q = o + rad * (e1 * math.cos(tt) + e2 * math.sin(tt))
             tg = -e1 * math.sin(tt) + e2 * math.cos(tt)
-            if np.min(self.forces([s1, s2], q, ri, tg)) < 0:
-                t_leave = tc
+            f = self.forces([s1, s2], q, ri, tg)
+            if np.min(f) < 0:
+                t_leave, f_leave = tc, f
                 break
         keys, P, Q, S = self.gaps(ri, o, e1, e2, rad, rad + ri + float(self.r.max()), [s1, s2])
         k, t = _first_entry(P, Q, S, 0.0, t_leave, 1e-9 * ri)
@@ -296,11 +297,7 @@ class _Roller:
                 return q, [], True
             return q, [s1, s2, keys[k]], False
         if t_leave < t_low:  # one support would pull: keep the one that pushes
-            tg = -e1 * math.sin(t) + e2 * math.cos(t)
-            tt = min(t + 1e-7, t_low)
-            q2 = o + rad * (e1 * math.cos(tt) + e2 * math.sin(tt))
-            f = self.forces([s1, s2], q2, ri, tg)
-            return q, [[s1, s2][int(np.argmax(f))]], False
+            return q, [[s1, s2][int(np.argmax(f_leave))]], False
         return q, [s1, s2], True
 
     def settle(self, i) -> bool:

@@ -303,7 +303,8 @@ STAGE_KEYS = {
                    "letting the bed fall through its gaps at the damped terminal speed); roll = "
                    "every particle, lowest first, falls onto what is already placed (above "
                    "its start if that overlaps it) and rolls over it until it rests stably on "
-                   "the floor or on supports that hold it with compressive forces alone (sequential deposition with rolling, Visscher & Bolsterli, Nature "
+                   "the floor or on supports that hold it with compressive forces alone "
+                   "(sequential deposition with rolling, Visscher & Bolsterli, Nature "
                    "239:504, 1972: the bed starts next to a stable packing, so the stage only "
                    "settles the elastic overlaps); auto = drop for the fast and fire methods, "
                    "none for dynamic", "auto",

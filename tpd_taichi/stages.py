@@ -390,35 +390,40 @@ class Pack(Mechanical):
             if how == "drop":
                 x = drop(x, sim.bed.r, floor)
             else:
-                side = [float(e.wall_pos[w]) for w in range(2 * sim.dim - 2)]
-                t0 = time.perf_counter()
-                if sim.progress:  # about 1 ms per particle: say so before the wait
-                    print(f"{self.st.name:8s}: rolling {sim.n} particles into place "
-                          "(deposit = roll) ...", file=sys.stderr, flush=True)
-                x, unsettled = roll(x, sim.bed.r, side[0::2], side[1::2], floor,
-                                    seed=sim.scene.seed)
-                if sim.progress:
-                    print(f"{self.st.name:8s}: rolled in {time.perf_counter() - t0:.1f} s",
-                          file=sys.stderr, flush=True)
-                sim.checks[f"{self.st.name}_deposit_unsettled"] = unsettled
-                if unsettled:
-                    warnings.warn(f"stage '{self.st.name}': the rolled deposit left "
-                                  f"{unsettled} particle(s) short of a stable place after "
-                                  f"{MAX_MOVES} moves each; the stage settles them",
-                                  RuntimeWarning, stacklevel=2)
-                top = float(np.max(x[:, -1] + sim.bed.r))
-                if top > sim.bed.height:  # a rolled bed is looser than some generated ones
-                    k = [s.name for s in sim.scene.stages].index(self.st.name)
-                    raise SceneError([
-                        f"{sim.scene.source}: stages[{k}].deposit: got 'roll', but the rolled "
-                        f"bed reaches {top:.6g} m, above the box top at {sim.bed.height:.6g} "
-                        "m (sequential deposition packs looser than the generated "
-                        "lattice); expected a taller box (box.height) or deposit = 'drop'"])
+                x = self.rolled(sim, x, floor)
             sim.set_state(x=x, v=np.zeros_like(x))
         e.piston_on[None] = 0
         e.v_top[None] = 0.0
         if sim.scene.walls["top"].mechanics == "piston":  # park the piston at the box top
             e.wall_pos[sim.top] = sim.bed.height
+
+
+    def rolled(self, sim, x: np.ndarray, floor: float) -> np.ndarray:
+        """The bed x (m) after deposit.roll in the box (the progress line, the unsettled
+        count in checks and its warning; SceneError when it rises above the box top)."""
+        name, e = self.st.name, sim.engine
+        side = [float(e.wall_pos[w]) for w in range(2 * sim.dim - 2)]
+        t0 = time.perf_counter()
+        if sim.progress:  # about 1 ms per particle: say so before the wait
+            print(f"{name:8s}: rolling {sim.n} particles into place (deposit = roll) ...",
+                  file=sys.stderr, flush=True)
+        x, unsettled = roll(x, sim.bed.r, side[0::2], side[1::2], floor, seed=sim.scene.seed)
+        if sim.progress:
+            print(f"{name:8s}: rolled in {time.perf_counter() - t0:.1f} s", file=sys.stderr,
+                  flush=True)
+        sim.checks[f"{name}_deposit_unsettled"] = unsettled
+        if unsettled:
+            warnings.warn(f"stage '{name}': the rolled deposit left {unsettled} particle(s) "
+                          f"short of a stable place after {MAX_MOVES} moves each; the stage "
+                          "settles them", RuntimeWarning, stacklevel=3)
+        top = float(np.max(x[:, -1] + sim.bed.r))
+        if top > sim.bed.height:  # a rolled bed is looser than some generated ones
+            raise SceneError([
+                f"{sim.scene.source}: stages[{sim.stage_index}].deposit: got 'roll', but the "
+                f"rolled bed reaches {top:.6g} m, above the box top at {sim.bed.height:.6g} m "
+                "(sequential deposition packs looser than the generated lattice); expected a "
+                "taller box (box.height) or deposit = 'drop'"])
+        return x
 
 
 class Load(Mechanical):
