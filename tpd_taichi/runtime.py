@@ -62,6 +62,7 @@ def init(arch: str = "cpu", threads: int | None = None, offline_cache: bool = Tr
     if threads is not None:
         kwargs["cpu_max_num_threads"] = int(threads)
     _memoise_source_positions()
+    _memoise_sources()
     _forget_fields()
     with contextlib.redirect_stdout(io.StringIO()):  # ti.init prints its arch; we report it
         ti.init(**kwargs)
@@ -104,6 +105,65 @@ def _memoise_source_positions() -> None:
 
     get_pos_info._tpd_memo = True
     ASTTransformerContext.get_pos_info = get_pos_info
+
+
+def _memoise_sources() -> None:
+    """Memoise the source look-ups behind Taichi's translation of each function (a start-up
+    cost, not a behaviour).
+
+    Taichi 1.7 translates a ``@ti.func`` anew at every call site of every kernel it compiles,
+    and each time it asks ``inspect`` for the function's file and source lines (tokenising the
+    file's text to find the function's block) and re-fills every source line with
+    ``textwrap.fill``: about 700 look-ups and 16 000 fills for the quickstart's kernels, a
+    quarter of a second of a warm-cache start-up. A function's source does not change while
+    the process runs (the assumption ``inspect``'s own line cache makes), so each result is
+    computed once per code object (or line) and reused: the parsed trees, hence the kernels
+    and their cache keys, are the same. Skipped if Taichi's internals moved.
+    """
+    try:
+        import textwrap
+        import types
+
+        from taichi.lang import kernel_impl
+        from taichi.lang.ast import checkers
+    except ImportError:  # pragma: no cover - a Taichi without these modules
+        return
+    if getattr(kernel_impl.getsourcelines, "_tpd_memo", False):
+        return
+    if not all(hasattr(m, n) for m in (kernel_impl, checkers)
+               for n in ("getsourcefile", "getsourcelines")) \
+            or getattr(kernel_impl, "textwrap", None) is not textwrap:
+        return
+
+    def memo(fn):
+        table: dict = {}
+
+        def wrapped(obj):
+            code = getattr(obj, "__code__", None)
+            if code is None:  # not a plain function: no memo
+                return fn(obj)
+            r = table.get(code)
+            if r is None:
+                r = table[code] = fn(obj)
+            return (list(r[0]), r[1]) if isinstance(r, tuple) else r
+
+        wrapped._tpd_memo = True
+        return wrapped
+
+    lines = memo(kernel_impl.getsourcelines)
+    files = memo(kernel_impl.getsourcefile)
+    fills: dict = {}
+
+    def fill(text, **kw):
+        key = (text, tuple(sorted(kw.items())))
+        s = fills.get(key)
+        if s is None:
+            s = fills[key] = textwrap.fill(text, **kw)
+        return s
+
+    for m in (kernel_impl, checkers):
+        m.getsourcelines, m.getsourcefile = lines, files
+    kernel_impl.textwrap = types.SimpleNamespace(fill=fill, dedent=textwrap.dedent)
 
 
 def reset() -> None:

@@ -1,10 +1,10 @@
-"""Host <-> device copies of many Taichi fields in one kernel launch each way.
+"""Host <-> device copies of many Taichi fields in one kernel launch.
 
 ``field.to_numpy()`` / ``from_numpy()`` compile (or load from the offline cache) and link one
 small kernel per field, the first time each field is copied: about 25-30 ms each on a 2-core
 CPU with a warm cache, and a Simulation copies some 70 fields (state, walls, tables). A
 :class:`Bundle` copies a fixed group of fields through one flat f64 buffer with one kernel
-per direction, so a group costs two kernel instantiations however many fields it holds.
+for both directions, so a group costs one kernel instantiation however many fields it holds.
 
 The copies are exact: f32, i32 and i64 values round-trip through f64 unchanged (integers up
 to 2^53).
@@ -41,17 +41,16 @@ def _lin(I, shape: ti.template()):
 
 
 @ti.func
-def _move(f: ti.template(), I: ti.template(), comp: ti.template(), buf: ti.template(), k,
-          out: ti.template()):
+def _move(f: ti.template(), I: ti.template(), comp: ti.template(), buf: ti.template(), k, out):
     """One value between component comp (a static index tuple; () for a scalar field) of
-    f[I] (I None for a 0-D field) and buf[k]."""
+    f[I] (I None for a 0-D field) and buf[k]: into buf when out is nonzero, else from it."""
     if ti.static(len(comp) == 0):
-        if ti.static(out):
+        if out:
             buf[k] = ti.cast(f[I], ti.f64)
         else:
             f[I] = ti.cast(buf[k], f.dtype)
     else:
-        if ti.static(out):
+        if out:
             buf[k] = ti.cast(f[I][comp], ti.f64)
         else:
             f[I][comp] = ti.cast(buf[k], f.dtype)
@@ -77,8 +76,10 @@ class Bundle:
         self.size = max(off, 1)
 
     @ti.kernel
-    def _copy(self, buf: ti.types.ndarray(dtype=ti.f64, ndim=1), out: ti.template()):
-        """Every field into buf (out = True) or from it (out = False), in one traversal."""
+    def _copy(self, buf: ti.types.ndarray(dtype=ti.f64, ndim=1), out: ti.i32):
+        """Every field into buf (out = 1) or from it (out = 0), in one traversal. The
+        direction is a run-time argument: one kernel per bundle, not one per direction (each
+        kernel costs its translation and loading at a run's start-up)."""
         for q in ti.static(range(len(self.fields))):
             f = ti.static(self.fields[q])
             off, shape, ncomp, cshape, _ = ti.static(self.spec[q])
@@ -93,10 +94,10 @@ class Bundle:
                         _move(f, I, comps[c], buf, base + c, out)
 
     def _pack(self, buf):
-        self._copy(buf, True)
+        self._copy(buf, 1)
 
     def _unpack(self, buf):
-        self._copy(buf, False)
+        self._copy(buf, 0)
 
     def pull(self) -> dict:
         """Every field as a NumPy array of its own dtype and shape (fresh copies), by name."""
