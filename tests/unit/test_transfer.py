@@ -1,0 +1,33 @@
+"""transfer.Bundle: every field of a group to and from NumPy through one kernel, exactly."""
+
+import numpy as np
+import taichi as ti
+
+from tpd_taichi.transfer import Bundle
+
+
+def test_bundle_round_trips_every_kind_of_field_exactly():
+    """f64 vectors, f32 and i32 scalars, an i64 0-D field and a matrix field: pushed values come
+    back bit for bit (f32 and integers up to 2^53 through the f64 buffer); a partial push
+    leaves the fields it does not name as they were."""
+    rng = np.random.default_rng(0)
+    fields = dict(x=ti.Vector.field(3, ti.f64, shape=7), s=ti.field(ti.f32, shape=(2, 5)),
+                  k=ti.field(ti.i32, shape=7), z=ti.field(ti.i64, shape=()),
+                  m=ti.Matrix.field(2, 2, ti.f64, shape=3))
+    b = Bundle(fields)
+    want = dict(x=rng.normal(size=(7, 3)), s=rng.normal(size=(2, 5)).astype(np.float32),
+                k=rng.integers(-2**31, 2**31 - 1, size=7, dtype=np.int32),
+                z=np.array(2**53 - 1, dtype=np.int64), m=rng.normal(size=(3, 2, 2)))
+    b.push(want)
+    got = b.pull()
+    for name, a in want.items():
+        assert got[name].dtype == a.dtype and got[name].shape == a.shape, name
+        assert np.array_equal(got[name], a), name
+    b.push(dict(k=np.arange(7, dtype=np.int32), z=np.int64(-5)))
+    again = b.pull()
+    assert np.array_equal(again["k"], np.arange(7)) and int(again["z"]) == -5
+    for name in ("x", "s", "m"):
+        assert np.array_equal(again[name], want[name]), name
+    # the fields themselves hold the values (not only the bundle's view of them)
+    assert np.array_equal(fields["x"].to_numpy(), want["x"])
+    assert fields["k"][3] == 3
