@@ -259,6 +259,12 @@ STATIC = {  # label -> {stage kind: keys set on that stage}; "fast" is the defau
     "roll-spin": {"pack": {"method": "fast", "deposit": "roll", "spin_damping": 50.0},
                   "load": {"method": "fast", "spin_damping": 50.0},
                   "set": {"walls.top.max_speed": 0.2}},
+    # roll-spin with the load stage's spin damping at 500 1/s (scenes/packed_bed_3d.toml; its
+    # damping at 500 too rang the 3 200-sphere bed down faster, but slowed the full bed's
+    # piston approach: docs/speed-accuracy.md, section 5)
+    "roll-spin-500": {"pack": {"method": "fast", "deposit": "roll", "spin_damping": 50.0},
+                      "load": {"method": "fast", "spin_damping": 500.0},
+                      "set": {"walls.top.max_speed": 0.2}},
     # = fast, spelled out (the runs of the docs were made with it before fast was named)
     "drop+steps": {"pack": {"method": "dynamic", "deposit": "drop", "step_fraction": 1.0},
                    "load": {"method": "dynamic", "step_fraction": 0.6}},
