@@ -161,9 +161,15 @@ def _memoise_sources() -> None:
             s = fills[key] = textwrap.fill(text, **kw)
         return s
 
+    class _TextWrap(types.ModuleType):  # textwrap with fill memoised; the rest unchanged
+        def __getattr__(self, name):
+            return getattr(textwrap, name)
+
+    wrap = _TextWrap("textwrap")
+    wrap.fill = fill
     for m in (kernel_impl, checkers):
         m.getsourcelines, m.getsourcefile = lines, files
-    kernel_impl.textwrap = types.SimpleNamespace(fill=fill, dedent=textwrap.dedent)
+    kernel_impl.textwrap = wrap
 
 
 def reset() -> None:
