@@ -231,7 +231,7 @@ class Engine:
         # damping, the 2-D coupled step (20k, 1 thread, its kernels unchanged) measured 7 %
         # slower in alternating runs, here within the noise (24 Dec 2026)
         self.spin_damping = ti.field(ti.f64, ())
-        # host copies go through a few bundles (one kernel each way per bundle, instead of
+        # host copies go through a few bundles (one kernel per bundle, both ways, instead of
         # one per field: see tpd_taichi.transfer)
         self.io = dict(
             motion=Bundle(dict(x=self.x, v=self.v, f=self.f, omega=self.omega, tau=self.tau)),

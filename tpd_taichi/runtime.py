@@ -117,10 +117,12 @@ def _memoise_sources() -> None:
     ``textwrap.fill``: about 700 look-ups and 16 000 fills for the quickstart's kernels, a
     quarter of a second of a warm-cache start-up. A function's source does not change while
     the process runs (the assumption ``inspect``'s own line cache makes), so each result is
-    computed once per code object (or line) and reused: the parsed trees, hence the kernels
-    and their cache keys, are the same. Skipped if Taichi's internals moved.
+    computed once per code object (by identity: two files can hold equal code objects) or
+    line and reused: the parsed trees, hence the kernels and their cache keys, are the same.
+    Skipped if Taichi's internals moved.
     """
     try:
+        import inspect
         import textwrap
         import types
 
@@ -135,30 +137,32 @@ def _memoise_sources() -> None:
             or getattr(kernel_impl, "textwrap", None) is not textwrap:
         return
 
-    def memo(fn):
-        table: dict = {}
+    def memo(fn, unwrap: bool):
+        table: dict = {}  # id(code) -> (code, result): equal code objects of two files differ
 
         def wrapped(obj):
-            code = getattr(obj, "__code__", None)
+            # getsourcelines follows __wrapped__ (getsourcefile does not): key on what it reads
+            code = getattr(inspect.unwrap(obj) if unwrap else obj, "__code__", None)
             if code is None:  # not a plain function: no memo
                 return fn(obj)
-            r = table.get(code)
-            if r is None:
-                r = table[code] = fn(obj)
+            hit = table.get(id(code))
+            if hit is None or hit[0] is not code:
+                hit = table[id(code)] = (code, fn(obj))
+            r = hit[1]
             return (list(r[0]), r[1]) if isinstance(r, tuple) else r
 
         wrapped._tpd_memo = True
         return wrapped
 
-    lines = memo(kernel_impl.getsourcelines)
-    files = memo(kernel_impl.getsourcefile)
+    lines = memo(kernel_impl.getsourcelines, unwrap=True)
+    files = memo(kernel_impl.getsourcefile, unwrap=False)
     fills: dict = {}
 
-    def fill(text, **kw):
-        key = (text, tuple(sorted(kw.items())))
+    def fill(text, width=70, **kw):
+        key = (text, width, tuple(sorted(kw.items())))
         s = fills.get(key)
         if s is None:
-            s = fills[key] = textwrap.fill(text, **kw)
+            s = fills[key] = textwrap.fill(text, width, **kw)
         return s
 
     class _TextWrap(types.ModuleType):  # textwrap with fill memoised; the rest unchanged

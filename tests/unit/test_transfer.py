@@ -23,11 +23,12 @@ def test_bundle_round_trips_every_kind_of_field_exactly():
     for name, a in want.items():
         assert got[name].dtype == a.dtype and got[name].shape == a.shape, name
         assert np.array_equal(got[name], a), name
-    b.push(dict(k=np.arange(7, dtype=np.int32), z=np.int64(-5)))
+        # the fields themselves hold the values in their own layout (Taichi's own copy),
+        # not only a layout that the bundle's two directions agree on
+        assert np.array_equal(fields[name].to_numpy(), a), name
+    want.update(k=np.arange(7, dtype=np.int32), z=np.array(-5, dtype=np.int64))
+    b.push(dict(k=want["k"], z=want["z"]))
     again = b.pull()
-    assert np.array_equal(again["k"], np.arange(7)) and int(again["z"]) == -5
-    for name in ("x", "s", "m"):
-        assert np.array_equal(again[name], want[name]), name
-    # the fields themselves hold the values (not only the bundle's view of them)
-    assert np.array_equal(fields["x"].to_numpy(), want["x"])
-    assert fields["k"][3] == 3
+    for name, a in want.items():
+        assert np.array_equal(again[name], a), name
+        assert np.array_equal(fields[name].to_numpy(), a), name
