@@ -153,6 +153,12 @@ class Recorder:
         for cb in self.tick_hooks:
             cb(sim, st)
 
+    def note(self, st, text: str) -> None:
+        """One progress line of stage st outside its bar (work before its first step, e.g. a
+        rolled deposit), in the bars' form; nothing without progress."""
+        if self.progress:
+            print(f"{st.name:<8s}: {text}", file=sys.stderr, flush=True)
+
     def bar(self, st, total, unit: str = "step"):
         """A stage's progress (tpd_taichi.progress): pack and load show their convergence
         criteria (total is only the step cap), heat stages their steps or seconds; a tqdm bar

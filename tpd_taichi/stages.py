@@ -28,7 +28,6 @@ or stop a run are in :mod:`tpd_taichi.diagnostics`.
 from __future__ import annotations
 
 import math
-import sys
 import time
 import warnings
 
@@ -401,16 +400,13 @@ class Pack(Mechanical):
     def rolled(self, sim, x: np.ndarray, floor: float) -> np.ndarray:
         """The bed x (m) after deposit.roll in the box (the progress line, the unsettled
         count in checks and its warning; SceneError when it rises above the box top)."""
-        name, e = self.st.name, sim.engine
-        side = [float(e.wall_pos[w]) for w in range(2 * sim.dim - 2)]
+        name = self.st.name
+        side = sim.engine.pull("walls")["wall_pos"][:2 * sim.dim - 2]   # the side walls
         t0 = time.perf_counter()
-        if sim.progress:  # about 1 ms per particle: say so before the wait
-            print(f"{name:8s}: rolling {sim.n} particles into place (deposit = roll) ...",
-                  file=sys.stderr, flush=True)
+        # about 1 ms per particle: say so before the wait
+        sim.recorder.note(self.st, f"rolling {sim.n} particles into place (deposit = roll) ...")
         x, unsettled = roll(x, sim.bed.r, side[0::2], side[1::2], floor, seed=sim.scene.seed)
-        if sim.progress:
-            print(f"{name:8s}: rolled in {time.perf_counter() - t0:.1f} s", file=sys.stderr,
-                  flush=True)
+        sim.recorder.note(self.st, f"rolled in {time.perf_counter() - t0:.1f} s")
         sim.checks[f"{name}_deposit_unsettled"] = unsettled
         if unsettled:
             warnings.warn(f"stage '{name}': the rolled deposit left {unsettled} particle(s) "
