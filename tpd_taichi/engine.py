@@ -34,7 +34,7 @@ import taichi as ti
 from . import runtime
 from .contact import tangential_mindlin, tangential_mindlin_3d, zero_tangent
 from .models import CONDUCTANCE, NORMAL, kernel_func as law
-from .neighbors import NeighborList
+from .neighbors import GI_NBLOCK, NeighborList
 from .thermal import FrozenNetwork
 from .transfer import Bundle
 
@@ -66,6 +66,47 @@ BOOST_RATE = 1.01
 # summed over the steps, restarts (P <= 0), power P (W) of the last step
 FIRE_DT, FIRE_ALPHA, FIRE_NPOS, FIRE_TIME, FIRE_RESTARTS, FIRE_POWER = range(6)
 FIRE_SLOTS = 6
+
+# run-time constants of a bed (Engine.k): the kernels read them, so that beds that differ only
+# in these share compiled kernels (see bucket)
+K_GRAVITY, K_MAX_OVERLAP, K_SKIN, K_LENGTH, K_POWER_C, K_POWER_N, K_HEIGHT = range(7)
+K_SLOTS = 7
+# the bed's arguments of Engine that are run-time values (Engine.load), not compiled in
+RUNTIME_ARGS = ("x", "r", "T", "mass", "inertia", "heat_cap", "mat", "pair", "wall", "width",
+                "height", "depth", "gravity", "max_overlap", "skin", "length", "power_C",
+                "power_N")
+
+
+def bucket(n: int) -> int:
+    """Rows allocated for n particles (or pair slots): 256, then the next power of two up to
+    65 536, then the next multiple of 16 384 (under 1.6 % more at 1M). Taichi compiles every
+    kernel for the shapes of the fields it touches, so an engine sized to its exact count
+    compiled anew for every bed size; sized to a bucket, with the count a run-time value, beds
+    of nearby sizes (a test suite's, a sweep's, a user's next try) share the kernels."""
+    n = int(n)
+    if n <= 256:
+        return 256
+    if n <= 65536:
+        return 1 << (n - 1).bit_length()
+    return -(-n // 16384) * 16384
+
+
+GRID_ROWS_MIN = 4096  # neighbour-grid rows of the smallest bucket (a few kB of i32)
+
+
+def grid_rows(r, skin: float, extent) -> int:
+    """Rows allocated for the neighbour grid (cells + 1) of a box (m) for radii r (m) and a
+    skin (m): a bucket, at least GRID_ROWS_MIN."""
+    cells = int(np.prod(NeighborList.grid(extent, cell_size(r, skin))))
+    return max(bucket(cells + 1), GRID_ROWS_MIN)
+
+
+def _extent(kw: dict) -> tuple:
+    """The box (m) of Engine arguments: (width, height) or (width, depth, height)."""
+    if int(kw.get("dim", 2)) == 2:
+        return float(kw["width"]), float(kw["height"])
+    return float(kw["width"]), float(kw["depth"]), float(kw["height"])
+
 
 def cell_size(r, skin: float) -> float:
     """Edge (m) of the neighbour grid's cells for radii r (m) and a Verlet skin (m): 2 r_max +
@@ -138,6 +179,12 @@ class Engine:
         skin (m), capacity: neighbour list. max_overlap (-).
         real: Taichi type of positions, velocities, forces and torques (ti.f64 or ti.f32);
             temperatures and heat sums are always f64.
+
+    What is compiled in and what is not: the fields hold ``bucket(n)`` particle rows (and a
+    bucket of grid cells), and the kernels read the particle count, the box, gravity, the
+    skin, max_overlap, length and the power law's constants from fields (RUNTIME_ARGS, set
+    by :meth:`load`). The laws, friction, dimension, the material count, the list capacity
+    and the precision are compiled in (``ti.static``); they make the pool key (_pool_key).
     """
 
     def __init__(self, *, x, r, T, mass, inertia, heat_cap, mat, pair, wall, width, height,
@@ -146,37 +193,34 @@ class Engine:
                  spin_damping=False):
         n = len(r)
         self.n = n
+        # fields hold cap rows (a bucket: see bucket()); the count n is a run-time value
+        self.cap = cap = bucket(n)
         D = self.dim = int(dim)
         nw = self.nw = 2 * D          # walls
         self.top = nw - 1             # the top wall (the piston)
         self.Contact = Contact if D == 2 else Contact3
-        self.depth = float(depth) if depth is not None else 0.0
         self.friction = bool(friction)
         # compile the rotational background damping only for a scene that uses it
         self.spin = bool(spin_damping)
         self.normal, self.cond, self.real = normal, conductance, real
-        self.length, self.power_C, self.power_N = float(length), float(power_C), float(power_N)
-        self.width, self.height, self.gravity = float(width), float(height), float(gravity)
-        self.max_overlap = float(max_overlap)
-        self.skin = float(skin)
         nm = pair["E"].shape[0]
-        self.x = ti.Vector.field(D, real, n)        # position (m)
-        self.v = ti.Vector.field(D, real, n)        # velocity (m/s)
-        self.f = ti.Vector.field(D, real, n)        # force incl. gravity (N)
+        self.x = ti.Vector.field(D, real, cap)        # position (m)
+        self.v = ti.Vector.field(D, real, cap)        # velocity (m/s)
+        self.f = ti.Vector.field(D, real, cap)        # force incl. gravity (N)
         if D == 2:
-            self.omega = ti.field(real, n)          # angular velocity about z (rad/s)
-            self.tau = ti.field(real, n)            # torque (N m)
+            self.omega = ti.field(real, cap)          # angular velocity about z (rad/s)
+            self.tau = ti.field(real, cap)            # torque (N m)
         else:
-            self.omega = ti.Vector.field(3, real, n)
-            self.tau = ti.Vector.field(3, real, n)
-        self.T = ti.field(ti.f64, n)                # temperature (K)
-        self.Q = ti.field(ti.f64, n)                # net heat flow into the particle (W)
-        self.r = ti.field(ti.f64, n)                # radius (m)
-        self.m = ti.field(ti.f64, n)                # mass (kg)
-        self.inv_m = ti.field(ti.f64, n)
-        self.inv_I = ti.field(ti.f64, n)
-        self.inv_C = ti.field(ti.f64, n)            # 1 / heat capacity (K/J)
-        self.mat = ti.field(ti.i32, n)
+            self.omega = ti.Vector.field(3, real, cap)
+            self.tau = ti.Vector.field(3, real, cap)
+        self.T = ti.field(ti.f64, cap)                # temperature (K)
+        self.Q = ti.field(ti.f64, cap)                # net heat flow into the particle (W)
+        self.r = ti.field(ti.f64, cap)                # radius (m)
+        self.m = ti.field(ti.f64, cap)                # mass (kg)
+        self.inv_m = ti.field(ti.f64, cap)
+        self.inv_I = ti.field(ti.f64, cap)
+        self.inv_C = ti.field(ti.f64, cap)            # 1 / heat capacity (K/J)
+        self.mat = ti.field(ti.i32, cap)
         self.pE = ti.field(ti.f64, (nm, nm))
         self.pEr = ti.field(ti.f64, (nm, nm))      # real E* (Pa)
         self.pAs = ti.field(ti.f64, (nm, nm))      # (E*_model / E*_real)^(1/3)
@@ -191,7 +235,7 @@ class Engine:
         self.wmu = ti.field(ti.f64, (nw, nm))
         self.wc = ti.field(ti.f64, (nw, nm))
         self.wkh = ti.field(ti.f64, (nw, nm))
-        hist = (n, nw) if self.friction else (1, 1)    # wall spring history (m)
+        hist = (cap, nw) if self.friction else (1, 1)    # wall spring history (m)
         self.xi_w = ti.field(ti.f64, hist) if D == 2 else ti.Vector.field(3, ti.f64, hist)
         self.wall_pos = ti.field(ti.f64, nw)        # coordinate of each wall along its axis (m)
         self.v_top = ti.field(ti.f64, ())           # piston speed along the vertical (m/s)
@@ -213,19 +257,22 @@ class Engine:
         self.damping = ti.field(ti.f64, ())         # background viscous damping rate (1/s)
         self.fire = ti.field(ti.f64, FIRE_SLOTS)    # FIRE minimiser state (see fire_steps)
         self.always_rebuild = False  # benchmark: rebuild the cell list every step (no skin reuse)
-        cell = cell_size(r, self.skin)
-        extent = (width, height) if D == 2 else (width, self.depth, height)
+        self.nlive = ti.field(ti.i32, ())          # particles in use (rows 0 .. n-1)
+        self.k = ti.field(ti.f64, K_SLOTS)          # run-time constants (K_* slots)
+        kw0 = dict(width=width, height=height, depth=depth, dim=D)
         # on the CPU a half Verlet list, each pair evaluated once (see interact; 2-D too since
         # 20 December 2026); a GPU keeps the full list (one thread per particle, no sweep)
         self.half = runtime.current_arch() in ("x64", "arm64") and HALF_LIST is not False
-        self.nl = NeighborList(max(n, 1), capacity, extent, cell, self.skin, self.friction,
-                               half=self.half,
-                               tasks=ti.lang.impl.current_cfg().cpu_max_num_threads)
+        self.nl = NeighborList(n, capacity, _extent(kw0), cell_size(r, float(skin)),
+                               float(skin), self.friction, half=self.half,
+                               tasks=ti.lang.impl.current_cfg().cpu_max_num_threads,
+                               rows=cap, grid_rows=grid_rows(r, float(skin), _extent(kw0)),
+                               live=self.nlive)
         # the half pass sums forces and torques into these in f64 (f32 storage: a copy)
         self.fa, self.ta = self.f, self.tau
         if self.half and real != ti.f64:
-            self.fa = ti.Vector.field(D, ti.f64, n)
-            self.ta = ti.field(ti.f64, n) if D == 2 else ti.Vector.field(3, ti.f64, n)
+            self.fa = ti.Vector.field(D, ti.f64, cap)
+            self.ta = ti.field(ti.f64, cap) if D == 2 else ti.Vector.field(3, ti.f64, cap)
 
         # the rotational twin of damping (1/s), allocated after the hot fields: next to
         # damping, the 2-D coupled step (20k, 1 thread, its kernels unchanged) measured 7 %
@@ -233,44 +280,74 @@ class Engine:
         self.spin_damping = ti.field(ti.f64, ())
         # host copies go through a few bundles (one kernel per bundle, both ways, instead of
         # one per field: see tpd_taichi.transfer)
-        self.io = dict(
-            motion=Bundle(dict(x=self.x, v=self.v, f=self.f, omega=self.omega, tau=self.tau)),
-            heat=Bundle(dict(T=self.T, Q=self.Q)),  # apart: samples read T alone
-            walls=Bundle(dict(wall_pos=self.wall_pos, v_top=self.v_top, piston_on=self.piston_on,
-                              piston_target=self.piston_target, piston_vmax=self.piston_vmax,
-                              wall_force=self.wall_force, piston_fe=self.piston_fe,
-                              piston_fdsum=self.piston_fdsum, piston_boost=self.piston_boost,
-                              wall_T=self.wall_T, wall_on=self.wall_on, wall_q=self.wall_q,
-                              wall_energy=self.wall_energy, step_no=self.step_no,
-                              damping=self.damping, spin_damping=self.spin_damping)),
-            history=Bundle(self._history_fields()),
-            setup=Bundle(dict(r=self.r, m=self.m, inv_m=self.inv_m, inv_I=self.inv_I,
-                              inv_C=self.inv_C, mat=self.mat, pE=self.pE, pEr=self.pEr,
-                              pAs=self.pAs, pG=self.pG, pmu=self.pmu, pc=self.pc, pkh=self.pkh,
-                              wE=self.wE, wEr=self.wEr, wAs=self.wAs, wG=self.wG, wmu=self.wmu,
-                              wc=self.wc, wkh=self.wkh)),
-            flags=Bundle(dict(fail=self.fail, fail_count=self.fail_count,
-                              fail_step=self.fail_step, nl_overflow=self.nl.overflow,
-                              nl_overflow_need=self.nl.overflow_need, fire=self.fire)))
+        rows = dict(rows=("x", "v", "f", "omega", "tau", "T", "Q", "r", "m", "inv_m", "inv_I",
+                          "inv_C", "mat", "xi_w", "nl_nbr", "nl_count", "nl_x_ref", "nl_xi"))
+        sub = lambda d: dict(rows=[k for k in rows["rows"] if k in d])  # noqa: E731
+        groups = dict(
+            motion=dict(x=self.x, v=self.v, f=self.f, omega=self.omega, tau=self.tau),
+            heat=dict(T=self.T, Q=self.Q),  # apart: samples read T alone
+            walls=dict(wall_pos=self.wall_pos, v_top=self.v_top, piston_on=self.piston_on,
+                       piston_target=self.piston_target, piston_vmax=self.piston_vmax,
+                       wall_force=self.wall_force, piston_fe=self.piston_fe,
+                       piston_fdsum=self.piston_fdsum, piston_boost=self.piston_boost,
+                       wall_T=self.wall_T, wall_on=self.wall_on, wall_q=self.wall_q,
+                       wall_energy=self.wall_energy, step_no=self.step_no,
+                       damping=self.damping, spin_damping=self.spin_damping),
+            history=self._history_fields(),
+            # the bed's constants and sizes (written by load, never read back)
+            setup=dict(r=self.r, m=self.m, inv_m=self.inv_m, inv_I=self.inv_I,
+                       inv_C=self.inv_C, mat=self.mat, pE=self.pE, pEr=self.pEr,
+                       pAs=self.pAs, pG=self.pG, pmu=self.pmu, pc=self.pc, pkh=self.pkh,
+                       wE=self.wE, wEr=self.wEr, wAs=self.wAs, wG=self.wG, wmu=self.wmu,
+                       wc=self.wc, wkh=self.wkh, k=self.k),
+            flags=dict(fail=self.fail, fail_count=self.fail_count,
+                       fail_step=self.fail_step, nl_overflow=self.nl.overflow,
+                       nl_overflow_need=self.nl.overflow_need, fire=self.fire))
+        # host copies go through a few bundles (one kernel per bundle, both ways, instead of
+        # one per field: see tpd_taichi.transfer); per-particle fields have n live rows
+        self.io = {g: Bundle(d, **sub(d)) for g, d in groups.items()}
         self.fdt = np.float32 if real == ti.f32 else np.float64  # x, v, f storage
+        self._network = None  # the FrozenNetwork of the last freeze, reused by the next
         self._loaded = False
         self.load(x=x, r=r, T=T, mass=mass, inertia=inertia, heat_cap=heat_cap, mat=mat,
-                  pair=pair, wall=wall)
+                  pair=pair, wall=wall, width=width, height=height, depth=depth,
+                  gravity=gravity, max_overlap=max_overlap, skin=skin, length=length,
+                  power_C=power_C, power_N=power_N)
 
-    def load(self, *, x, r, T, mass, inertia, heat_cap, mat, pair, wall) -> None:
+    def load(self, *, x, r, T, mass, inertia, heat_cap, mat, pair, wall, width, height,
+             gravity, max_overlap, skin, depth=None, length=1.0, power_C=0.0,
+             power_N=1.0) -> None:
         """Set every field for a bed: particles (as in the constructor) at rest, walls at the
-        box, no contact history, no failure, no frozen network. A pooled engine (see
-        :func:`engine_for`) is reused this way for a new bed of the same shape, and behaves
-        exactly like a new one."""
-        n, D = self.n, self.dim
+        box, no contact history, no failure, no frozen network. The bed's size (up to the
+        engine's capacity), box, gravity and the other run-time constants may differ from the
+        constructor's. A pooled engine (see :func:`engine_for`) is reused this way for a new
+        bed of the same compile-time key, and behaves exactly like a new one."""
+        n, D = len(r), self.dim
+        if n > self.cap:
+            raise ValueError(f"engine sized for {self.cap} particles, bed has {n}")
+        self.n = n
+        self.depth = float(depth) if depth is not None else 0.0
+        self.length, self.power_C, self.power_N = float(length), float(power_C), float(power_N)
+        self.width, self.height, self.gravity = float(width), float(height), float(gravity)
+        self.max_overlap = float(max_overlap)
+        self.skin = float(skin)
         self.parallel = n >= PARALLEL_MIN
         self.frozen_parallel = n >= FROZEN_PARALLEL_MIN
         self.network = None  # frozen network (CSR) and its integrators, built by freeze()
+        for b in self.io.values():
+            b.live = n
+        self.nlive[None] = n
+        extent = (self.width, self.height) if D == 2 else (self.width, self.depth, self.height)
+        self.nl.configure(n, extent, cell_size(r, self.skin), self.skin, own_count=False)
         if n == 0:
             return
+        k = np.zeros(K_SLOTS)
+        k[K_GRAVITY], k[K_MAX_OVERLAP], k[K_SKIN] = self.gravity, self.max_overlap, self.skin
+        k[K_LENGTH], k[K_POWER_C], k[K_POWER_N] = self.length, self.power_C, self.power_N
+        k[K_HEIGHT] = self.height
         setup = dict(r=r, m=mass, inv_m=1.0 / np.asarray(mass, np.float64),
                      inv_I=1.0 / np.asarray(inertia, np.float64),
-                     inv_C=1.0 / np.asarray(heat_cap, np.float64), mat=mat)
+                     inv_C=1.0 / np.asarray(heat_cap, np.float64), mat=mat, k=k)
         for name in ("E", "Er", "As", "G", "mu", "c", "kh"):
             setup["p" + name], setup["w" + name] = pair[name], wall[name]
         self.push("setup", setup)
@@ -329,7 +406,7 @@ class Engine:
         a_geo = sqrt(R* delta) (m), k_geo = 4 (R_i + R_j) or 4 R_i for a wall (m)."""
         fe, kn = 0.0, 0.0
         fe, kn = ti.static(law(NORMAL, self.normal, "elastic"))(delta, a_geo, e_eff, k_geo,
-                                                                 self.length)
+                                                                 self.k[K_LENGTH])
         return fe, kn
 
     @ti.func
@@ -346,10 +423,10 @@ class Engine:
         out = 0.0
         if ti.static(CONDUCTANCE[self.cond].size != ""):
             out = ti.static(law(CONDUCTANCE, self.cond, "size"))(a_geo, scale, fe, r_eff,
-                                                                 e_real, self.length)
+                                                                 e_real, self.k[K_LENGTH])
         else:
             out = ti.static(law(NORMAL, self.normal, "radius"))(a_geo, scale, fe, r_eff,
-                                                                e_real, self.length)
+                                                                e_real, self.k[K_LENGTH])
         return out
 
     @ti.func
@@ -357,7 +434,8 @@ class Engine:
         """H (W/K) of the scene's conductance law (tpd_taichi.conduction)."""
         h = 0.0
         h = ti.static(law(CONDUCTANCE, self.cond, "conductance"))(
-            size, kh, fe, r_i, r_j, r_eff, e_real, self.length, self.power_C, self.power_N)
+            size, kh, fe, r_i, r_j, r_eff, e_real, self.k[K_LENGTH], self.k[K_POWER_C],
+            self.k[K_POWER_N])
         return h
 
     @ti.func
@@ -500,7 +578,7 @@ class Engine:
     def flag(self, code, i):
         if ti.atomic_add(self.fail_count[None], 1) == 0:  # only the first failure is recorded
             self.fail_step[None] = self.step_no[None]
-            self.fail[None] = code * (self.n + 1) + i
+            self.fail[None] = code * (self.nlive[None] + 1) + i
 
     # ------------------------------------------------------------------ coupled step
     @ti.func
@@ -522,17 +600,17 @@ class Engine:
             if not (ti.abs(p[0]) < 1e30 and ti.abs(p[1]) < 1e30):  # also false for NaN
                 self.flag(FAIL_NAN, i)
             elif p[0] < self.wall_pos[0] or p[0] > self.wall_pos[1] or p[1] < self.wall_pos[2] \
-                    or p[1] > self.height + self.r[i]:
+                    or p[1] > self.k[K_HEIGHT] + self.r[i]:
                 self.flag(FAIL_LEFT_BOX, i)
         else:
             if not (ti.abs(p[0]) < 1e30 and ti.abs(p[1]) < 1e30 and ti.abs(p[2]) < 1e30):
                 self.flag(FAIL_NAN, i)
             elif p[0] < self.wall_pos[0] or p[0] > self.wall_pos[1] or p[1] < self.wall_pos[2] \
                     or p[1] > self.wall_pos[3] or p[2] < self.wall_pos[4] \
-                    or p[2] > self.height + self.r[i]:
+                    or p[2] > self.k[K_HEIGHT] + self.r[i]:
                 self.flag(FAIL_LEFT_BOX, i)
         d = p - self.nl.x_ref[i]
-        if d.dot(d) > 0.25 * self.skin * self.skin:
+        if d.dot(d) > 0.25 * self.k[K_SKIN] * self.k[K_SKIN]:
             self.nl.rebuild[None] = 1
 
     @ti.func
@@ -578,14 +656,14 @@ class Engine:
 
     @ti.func
     def drift(self, dt):
-        for i in range(self.n):
+        for i in range(self.nlive[None]):
             self._start(i, dt)
         self.wall_pos[self.top] += dt * self.v_top[None]
 
     @ti.func
     def kick(self, dt, heat: ti.template()):
         self.step_no[None] += 1  # before the loop: failures flagged from here belong to the next step
-        for i in range(self.n):
+        for i in range(self.nlive[None]):
             self._finish(i, dt, heat)
         self._finish_walls(dt, heat)
 
@@ -593,7 +671,7 @@ class Engine:
     def kick_drift(self, dt, heat: ti.template()):
         """kick of this step fused with the drift of the next (one pass over the particles)."""
         self.step_no[None] += 1
-        for i in range(self.n):
+        for i in range(self.nlive[None]):
             self._finish(i, dt, heat)
             self._start(i, dt)
         self._finish_walls(dt, heat)
@@ -641,7 +719,7 @@ class Engine:
                     qw = c.H * (self.wall_T[w] - Ti)
                     q += qw
                     self.wall_q[w] += qw
-            if delta > self.max_overlap * ri:
+            if delta > self.k[K_MAX_OVERLAP] * ri:
                 self.flag(FAIL_OVERLAP, i)
         elif ti.static(self.friction):
             self.xi_w[i, w] = self.zero_t()
@@ -657,7 +735,7 @@ class Engine:
         self.piston_fe[None] = 0.0
         self.piston_fdsum[None] = 0.0
         if ti.static(not self.half):
-            for i in range(self.n):
+            for i in range(self.nlive[None]):
                 F, tq, q = self._pairs(i, dt, self._body_force(i), self._torque0(i), 0.0, heat)
                 F, tq, q = self._walls(i, dt, F, tq, q, heat)
                 self.f[i] = ti.cast(F, self.real)
@@ -665,7 +743,7 @@ class Engine:
                 if ti.static(heat):
                     self.Q[i] = q
         else:
-            for i in range(self.n):
+            for i in range(self.nlive[None]):
                 F, tq, q = self._walls(i, dt, self._body_force(i), self._torque0(i), 0.0, heat)
                 self.fa[i] = F
                 self.ta[i] = tq
@@ -677,14 +755,14 @@ class Engine:
             # The order of the sums is fixed whatever the thread count. One block per
             # SLAB_GRAIN iterations: Taichi's CPU backend hands a parallel loop to its
             # threads in blocks of at least 512 iterations, whatever loop_config asks.
-            for p in ti.static(range(min(2, self.nl.nblock))):
-                for t in range((self.nl.nblock - p + 1) // 2 * SLAB_GRAIN):
+            for p in ti.static(range(2)):  # a one-block sweep has no second phase
+                for t in range((self.nl.gi[GI_NBLOCK] - p + 1) // 2 * SLAB_GRAIN):
                     if t % SLAB_GRAIN == 0:
                         a, b = self.nl.block_range(p + 2 * (t // SLAB_GRAIN))
                         for q_ in range(a, b):
                             self._scatter_pairs(self.nl.slab_list[q_], dt, heat)
             if ti.static(self.real != ti.f64):
-                for i in range(self.n):
+                for i in range(self.nlive[None]):
                     self.f[i] = ti.cast(self.fa[i], self.real)
                     self.tau[i] = ti.cast(self.ta[i], self.real)
 
@@ -692,7 +770,7 @@ class Engine:
     def _body_force(self, i):
         """Gravity and the background damping of particle i (N)."""
         mi = self.m[i]
-        return ti.Vector([0.0] * (self.dim - 1) + [-self.gravity * mi]) - \
+        return ti.Vector([0.0] * (self.dim - 1) + [-self.k[K_GRAVITY] * mi]) - \
             self.damping[None] * mi * ti.cast(self.v[i], ti.f64)
 
     @ti.func
@@ -757,7 +835,7 @@ class Engine:
                         qc = c.H * (self.T[j] - Ti)
                         q += qc
                         self.Q[j] = self.Q[j] - qc
-                if c.delta > self.max_overlap * ti.min(ri, self.r[j]):
+                if c.delta > self.k[K_MAX_OVERLAP] * ti.min(ri, self.r[j]):
                     self.flag(FAIL_OVERLAP, i)
             elif ti.static(self.friction):
                 self.nl.xi[i, k] = self.zero_t()
@@ -870,7 +948,7 @@ class Engine:
         Euler kick here, its drift in drift()), counts in P, is mixed and stopped like the
         particles, and its speed is capped at piston_vmax."""
         P, v2, f2, w2, t2 = 0.0, 0.0, 0.0, 0.0, 0.0
-        for i in range(self.n):
+        for i in range(self.nlive[None]):
             vi, fi = ti.cast(self.v[i], ti.f64), ti.cast(self.f[i], ti.f64)
             wi, ti_ = ti.cast(self.omega[i], ti.f64), ti.cast(self.tau[i], ti.f64)
             if ti.static(self.dim == 2):
@@ -913,7 +991,7 @@ class Engine:
             vp = cv * vp + mix
             vmax = self.piston_vmax[None]
             self.v_top[None] = ti.min(ti.max(vp, -vmax), vmax)
-        for i in range(self.n):
+        for i in range(self.nlive[None]):
             self.v[i] = ti.cast(cv * ti.cast(self.v[i], ti.f64) +
                                 cf * ti.cast(self.f[i], ti.f64), self.real)
             self.omega[i] = ti.cast(cv * ti.cast(self.omega[i], ti.f64) +
@@ -1006,7 +1084,7 @@ class Engine:
     # ------------------------------------------------------------------ frozen network
     @ti.kernel
     def _count_contacts(self, cnt: ti.types.ndarray()):
-        for i in range(self.n):
+        for i in range(self.nlive[None]):
             c = 0
             xi_, ri = self.xf(i), self.r[i]
             for k in range(self.nl.count[i]):
@@ -1036,7 +1114,7 @@ class Engine:
         # every touching pair of the neighbour list (both directions; a half list: once),
         # particle i's rows at off[i]..off[i+1] in its list order (sorted by j); every wall
         # at (i, w), wt = 1 if touching
-        for i in range(self.n):
+        for i in range(self.nlive[None]):
             s = off[i]
             xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
             ri, mi, ma = self.r[i], self.m[i], self.mat[i]
@@ -1125,18 +1203,18 @@ class Engine:
         Returns:
             dict with numpy arrays: offsets (N+1), j, H (W/K), wall_H (N, 2 dim) (W/K).
         """
-        n = self.n
         self.nl.build(self.x, self.r)
         lst = self._listing()
         off, p = self._both_ways(lst)
         j, H, wall_H = p["j"], p["H"], lst["walls"]["H"]
-        nnz = max(len(j), 1)
-        fields = dict(off=ti.field(ti.i32, n + 1), j=ti.field(ti.i32, nnz),
-                      H=ti.field(ti.f64, nnz), wall_H=ti.field(ti.f64, (n, self.nw)))
-        Bundle(fields).push(dict(off=off, j=np.resize(j, nnz), H=np.resize(H, nnz),
-                                 wall_H=wall_H))
-        self.network = FrozenNetwork(self, fields["off"], fields["j"], fields["H"],
-                                     fields["wall_H"], self.frozen_parallel, wall_H=wall_H)
+        # one network per engine, kept for its later freezes (its kernels compiled once);
+        # a new one only when the pairs outgrow it
+        net = self._network
+        if net is None or net.nnz_rows < len(j):
+            net = self._network = FrozenNetwork(self, bucket(max(len(j), 1)),
+                                                self.frozen_parallel)
+        net.load(off, j, H, wall_H, self.frozen_parallel)
+        self.network = net
         self.set_wall_heating(self.pull("walls")["wall_on"])
         return dict(offsets=off, j=j, H=H, wall_H=wall_H)
 
@@ -1160,7 +1238,7 @@ class Engine:
     @ti.kernel
     def kinetic_energy(self) -> ti.f64:
         e = 0.0
-        for i in range(self.n):
+        for i in range(self.nlive[None]):
             w2 = 0.0
             if ti.static(self.dim == 2):
                 w2 = self.omega[i] ** 2
@@ -1342,24 +1420,26 @@ class Engine:
 
 # ---------------------------------------------------------------------- engine pool
 # Taichi compiles every kernel of an Engine for its own fields: some 20 kernels, about 1.5 s
-# of CPU per Simulation even with the offline cache. An Engine whose bed has gone (its
-# Simulation was garbage-collected) is kept here with its fields and compiled kernels, and the
-# next Simulation of the same shape and the same compile-time constants reuses it through
-# Engine.load. Fields are never freed by Taichi before a reset, so keeping them costs no
+# of CPU per Simulation even with the offline cache (whose keys name the fields, so a new
+# engine in a process that already made others rarely hits it). An Engine whose bed has gone
+# (its Simulation was garbage-collected) is kept here with its fields and compiled kernels,
+# and the next Simulation of the same compile-time key (capacity buckets, laws, switches:
+# _pool_key) reuses it through Engine.load, whatever its bed size, box or constants. Fields are never freed by Taichi before a reset, so keeping them costs no
 # memory a new Engine would not take. runtime.reset() and re-initialisation empty the pool.
 _POOL: dict = {}    # key -> idle engines
 _BUSY: dict = {}    # key -> engines handed out and not yet released
-_ARRAYS = ("x", "r", "T", "mass", "inertia", "heat_cap", "mat", "pair", "wall")
 
 
 def _pool_key(kw: dict) -> tuple:
-    """Everything an Engine bakes into its fields' shapes and its kernels: the bed's size,
-    material count, the laws and every constant its kernels read, the neighbour grid."""
+    """Everything an Engine bakes into its fields' shapes and its kernels: the capacity
+    buckets of the bed and of its neighbour grid, the material count, the laws and switches.
+    The bed itself, its box, gravity and the other run-time constants (RUNTIME_ARGS) are
+    not part of it."""
     r = np.asarray(kw["r"], np.float64)
-    cell = cell_size(r, float(kw["skin"]))
+    grid = grid_rows(r, float(kw["skin"]), _extent(kw))
     rest = tuple(sorted((k, str(v) if k == "real" else repr(v))
-                        for k, v in kw.items() if k not in _ARRAYS))
-    return (len(r), np.asarray(kw["pair"]["E"]).shape, repr(cell), HALF_LIST) + rest
+                        for k, v in kw.items() if k not in RUNTIME_ARGS))
+    return (bucket(len(r)), grid, np.asarray(kw["pair"]["E"]).shape, HALF_LIST) + rest
 
 
 def engine_for(**kw) -> Engine:
@@ -1375,7 +1455,7 @@ def engine_for(**kw) -> Engine:
     if idle:
         e = idle.pop()
         try:
-            e.load(**{k: kw[k] for k in _ARRAYS})
+            e.load(**{k: kw[k] for k in RUNTIME_ARGS if k in kw})
         except BaseException:  # e.g. a neighbour-list overflow: the next load resets it all
             idle.append(e)
             raise

@@ -26,6 +26,11 @@ import taichi as ti
 from .contact import zero_tangent
 
 
+# slots of NeighborList.gi: cells per axis (3), cells, slabs, cells per slab, sweep blocks
+GI_NC, GI_NCELL, GI_NSLAB, GI_SLAB_CELLS, GI_NBLOCK = 0, 3, 4, 5, 6
+GI_SLOTS = 7
+
+
 @ti.data_oriented
 class NeighborList:
     """Cell list + Verlet list for N particles in a box [0, L_0] x ... x [0, L_(d-1)] (m), in 2-D
@@ -39,71 +44,119 @@ class NeighborList:
         half: list each pair once, as j > i in the list of i (default: both directions).
         tasks: with half, the parallel tasks of each phase of the slab sweep (the CPU
             threads; see :meth:`block_range`).
+        rows, grid_rows: particle rows and grid rows (cells + 1) to allocate (default: n and
+            this box's cells + 1). The count, the grid and the skin are run-time values
+            (:meth:`configure`): a list sized for more serves smaller beds and other boxes
+            with the same compiled kernels.
+        live: a 0-D i32 field holding the particle count (an engine's), else the list's own.
     """
 
     def __init__(self, n: int, capacity: int, extent, cell_size: float,
-                 skin: float, friction: bool, half: bool = False, tasks: int = 1):
-        self.n, self.capacity, self.skin, self.friction = n, capacity, skin, friction
+                 skin: float, friction: bool, half: bool = False, tasks: int = 1,
+                 rows: int | None = None, grid_rows: int | None = None, live=None):
+        self.capacity, self.friction = capacity, friction
         self.half = bool(half)
         self.dim = len(extent)
-        self.nc = tuple(max(1, int(e // cell_size)) for e in extent)  # cells per axis
-        self.inv_c = tuple(c / e for c, e in zip(self.nc, extent))
-        self.ncx, self.ncy = self.nc[0], self.nc[1]
-        ncell = self.ncell = int(np.prod(self.nc))
-        # a slab: the cells of one index along the last (vertical) axis (the half list's
-        # sweep, see block_range)
-        self.nslab, self.slab_cells = self.nc[-1], int(np.prod(self.nc[:-1]))
-        # the slab sweep: 2 x tasks blocks of >= 2 slabs each (fewer tasks on a short grid)
-        self.tasks = max(1, min(int(tasks), self.nslab // 4))
-        self.nblock = 2 * self.tasks if self.nslab >= 4 else 1
+        self.max_tasks = max(1, int(tasks))
+        # fields are sized once: rows particles (>= n) and grid_rows cells (>= the cells + 1);
+        # the particle count, the grid and the skin are run-time values (configure), so that
+        # beds of other sizes and boxes reuse the compiled kernels
+        self.rows = max(int(n if rows is None else rows), 1)
+        ncell0 = int(np.prod(self.grid(extent, cell_size)))
+        self.grid_rows = max(int(ncell0 + 1 if grid_rows is None else grid_rows), 2)
+        # run-time sizes: GI_* slots of gi (counts), inv_c (1/m) per axis, the skin (m)
+        self.gi = ti.field(ti.i32, GI_SLOTS)
+        self.inv_cf = ti.field(ti.f64, 3)
+        self.skin_f = ti.field(ti.f64, ())
+        # the live particle count: the owner's field (an engine's), or this list's own
+        self.live = live if live is not None else ti.field(ti.i32, ())
         if self.half:  # the particles of each slab in index order (see block_range)
-            self.slab_start = ti.field(ti.i32, self.nslab + 1)
-            self.slab_fill = ti.field(ti.i32, self.nslab)
-            self.slab_list = ti.field(ti.i32, n)
-            self.block_slab = ti.field(ti.i32, self.nblock + 1)  # first slab of each block
+            self.slab_start = ti.field(ti.i32, self.grid_rows)
+            self.slab_fill = ti.field(ti.i32, self.grid_rows)
+            self.slab_list = ti.field(ti.i32, self.rows)
+            self.block_slab = ti.field(ti.i32, 2 * self.max_tasks + 1)  # first slab of each block
         self.stencil = list(itertools.product(range(-1, 2), repeat=self.dim))
-        self.cell_count = ti.field(ti.i32, ncell)
-        self.cell_start = ti.field(ti.i32, ncell + 1)
-        self.cell_of = ti.field(ti.i32, n)
-        self.slot = ti.field(ti.i32, n)
-        self.sorted = ti.field(ti.i32, n)
-        self.nbr = ti.field(ti.i32, (n, capacity))
-        self.count = ti.field(ti.i32, n)
-        self.new_nbr = ti.field(ti.i32, (n, capacity))
-        self.new_count = ti.field(ti.i32, n)
-        hist = (n, capacity) if friction else (1, 1)
+        rows_ = self.rows
+        self.cell_count = ti.field(ti.i32, self.grid_rows)
+        self.cell_start = ti.field(ti.i32, self.grid_rows)
+        self.cell_of = ti.field(ti.i32, rows_)
+        self.slot = ti.field(ti.i32, rows_)
+        self.sorted = ti.field(ti.i32, rows_)
+        self.nbr = ti.field(ti.i32, (rows_, capacity))
+        self.count = ti.field(ti.i32, rows_)
+        self.new_nbr = ti.field(ti.i32, (rows_, capacity))
+        self.new_count = ti.field(ti.i32, rows_)
+        hist = (rows_, capacity) if friction else (1, 1)
         if self.dim == 2:
             self.xi = ti.field(ti.f64, hist)  # tangential spring displacement per slot (m)
             self.new_xi = ti.field(ti.f64, hist)
         else:
             self.xi = ti.Vector.field(3, ti.f64, hist)
             self.new_xi = ti.Vector.field(3, ti.f64, hist)
-        self.x_ref = ti.Vector.field(self.dim, ti.f64, n)  # positions at the last build (m)
+        self.x_ref = ti.Vector.field(self.dim, ti.f64, rows_)  # positions at the last build (m)
         self.rebuild = ti.field(ti.i32, ())
         self.overflow = ti.field(ti.i32, ())  # particle id + 1 of an overflowing list, or 0
         self.overflow_need = ti.field(ti.i32, ())
         self.builds_done = ti.field(ti.i32, ())
+        self.configure(n, extent, cell_size, skin, own_count=live is None)
+
+    @staticmethod
+    def grid(extent, cell_size: float) -> tuple:
+        """Cells per axis of a box (m) with cells of at least cell_size (m)."""
+        return tuple(max(1, int(e // cell_size)) for e in extent)
+
+    def configure(self, n: int, extent, cell_size: float, skin: float,
+                  own_count: bool = True) -> None:
+        """Set the run-time sizes: n particles (<= rows), the grid of a box (m) with cells of at
+        least cell_size (m; cells + 1 <= grid_rows), the skin (m). own_count: set the live
+        count too (an engine sets its own). The list itself is rebuilt by :meth:`build`."""
+        nc = self.grid(extent, cell_size)
+        ncell = int(np.prod(nc))
+        if n > self.rows or ncell + 1 > self.grid_rows:
+            raise ValueError(f"neighbour list sized for {self.rows} particles and "
+                             f"{self.grid_rows - 1} cells, asked for {n} and {ncell}")
+        self.n, self.skin = int(n), float(skin)
+        self.nc, self.ncell = nc, ncell
+        self.ncx, self.ncy = nc[0], nc[1]
+        self.inv_c = tuple(c / e for c, e in zip(nc, extent))
+        # a slab: the cells of one index along the last (vertical) axis (the half list's
+        # sweep, see block_range)
+        self.nslab, self.slab_cells = nc[-1], int(np.prod(nc[:-1]))
+        # the slab sweep: 2 x tasks blocks of >= 2 slabs each (fewer tasks on a short grid)
+        self.tasks = max(1, min(self.max_tasks, self.nslab // 4))
+        self.nblock = 2 * self.tasks if self.nslab >= 4 else 1
+        gi = np.zeros(GI_SLOTS, np.int32)
+        gi[GI_NC:GI_NC + self.dim] = nc
+        gi[GI_NCELL], gi[GI_NSLAB], gi[GI_SLAB_CELLS], gi[GI_NBLOCK] = \
+            ncell, self.nslab, self.slab_cells, self.nblock
+        self.gi.from_numpy(gi)
+        inv = np.zeros(3)
+        inv[:self.dim] = self.inv_c
+        self.inv_cf.from_numpy(inv)
+        self.skin_f[None] = self.skin
+        if own_count:
+            self.live[None] = self.n
 
     @ti.func
     def cell_of_pos(self, p):
         """Integer cell coordinates of position p (m), clamped to the grid."""
-        return ti.Vector([ti.min(ti.max(ti.cast(ti.floor(p[a] * self.inv_c[a]), ti.i32), 0),
-                                 self.nc[a] - 1) for a in ti.static(range(self.dim))])
+        return ti.Vector([ti.min(ti.max(ti.cast(ti.floor(p[a] * self.inv_cf[a]), ti.i32), 0),
+                                 self.gi[GI_NC + a] - 1) for a in ti.static(range(self.dim))])
 
     @ti.func
     def cell_index(self, c):
         """Linear index of cell coordinates c (x fastest)."""
         idx = c[self.dim - 1]
         for a in ti.static(list(reversed(range(self.dim - 1)))):
-            idx = idx * self.nc[a] + c[a]
+            idx = idx * self.gi[GI_NC + a] + c[a]
         return idx
 
     @ti.func
     def _bin(self, x: ti.template()):
-        for c in range(self.ncell):
+        for c in range(self.gi[GI_NCELL]):
             if self.rebuild[None]:
                 self.cell_count[c] = 0
-        for i in range(self.n):
+        for i in range(self.live[None]):
             if not self.rebuild[None]:
                 continue
             c = self.cell_index(self.cell_of_pos(x[i]))
@@ -119,18 +172,18 @@ class NeighborList:
         # left by the previous build, and the cells just below the middle lost particles).
         if self.rebuild[None]:
             ti.loop_config(serialize=True)
-            for c in range(self.ncell):
+            for c in range(self.gi[GI_NCELL]):
                 self.cell_start[c + 1] = self.cell_start[c] + self.cell_count[c]
 
     @ti.func
     def _scatter(self):
-        for i in range(self.n):
+        for i in range(self.live[None]):
             if self.rebuild[None]:
                 self.sorted[self.cell_start[self.cell_of[i]] + self.slot[i]] = i
 
     @ti.func
     def _gather(self, x: ti.template(), r: ti.template()):
-        for i in range(self.n):
+        for i in range(self.live[None]):
             if not self.rebuild[None]:
                 continue
             xi_, ri = x[i], r[i]
@@ -140,7 +193,7 @@ class NeighborList:
                 cc = c0 + ti.Vector(off)
                 inside = True
                 for a in ti.static(range(self.dim)):
-                    if cc[a] < 0 or cc[a] >= self.nc[a]:
+                    if cc[a] < 0 or cc[a] >= self.gi[GI_NC + a]:
                         inside = False
                 if inside:
                     c = self.cell_index(cc)
@@ -148,7 +201,7 @@ class NeighborList:
                         j = self.sorted[s]
                         if j != i and (not ti.static(self.half) or j > i):
                             d = xi_ - x[j]
-                            reach = ri + r[j] + self.skin
+                            reach = ri + r[j] + self.skin_f[None]
                             if d.dot(d) < reach * reach:
                                 if cnt < self.capacity:
                                     self.new_nbr[i, cnt] = j
@@ -181,7 +234,7 @@ class NeighborList:
 
     @ti.func
     def _commit(self, x: ti.template()):
-        for i in range(self.n):
+        for i in range(self.live[None]):
             if not self.rebuild[None]:
                 continue
             for a in range(self.new_count[i]):
@@ -204,36 +257,37 @@ class NeighborList:
         # list's, which atomics fill in thread order); then the blocks' bounds, each block
         # >= 2 slabs, cut where the particle count passes k n / nblock
         ti.loop_config(serialize=True)
-        for s in range(self.nslab + 1):
+        for s in range(self.gi[GI_NSLAB] + 1):
             self.slab_start[s] = 0
         ti.loop_config(serialize=True)
-        for i in range(self.n):
-            self.slab_start[self.cell_of[i] // self.slab_cells + 1] += 1
+        for i in range(self.live[None]):
+            self.slab_start[self.cell_of[i] // self.gi[GI_SLAB_CELLS] + 1] += 1
         ti.loop_config(serialize=True)
-        for s in range(self.nslab):
+        for s in range(self.gi[GI_NSLAB]):
             self.slab_start[s + 1] += self.slab_start[s]
             self.slab_fill[s] = self.slab_start[s]
         ti.loop_config(serialize=True)
-        for i in range(self.n):
-            s = self.cell_of[i] // self.slab_cells
+        for i in range(self.live[None]):
+            s = self.cell_of[i] // self.gi[GI_SLAB_CELLS]
             self.slab_list[self.slab_fill[s]] = i
             self.slab_fill[s] += 1
         ti.loop_config(serialize=True)
-        for k in range(self.nblock + 1):
-            b = self.nslab
-            if k < self.nblock:
+        nblock, nslab = self.gi[GI_NBLOCK], self.gi[GI_NSLAB]
+        for k in range(nblock + 1):
+            b = nslab
+            if k < nblock:
                 b = 0
                 if k > 0:  # after the previous bound, leaving 2 slabs per later block
                     b = self.block_slab[k - 1] + 2
-                    want = k * self.n // self.nblock
-                    while b < self.nslab - 2 * (self.nblock - k) and \
+                    want = k * self.live[None] // nblock
+                    while b < nslab - 2 * (nblock - k) and \
                             self.slab_start[b] < want:
                         b += 1
             self.block_slab[k] = b
 
     @ti.kernel
     def _reslab_kernel(self):
-        for i in range(self.n):
+        for i in range(self.live[None]):
             self.cell_of[i] = self.cell_index(self.cell_of_pos(self.x_ref[i]))
         self._slab_sort()
 
@@ -297,7 +351,7 @@ class NeighborList:
 
     def pairs(self) -> tuple[np.ndarray, np.ndarray]:
         """Current list as unique pairs (i < j), sorted; includes pairs within the skin."""
-        nb, cnt = self.nbr.to_numpy(), self.count.to_numpy()
+        nb, cnt = self.nbr.to_numpy()[:self.n], self.count.to_numpy()[:self.n]
         ii = np.repeat(np.arange(self.n), cnt)
         jj = np.concatenate([nb[i, :c] for i, c in enumerate(cnt)]) if self.n else np.zeros(0, int)
         keep = ii < jj

@@ -315,7 +315,8 @@ class Simulation:
         so every touching pair (:meth:`contacts`) is in it."""
         nl = self.engine.nl
         i, j = nl.pairs()
-        return dict(i=i, j=j, x_ref=nl.x_ref.to_numpy(), skin=float(nl.skin))
+        return dict(i=i, j=j, x_ref=self.engine.pull("history")["nl_x_ref"],
+                    skin=float(nl.skin))
 
     @property
     def frozen_parallel(self) -> bool:

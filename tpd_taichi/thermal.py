@@ -48,6 +48,7 @@ import numpy as np
 import taichi as ti
 
 from .models import HEAT_INTEGRATORS
+from .transfer import Bundle
 
 INTEGRATORS = tuple(HEAT_INTEGRATORS)  # the rows of tpd_taichi.models.HEAT_INTEGRATORS
 THETA = {w: r.theta for w, r in HEAT_INTEGRATORS.items() if r.theta is not None}
@@ -76,23 +77,34 @@ def _rkl2_b(j):
 class FrozenNetwork:
     """The compiled network of one engine and its integrators (fields allocated here).
 
+    One network serves an engine's successive freezes (:meth:`load`) while their pairs fit
+    its fields: the fields are sized to the engine's capacity and to a bucket of pairs, the
+    counts are run-time values, so a new network of the same engine reuses the compiled
+    kernels.
+
     Args:
-        engine: the :class:`~tpd_taichi.engine.Engine` (its T, inv_C and wall fields are used).
-        off, fj, fH: CSR rows (N+1), neighbour index, conductance H_ij (W/K) fields.
-        wH: (N, 2 dim) wall conductance field (W/K); wall_H: its host copy (NumPy), if at hand.
+        engine: the :class:`~tpd_taichi.engine.Engine` (its T, inv_C, wall fields and live
+            particle count are used).
+        nnz_rows: pair slots (directed pairs) the network can hold.
         parallel: one parallel launch per pass (large beds, GPUs) instead of serial loops.
     """
 
-    def __init__(self, engine, off, fj, fH, wH, parallel: bool, wall_H=None):
-        n = engine.n
+    def __init__(self, engine, nnz_rows: int, parallel: bool):
+        rows = engine.cap
         self.e = engine
-        self.n = n
-        self.off, self.fj, self.fH, self.wH = off, fj, fH, wH
-        self.wall_H = wH.to_numpy() if wall_H is None else np.asarray(wall_H)  # host copy
+        self.n = engine.n
+        self.nnz_rows = int(nnz_rows)
+        # CSR rows (rows + 1 offsets), neighbour index, conductance H_ij (W/K), and the (rows,
+        # 2 dim) wall conductances (W/K)
+        self.off = ti.field(ti.i32, rows + 1)
+        self.fj = ti.field(ti.i32, self.nnz_rows)
+        self.fH = ti.field(ti.f64, self.nnz_rows)
+        self.wH = ti.field(ti.f64, (rows, engine.nw))
+        self._csr = Bundle(dict(off=self.off, j=self.fj, H=self.fH, wall_H=self.wH))
         self.parallel = parallel
-        self.T2 = ti.field(ti.f64, n)          # explicit ping-pong buffer (K)
-        self.Hsum = ti.field(ti.f64, n)        # sum_j H_ij (W/K)
-        self.wall_Hsum = ti.field(ti.f64, n)   # sum of the active walls' H_iw (W/K)
+        self.T2 = ti.field(ti.f64, rows)          # explicit ping-pong buffer (K)
+        self.Hsum = ti.field(ti.f64, rows)        # sum_j H_ij (W/K)
+        self.wall_Hsum = ti.field(ti.f64, rows)   # sum of the active walls' H_iw (W/K)
         self.nw = engine.nw                    # walls (2 dim)
         self.qw = ti.field(ti.f64, self.nw)    # scratch: wall heat flows (W)
         # RKL2: ring of three stage vectors, Euler slope of Y_0, wall energies of the stages
@@ -103,16 +115,40 @@ class FrozenNetwork:
         self.sc = ti.field(ti.f64, 2)          # CG scalars: r.z now, r.z at the start
         # explicit Euler's per-pass maximum-principle check (bounds in K, first violation)
         self.bounds = ti.field(ti.f64, 2)
-        self.bounds.from_numpy(np.array([-np.inf, np.inf]))
         self.passes = ti.field(ti.i64, ())     # explicit passes done
         self.viol = ti.field(ti.i32, ())       # violations seen
         self.viol_at = ti.field(ti.i64, 2)     # (pass, particle) of the first one
         self.viol_T = ti.field(ti.f64, ())     # its temperature (K)
+
+    def load(self, off, j, H, wall_H, parallel: bool) -> None:
+        """Take the network of the engine's current bed: CSR offsets (n + 1), neighbours j and
+        conductances H (W/K) (at most nnz_rows), wall conductances (n, 2 dim) (W/K); the
+        counters, bounds and wall sums start afresh."""
+        n, rows = self.e.n, self.e.cap
+        if len(j) > self.nnz_rows:
+            raise ValueError(f"network sized for {self.nnz_rows} pairs, got {len(j)}")
+        self.n = n
+        self.parallel = parallel
+        self.wall_H = np.asarray(wall_H, np.float64)  # host copy (n, 2 dim)
+        offs = np.full(rows + 1, off[-1] if len(off) else 0, np.int32)
+        offs[:len(off)] = off
+        jj = np.zeros(self.nnz_rows, np.int32)
+        jj[:len(j)] = j
+        hh = np.zeros(self.nnz_rows)
+        hh[:len(H)] = H
+        wh = np.zeros((rows, self.nw))
+        wh[:n] = self.wall_H
+        self._csr.push(dict(off=offs, j=jj, H=hh, wall_H=wh))
+        self.bounds.from_numpy(np.array([-np.inf, np.inf]))
+        self.passes[None] = 0
+        self.viol[None] = 0
+        self.viol_at.from_numpy(np.zeros(2, np.int64))
+        self.viol_T[None] = 0.0
         self._row_sums()
 
     @ti.kernel
     def _row_sums(self):
-        for i in range(self.n):
+        for i in range(self.e.nlive[None]):
             s = 0.0
             for c in range(self.off[i], self.off[i + 1]):
                 s += self.fH[c]
@@ -133,7 +169,9 @@ class FrozenNetwork:
 
     def set_wall_heating(self, active) -> None:
         wH = self.wall_H
-        self.wall_Hsum.from_numpy((wH * np.asarray(active, bool)[None, :]).sum(axis=1))
+        sums = np.zeros(self.e.cap)
+        sums[:len(wH)] = (wH * np.asarray(active, bool)[None, :]).sum(axis=1)
+        self.wall_Hsum.from_numpy(sums)
 
     # -------------------------------------------------------------- shared pieces
     @ti.func
@@ -168,7 +206,7 @@ class FrozenNetwork:
     def _euler_pass(self, src: ti.template(), dst: ti.template(), dt):
         self._clear_qw()
         self.passes[None] += 1
-        for i in range(self.n):
+        for i in range(self.e.nlive[None]):
             v = src[i] + dt * self._q(src, i) * self.e.inv_C[i]
             dst[i] = v
             if not (self.bounds[0] <= v <= self.bounds[1]):  # also true for NaN
@@ -201,7 +239,7 @@ class FrozenNetwork:
     @ti.kernel
     def _euler_one(self, dt: ti.f64):
         self._euler_pass(self.e.T, self.T2, dt)
-        for i in range(self.n):
+        for i in range(self.e.nlive[None]):
             self.e.T[i] = self.T2[i]
 
     def euler(self, dt: float, nsteps: int) -> None:
@@ -228,7 +266,7 @@ class FrozenNetwork:
         w1 = 4.0 / (s * s + s - 2.0)
         mt1 = _rkl2_b(1) * w1
         self._clear_qw()
-        for i in range(self.n):
+        for i in range(self.e.nlive[None]):
             f = self._q(self.e.T, i) * self.e.inv_C[i]
             F0[i] = f
             R0[i] = self.e.T[i]
@@ -250,7 +288,7 @@ class FrozenNetwork:
         mt = mu * w1
         gt = -(1.0 - bj1) * mt
         self._clear_qw()
-        for i in range(self.n):
+        for i in range(self.e.nlive[None]):
             q = self._q(y1, i)
             dst[i] = mu * y1[i] + nu * y2[i] + (1.0 - mu - nu) * self.e.T[i] + \
                 mt * dt * q * self.e.inv_C[i] + gt * dt * F0[i]
@@ -261,7 +299,7 @@ class FrozenNetwork:
     @ti.func
     def _rkl2_last(self, src: ti.template(), s):
         E = ti.static(self._rk[4])
-        for i in range(self.n):
+        for i in range(self.e.nlive[None]):
             self.e.T[i] = src[i]
         for w in ti.static(range(self.nw)):
             self.e.wall_energy[w] += E[s % 3, w]
@@ -301,7 +339,7 @@ class FrozenNetwork:
     def rkl2(self, dt: float, s: int) -> None:
         """One RKL2 step of dt (s) with s >= 2 stages (stable when s >= rkl2_stages(dt, limit))."""
         if self._rk is None:
-            self._rk = tuple(ti.field(ti.f64, self.n) for _ in range(4)) + \
+            self._rk = tuple(ti.field(ti.f64, self.e.cap) for _ in range(4)) + \
                 (ti.field(ti.f64, (5, self.nw)),)
         if not self.parallel:
             self._rkl2_serial(dt, s)
@@ -327,7 +365,7 @@ class FrozenNetwork:
         """x = 0, r = Q(T), z = r/D, p = z; sc[0] = sc[1] = r.z."""
         x, r, z, p, cdt, D = ti.static(self._cg)
         rz = 0.0
-        for i in range(self.n):
+        for i in range(self.e.nlive[None]):
             ci = 1.0 / (self.e.inv_C[i] * dt)
             cdt[i] = ci
             D[i] = ci + theta * (self.Hsum[i] + self.wall_Hsum[i])
@@ -346,12 +384,12 @@ class FrozenNetwork:
         """One PCG iteration; sc[0] becomes the new r.z."""
         x, r, z, p, cdt, D = ti.static(self._cg)
         pap = 0.0
-        for i in range(self.n):
+        for i in range(self.e.nlive[None]):
             self._apply(p, z, i, cdt, theta)  # z holds (C/dt + theta A) p for this pass
             pap += p[i] * z[i]
         alpha = self.sc[0] / pap if pap > 0.0 else 0.0
         rz = 0.0
-        for i in range(self.n):
+        for i in range(self.e.nlive[None]):
             x[i] += alpha * p[i]
             ri = r[i] - alpha * z[i]
             r[i] = ri
@@ -359,7 +397,7 @@ class FrozenNetwork:
             z[i] = zi
             rz += ri * zi
         beta = rz / self.sc[0] if self.sc[0] > 0.0 else 0.0
-        for i in range(self.n):
+        for i in range(self.e.nlive[None]):
             p[i] = z[i] + beta * p[i]
         self.sc[0] = rz
 
@@ -368,7 +406,7 @@ class FrozenNetwork:
         """Wall heat with the scheme's time weighting, then T += x."""
         x = ti.static(self._cg[0])
         self._clear_qw()
-        for i in range(self.n):
+        for i in range(self.e.nlive[None]):
             self._wall_q(i, self.e.T[i] + theta * x[i])
             self.e.T[i] += x[i]
         for w in ti.static(range(self.nw)):
@@ -404,7 +442,7 @@ class FrozenNetwork:
         Returns (CG iterations, converged). The step is applied even when CG hit maxit.
         """
         if self._cg is None:
-            self._cg = tuple(ti.field(ti.f64, self.n) for _ in range(6))
+            self._cg = tuple(ti.field(ti.f64, self.e.cap) for _ in range(6))
         tol2 = tol * tol
         if not self.parallel:
             k = int(self._theta_serial(dt, theta, tol2, maxit))

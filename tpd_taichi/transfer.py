@@ -8,6 +8,11 @@ for both directions, so a group costs one kernel instantiation however many fiel
 
 The copies are exact: f32, i32 and i64 values round-trip through f64 unchanged (integers up
 to 2^53).
+
+Fields allocated for more rows than are in use (an engine's particle fields are sized to a
+capacity bucket, so that beds of nearby sizes share compiled kernels: see
+:func:`tpd_taichi.engine.bucket`) are named in ``rows``: their first axis is read and written
+only up to :attr:`Bundle.live` rows.
 """
 
 import itertools
@@ -62,9 +67,17 @@ class Bundle:
 
     Args:
         fields: name -> Taichi field (scalar, vector or matrix; any shape, 0-D included).
+        rows: names of the fields whose first axis is a capacity of which only the first
+            :attr:`live` rows are in use (pull returns those rows, push writes them and zeros
+            the rest); ``live`` starts at the full first axis.
     """
 
-    def __init__(self, fields: dict):
+    def __init__(self, fields: dict, rows=()):
+        self.rows = frozenset(rows)
+        unknown = self.rows - set(fields)
+        if unknown:
+            raise KeyError(f"rows not in this bundle: {sorted(unknown)}")
+        self.live = None  # rows in use of the fields in self.rows (None: all)
         self.names = list(fields)
         self.fields = list(fields.values())
         self.spec = []   # (offset, shape, components, component shape, numpy dtype)
@@ -99,12 +112,20 @@ class Bundle:
     def _unpack(self, buf):
         self._copy(buf, 0)
 
+    def _shape(self, name, shape):
+        """The shape a field is seen with: its live rows only, for a field in rows."""
+        if name in self.rows and self.live is not None:
+            return (min(int(self.live), shape[0]),) + shape[1:]
+        return shape
+
     def pull(self) -> dict:
-        """Every field as a NumPy array of its own dtype and shape (fresh copies), by name."""
+        """Every field as a NumPy array of its own dtype and shape (fresh copies), by name;
+        a field in rows has its live rows only."""
         buf = np.empty(self.size, np.float64)
         self._pack(buf)
         out = {}
         for name, (off, shape, ncomp, cshape, dt) in zip(self.names, self.spec):
+            shape = self._shape(name, shape)
             k = math.prod(shape) * ncomp
             out[name] = buf[off:off + k].reshape(shape + cshape).astype(dt)
         return out
@@ -123,6 +144,9 @@ class Bundle:
         for name, (off, shape, ncomp, cshape, _) in zip(self.names, self.spec):
             if name in arrays:
                 a = np.asarray(arrays[name])
+                full = math.prod(shape) * ncomp
+                shape = self._shape(name, shape)
+                buf[off + math.prod(shape) * ncomp:off + full] = 0.0  # rows not in use
                 want = shape + cshape
                 if a.ndim == 0:  # a scalar fills the field
                     a = np.broadcast_to(a, want)

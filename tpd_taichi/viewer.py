@@ -122,8 +122,8 @@ class Viewer:
         radius = self._radius
         index = None
         if sim.dim == 3:  # the planar view: its rows, their radii and the contacts among them
-            fr = planar(dict(x=e.x.to_numpy(), r=sim.bed.r, T=e.T.to_numpy(), contacts=c,
-                             box=sim.bed.extent), self.view)
+            fr = planar(dict(x=e.pull("motion")["x"], r=sim.bed.r, T=e.pull("heat")["T"],
+                             contacts=c, box=sim.bed.extent), self.view)
             p = {"x": fr["x"], "T": fr["T"], "r": fr["r"]}
             index = fr["index"]
             pos = p["x"] / scale
@@ -131,9 +131,9 @@ class Viewer:
             c3, c = c, fr.get("contacts")
         else:
             if not (frozen and self._pos is not None):  # a frozen bed does not move
-                self._pos = e.x.to_numpy() / scale
+                self._pos = e.pull("motion")["x"] / scale
             pos = self._pos
-            p = {"x": pos * scale, "T": e.T.to_numpy(), "r": sim.bed.r}
+            p = {"x": pos * scale, "T": e.pull("heat")["T"], "r": sim.bed.r}
         if self.heating:
             lo, hi = sim.T_bounds
             k = np.clip((p["T"] - lo) / max(hi - lo, 1e-300) * 255, 0, 255).astype(np.int64)

@@ -32,3 +32,23 @@ def test_bundle_round_trips_every_kind_of_field_exactly():
     for name, a in want.items():
         assert np.array_equal(again[name], a), name
         assert np.array_equal(fields[name].to_numpy(), a), name
+
+
+def test_fields_in_rows_are_seen_with_their_live_rows_only():
+    """A field named in rows (a capacity of which `live` rows are in use) pulls and pushes
+    its first `live` rows; a push zeroes the rows beyond them; other fields keep their shape."""
+    fields = dict(x=ti.Vector.field(2, ti.f64, shape=6), n=ti.field(ti.i32, shape=(6, 3)),
+                  t=ti.field(ti.f64, shape=4))
+    b = Bundle(fields, rows=("x", "n"))
+    b.push(dict(x=np.ones((6, 2)), n=np.ones((6, 3), np.int32), t=np.ones(4)))
+    b.live = 4
+    x = np.arange(8.0).reshape(4, 2)
+    b.push(dict(x=x, n=np.full((4, 3), 7, np.int32), t=np.arange(4.0)))
+    got = b.pull()
+    assert got["x"].shape == (4, 2) and got["n"].shape == (4, 3) and got["t"].shape == (4,)
+    assert np.array_equal(got["x"], x) and np.array_equal(got["t"], np.arange(4.0))
+    full = fields["x"].to_numpy()
+    assert np.array_equal(full[:4], x) and np.array_equal(full[4:], np.zeros((2, 2)))
+    assert np.array_equal(fields["n"].to_numpy()[4:], np.zeros((2, 3), np.int32))
+    b.push(dict(t=np.zeros(4)))  # a partial push keeps the live rows of the others
+    assert np.array_equal(b.pull()["x"], x)
