@@ -299,7 +299,8 @@ class Engine:
                        inv_C=self.inv_C, mat=self.mat, pE=self.pE, pEr=self.pEr,
                        pAs=self.pAs, pG=self.pG, pmu=self.pmu, pc=self.pc, pkh=self.pkh,
                        wE=self.wE, wEr=self.wEr, wAs=self.wAs, wG=self.wG, wmu=self.wmu,
-                       wc=self.wc, wkh=self.wkh, k=self.k),
+                       wc=self.wc, wkh=self.wkh, k=self.k, nlive=self.nlive,
+                       **{"nl_" + k: f for k, f in self.nl.size_fields().items()}),
             flags=dict(fail=self.fail, fail_count=self.fail_count,
                        fail_step=self.fail_step, nl_overflow=self.nl.overflow,
                        nl_overflow_need=self.nl.overflow_need, fire=self.fire))
@@ -336,10 +337,11 @@ class Engine:
         self.network = None  # frozen network (CSR) and its integrators, built by freeze()
         for b in self.io.values():
             b.live = n
-        self.nlive[None] = n
         extent = (self.width, self.height) if D == 2 else (self.width, self.depth, self.height)
         self.nl.configure(n, extent, cell_size(r, self.skin), self.skin, own_count=False)
-        if n == 0:
+        sizes = {"nl_" + k: v for k, v in self.nl.sizes.items()}
+        if n == 0:  # nothing to step: the count (a pooled engine's was another bed's) and sizes
+            self.push("setup", dict(sizes, nlive=0))
             return
         k = np.zeros(K_SLOTS)
         k[K_GRAVITY], k[K_MAX_OVERLAP], k[K_SKIN] = self.gravity, self.max_overlap, self.skin
@@ -347,7 +349,8 @@ class Engine:
         k[K_HEIGHT] = self.height
         setup = dict(r=r, m=mass, inv_m=1.0 / np.asarray(mass, np.float64),
                      inv_I=1.0 / np.asarray(inertia, np.float64),
-                     inv_C=1.0 / np.asarray(heat_cap, np.float64), mat=mat, k=k)
+                     inv_C=1.0 / np.asarray(heat_cap, np.float64), mat=mat, k=k, nlive=n,
+                     **sizes)
         for name in ("E", "Er", "As", "G", "mu", "c", "kh"):
             setup["p" + name], setup["w" + name] = pair[name], wall[name]
         self.push("setup", setup)

@@ -98,6 +98,7 @@ class NeighborList:
         self.overflow = ti.field(ti.i32, ())  # particle id + 1 of an overflowing list, or 0
         self.overflow_need = ti.field(ti.i32, ())
         self.builds_done = ti.field(ti.i32, ())
+        self._io = None
         self.configure(n, extent, cell_size, skin, own_count=live is None)
 
     @staticmethod
@@ -108,8 +109,9 @@ class NeighborList:
     def configure(self, n: int, extent, cell_size: float, skin: float,
                   own_count: bool = True) -> None:
         """Set the run-time sizes: n particles (<= rows), the grid of a box (m) with cells of at
-        least cell_size (m; cells + 1 <= grid_rows), the skin (m). own_count: set the live
-        count too (an engine sets its own). The list itself is rebuilt by :meth:`build`."""
+        least cell_size (m; cells + 1 <= grid_rows), the skin (m). own_count: write them and
+        the live count to the fields now (else the owner writes :attr:`sizes` to
+        :meth:`size_fields`, and its count, itself). The list is rebuilt by :meth:`build`."""
         nc = self.grid(extent, cell_size)
         ncell = int(np.prod(nc))
         if n > self.rows or ncell + 1 > self.grid_rows:
@@ -129,13 +131,21 @@ class NeighborList:
         gi[GI_NC:GI_NC + self.dim] = nc
         gi[GI_NCELL], gi[GI_NSLAB], gi[GI_SLAB_CELLS], gi[GI_NBLOCK] = \
             ncell, self.nslab, self.slab_cells, self.nblock
-        self.gi.from_numpy(gi)
         inv = np.zeros(3)
         inv[:self.dim] = self.inv_c
-        self.inv_cf.from_numpy(inv)
-        self.skin_f[None] = self.skin
+        # the run-time sizes, by field: an engine writes them with its own fields (one copy
+        # kernel for all); a list of its own writes them here
+        self.sizes = dict(gi=gi, inv_c=inv, skin=self.skin)
         if own_count:
-            self.live[None] = self.n
+            if self._io is None:
+                from .transfer import Bundle
+
+                self._io = Bundle(dict(self.size_fields(), live=self.live))
+            self._io.push(dict(self.sizes, live=self.n))
+
+    def size_fields(self) -> dict:
+        """The fields of the run-time sizes, by the names of :attr:`sizes`."""
+        return dict(gi=self.gi, inv_c=self.inv_cf, skin=self.skin_f)
 
     @ti.func
     def cell_of_pos(self, p):

@@ -446,7 +446,7 @@ class Simulation:
                     stage_log=self.stage_log, overshoot=self._overshoot, h_last=self._h_last,
                     mode=list(self._mode) if isinstance(self._mode, tuple) else self._mode,
                     T_bounds=list(self.T_bounds),
-                    frozen_passes=int(self.engine.network.passes[None])
+                    frozen_passes=self.engine.network.passes_done()
                     if self.engine.network is not None else None)
         state = self.engine.get_state()
         if progress is not None and self._heat_arrays:

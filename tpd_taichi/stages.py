@@ -633,7 +633,7 @@ class HeatFrozen(Heat):
     def advance_euler(self, sim, n: int, dt: float) -> None:
         """n explicit Euler passes of dt (s); the bounds are checked in every pass."""
         net = sim.engine.network
-        p0 = int(net.passes[None])
+        p0 = net.passes_done()
         sim.engine.frozen_steps(dt, n)
         bad = net.violation()
         if bad is not None:  # checked every explicit pass, not only at samples

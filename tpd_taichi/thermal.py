@@ -119,6 +119,8 @@ class FrozenNetwork:
         self.viol = ti.field(ti.i32, ())       # violations seen
         self.viol_at = ti.field(ti.i64, 2)     # (pass, particle) of the first one
         self.viol_T = ti.field(ti.f64, ())     # its temperature (K)
+        self._counters = Bundle(dict(bounds=self.bounds, passes=self.passes, viol=self.viol,
+                                     viol_at=self.viol_at, viol_T=self.viol_T))
 
     def load(self, off, j, H, wall_H, parallel: bool) -> None:
         """Take the network of the engine's current bed: CSR offsets (n + 1), neighbours j and
@@ -139,11 +141,8 @@ class FrozenNetwork:
         wh = np.zeros((rows, self.nw))
         wh[:n] = self.wall_H
         self._csr.push(dict(off=offs, j=jj, H=hh, wall_H=wh))
-        self.bounds.from_numpy(np.array([-np.inf, np.inf]))
-        self.passes[None] = 0
-        self.viol[None] = 0
-        self.viol_at.from_numpy(np.zeros(2, np.int64))
-        self.viol_T[None] = 0.0
+        self._counters.push(dict(bounds=np.array([-np.inf, np.inf]), passes=0, viol=0,
+                                 viol_at=0, viol_T=0.0))
         self._row_sums()
 
     @ti.kernel
@@ -158,14 +157,18 @@ class FrozenNetwork:
         """Temperatures (K) outside [lo, hi] after an explicit pass are flagged (read with
         :meth:`violation`): forward Euler is monotone below its limit, so leaving the bounds
         set by the initial and wall temperatures means the step is too large."""
-        self.bounds.from_numpy(np.array([lo, hi], np.float64))
+        self._counters.push(dict(bounds=np.array([lo, hi], np.float64)))
+
+    def passes_done(self) -> int:
+        """Explicit passes done on this network since it was loaded."""
+        return int(self._counters.pull()["passes"])
 
     def violation(self):
         """(pass number from 1, particle, T in K) of the first bound violation, or None."""
-        if self.viol[None] == 0:
+        c = self._counters.pull()
+        if c["viol"] == 0:
             return None
-        at = self.viol_at.to_numpy()
-        return int(at[0]), int(at[1]), float(self.viol_T[None])
+        return int(c["viol_at"][0]), int(c["viol_at"][1]), float(c["viol_T"])
 
     def set_wall_heating(self, active) -> None:
         wH = self.wall_H
@@ -218,12 +221,18 @@ class FrozenNetwork:
             self.e.wall_energy[w] += dt * self.qw[w]
 
     @ti.kernel
-    def _euler_serial(self, dt: ti.f64, npairs: ti.i32):
+    def _euler_serial(self, dt: ti.f64, nsteps: ti.i32):
+        # small beds: every pass in one launch, pairs ping-ponging through T2, an odd last
+        # pass into T2 and copied back (as _euler_one: one kernel less to load at start-up)
         k = 0
-        while k < npairs:
+        while k + 2 <= nsteps:
             self._euler_pass(self.e.T, self.T2, dt)
             self._euler_pass(self.T2, self.e.T, dt)
-            k += 1
+            k += 2
+        if k < nsteps:
+            self._euler_pass(self.e.T, self.T2, dt)
+            for i in range(self.e.nlive[None]):
+                self.e.T[i] = self.T2[i]
 
     @ti.kernel
     def _euler_parallel(self, dt: ti.f64):
@@ -244,17 +253,16 @@ class FrozenNetwork:
 
     def euler(self, dt: float, nsteps: int) -> None:
         """nsteps explicit Euler steps of dt (s)."""
-        k = 0
         if not self.parallel:
-            self._euler_serial(dt, nsteps // 2)
-            k = nsteps - nsteps % 2
-        else:
-            while nsteps - k >= FROZEN_UNROLL:
-                self._euler_parallel(dt)
-                k += FROZEN_UNROLL
-            while nsteps - k >= 2:
-                self._euler_pair(dt)
-                k += 2
+            self._euler_serial(dt, nsteps)
+            return
+        k = 0
+        while nsteps - k >= FROZEN_UNROLL:
+            self._euler_parallel(dt)
+            k += FROZEN_UNROLL
+        while nsteps - k >= 2:
+            self._euler_pair(dt)
+            k += 2
         if k < nsteps:
             self._euler_one(dt)
 
