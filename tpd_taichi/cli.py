@@ -845,6 +845,8 @@ def main(argv=None) -> int:
     if getattr(a, "max_steps", None) is not None and a.max_steps < 1:
         _err(f"--max-steps: got {a.max_steps}; expected an integer >= 1")
         return EXIT_INPUT
+    global _LAST
+    _LAST = a.func
     try:
         rc = a.func(a)
         sys.stdout.flush()  # a closed pipe shows here, not at exit
@@ -852,6 +854,30 @@ def main(argv=None) -> int:
         _silence_stdout()
         return EXIT_PIPE
     return rc
+
+
+_LAST = None  # the command function main() ran last
+# commands after which a normal end leaves nothing open: their files are closed by the
+# command itself (the run file by Simulation.close), and they start no other process
+QUICK_EXIT = (cmd_run, cmd_resume, cmd_validate, cmd_info)
+
+
+def entry() -> None:
+    """The ``tpd`` program and ``python -m tpd_taichi``: :func:`main`, then exit. After a run,
+    resume, validate or info that ended normally the process ends at once, without Python's
+    interpreter teardown (freeing every object, Taichi's compiled kernels and LLVM state:
+    0.08-0.2 s of a 1.6 s quickstart run on the 2-core machine): output streams flushed and
+    Taichi shut down first (which writes its offline kernel cache). Any other end exits
+    the usual way."""
+    rc = main()
+    if rc == EXIT_OK and _LAST in QUICK_EXIT:
+        from . import runtime
+
+        sys.stdout.flush()
+        sys.stderr.flush()
+        runtime.reset()
+        os._exit(rc)
+    sys.exit(rc)
 
 
 def _silence_stdout() -> None:
@@ -865,4 +891,4 @@ def _silence_stdout() -> None:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()
