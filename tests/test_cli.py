@@ -447,3 +447,34 @@ def test_progress_without_a_terminal_is_plain_lines_with_the_criteria(tmp_path, 
     assert "kinetic energy" in done[0] and "force balance" in done[0] and "%" not in done[0]
     assert "piston force" in done[1] and "of the target" in done[1]
     assert "100 %" in done[2]
+
+
+def test_the_tpd_program_exits_with_the_code_its_files_closed_and_the_kernel_cache_written(
+        tmp_path):
+    """`python -m tpd_taichi` (what the `tpd` script runs): a run that ended normally leaves
+    the process without the interpreter's teardown, which must not cost the run file (closed,
+    status complete), the printed output line or Taichi's offline kernel cache (written for
+    an empty cache folder); a refused command exits 2 the usual way."""
+    import os
+    import subprocess
+    import sys
+
+    scene = _write(tmp_path / "tiny.toml", make_scene({
+        "stages": [{"kind": "pack", "max_time": 1e-4, "damping": 200.0},
+                   {"kind": "heat", "mechanics": "frozen", "duration": 1.0, "frames": 2}]}))
+    cache = tmp_path / "kernels"
+    env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=str(cache),
+               PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    out = tmp_path / "out"
+    p = subprocess.run([sys.executable, "-m", "tpd_taichi", "run", str(scene), "-o", str(out),
+                        "--max-steps", "20", "--quiet"], env=env, capture_output=True,
+                       text=True, cwd=tmp_path, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip().endswith(f"output: {out / 'run.h5'}")
+    with tpd_taichi.open_run(out / "run.h5") as run:
+        assert run.status == "complete" and len(run) >= 2
+    assert any(cache.rglob("*.tic")), "no compiled kernel was written to the offline cache"
+    bad = subprocess.run([sys.executable, "-m", "tpd_taichi", "run", str(tmp_path / "nope.toml"),
+                          "--no-output", "--quiet"], env=env, capture_output=True, text=True,
+                         cwd=tmp_path, timeout=600)
+    assert bad.returncode == 2 and "nope.toml" in bad.stderr
