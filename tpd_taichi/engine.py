@@ -77,18 +77,29 @@ RUNTIME_ARGS = ("x", "r", "T", "mass", "inertia", "heat_cap", "mat", "pair", "wa
                 "power_N")
 
 
+# Rows added to every bucket: fields of a power-of-two row count, allocated one after another,
+# put element i of every field in the same cache set (their starts differ by multiples of
+# 4 kB), and the coupled step reads a dozen of them at the same i. Measured on the 20k 2-D
+# bed, 1 thread, the two cores in alternation: power-of-two buckets 7 % slower per
+# particle-step than exact sizes, these 1-2 % (within the noise).
+BUCKET_PAD = 16
+
+
 def bucket(n: int) -> int:
     """Rows allocated for n particles (or pair slots): 256, then the next power of two up to
-    65 536, then the next multiple of 16 384 (under 1.6 % more at 1M). Taichi compiles every
-    kernel for the shapes of the fields it touches, so an engine sized to its exact count
-    compiled anew for every bed size; sized to a bucket, with the count a run-time value, beds
-    of nearby sizes (a test suite's, a sweep's, a user's next try) share the kernels."""
+    65 536, then the next multiple of 16 384 (under 1.6 % more at 1M), each plus BUCKET_PAD.
+    Taichi compiles every kernel for the shapes of the fields it touches, so an engine sized
+    to its exact count compiled anew for every bed size; sized to a bucket, with the count a
+    run-time value, beds of nearby sizes (a test suite's, a sweep's, a user's next try) share
+    the kernels."""
     n = int(n)
     if n <= 256:
-        return 256
-    if n <= 65536:
-        return 1 << (n - 1).bit_length()
-    return -(-n // 16384) * 16384
+        rows = 256
+    elif n <= 65536:
+        rows = 1 << (n - 1).bit_length()
+    else:
+        rows = -(-n // 16384) * 16384
+    return rows + BUCKET_PAD
 
 
 GRID_ROWS_MIN = 4096  # neighbour-grid rows of the smallest bucket (a few kB of i32)
@@ -810,6 +821,8 @@ class Engine:
         xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
         ri, mi, Ti = self.r[i], self.m[i], self.T[i]
         ma = self.mat[i]
+        # read once per particle: the loop's stores to fields may alias it for the compiler
+        max_overlap = self.k[K_MAX_OVERLAP]
         for k in range(self.nl.count[i]):
             j = self.nl.nbr[i, k]
             d, dist2, rsum = self.touching(xi_, ri, j)
@@ -838,7 +851,7 @@ class Engine:
                         qc = c.H * (self.T[j] - Ti)
                         q += qc
                         self.Q[j] = self.Q[j] - qc
-                if c.delta > self.k[K_MAX_OVERLAP] * ti.min(ri, self.r[j]):
+                if c.delta > max_overlap * ti.min(ri, self.r[j]):
                     self.flag(FAIL_OVERLAP, i)
             elif ti.static(self.friction):
                 self.nl.xi[i, k] = self.zero_t()
