@@ -1440,8 +1440,9 @@ class Engine:
 # engine in a process that already made others rarely hits it). An Engine whose bed has gone
 # (its Simulation was garbage-collected) is kept here with its fields and compiled kernels,
 # and the next Simulation of the same compile-time key (capacity buckets, laws, switches:
-# _pool_key) reuses it through Engine.load, whatever its bed size, box or constants. Fields are never freed by Taichi before a reset, so keeping them costs no
-# memory a new Engine would not take. runtime.reset() and re-initialisation empty the pool.
+# _pool_key) reuses it through Engine.load, whatever its bed size, box or constants. Fields
+# are never freed by Taichi before a reset, so keeping them costs no memory a new Engine
+# would not take. runtime.reset() and re-initialisation empty the pool.
 _POOL: dict = {}    # key -> idle engines
 _BUSY: dict = {}    # key -> engines handed out and not yet released
 
