@@ -72,6 +72,9 @@ FIRE_SLOTS = 6
 K_GRAVITY, K_MAX_OVERLAP, K_SKIN, K_LENGTH, K_POWER_C, K_POWER_N, K_HEIGHT = range(7)
 K_SLOTS = 7
 # the bed's arguments of Engine that are run-time values (Engine.load), not compiled in
+# the bundled fields with one row per particle (Bundle rows: n live rows of bucket(n))
+PER_PARTICLE = frozenset(("x", "v", "f", "omega", "tau", "T", "Q", "r", "m", "inv_m", "inv_I",
+                          "inv_C", "mat", "xi_w", "nl_nbr", "nl_count", "nl_x_ref", "nl_xi"))
 RUNTIME_ARGS = ("x", "r", "T", "mass", "inertia", "heat_cap", "mat", "pair", "wall", "width",
                 "height", "depth", "gravity", "max_overlap", "skin", "length", "power_C",
                 "power_N")
@@ -270,14 +273,14 @@ class Engine:
         self.always_rebuild = False  # benchmark: rebuild the cell list every step (no skin reuse)
         self.nlive = ti.field(ti.i32, ())          # particles in use (rows 0 .. n-1)
         self.k = ti.field(ti.f64, K_SLOTS)          # run-time constants (K_* slots)
-        kw0 = dict(width=width, height=height, depth=depth, dim=D)
+        extent = _extent(dict(width=width, height=height, depth=depth, dim=D))
         # on the CPU a half Verlet list, each pair evaluated once (see interact; 2-D too since
         # 20 December 2026); a GPU keeps the full list (one thread per particle, no sweep)
         self.half = runtime.current_arch() in ("x64", "arm64") and HALF_LIST is not False
-        self.nl = NeighborList(n, capacity, _extent(kw0), cell_size(r, float(skin)),
+        self.nl = NeighborList(n, capacity, extent, cell_size(r, float(skin)),
                                float(skin), self.friction, half=self.half,
                                tasks=ti.lang.impl.current_cfg().cpu_max_num_threads,
-                               rows=cap, grid_rows=grid_rows(r, float(skin), _extent(kw0)),
+                               rows=cap, grid_rows=grid_rows(r, float(skin), extent),
                                live=self.nlive)
         # the half pass sums forces and torques into these in f64 (f32 storage: a copy)
         self.fa, self.ta = self.f, self.tau
@@ -289,11 +292,6 @@ class Engine:
         # damping, the 2-D coupled step (20k, 1 thread, its kernels unchanged) measured 7 %
         # slower in alternating runs, here within the noise (24 Dec 2026)
         self.spin_damping = ti.field(ti.f64, ())
-        # host copies go through a few bundles (one kernel per bundle, both ways, instead of
-        # one per field: see tpd_taichi.transfer)
-        rows = dict(rows=("x", "v", "f", "omega", "tau", "T", "Q", "r", "m", "inv_m", "inv_I",
-                          "inv_C", "mat", "xi_w", "nl_nbr", "nl_count", "nl_x_ref", "nl_xi"))
-        sub = lambda d: dict(rows=[k for k in rows["rows"] if k in d])  # noqa: E731
         groups = dict(
             motion=dict(x=self.x, v=self.v, f=self.f, omega=self.omega, tau=self.tau),
             heat=dict(T=self.T, Q=self.Q),  # apart: samples read T alone
@@ -317,7 +315,8 @@ class Engine:
                        nl_overflow_need=self.nl.overflow_need, fire=self.fire))
         # host copies go through a few bundles (one kernel per bundle, both ways, instead of
         # one per field: see tpd_taichi.transfer); per-particle fields have n live rows
-        self.io = {g: Bundle(d, **sub(d)) for g, d in groups.items()}
+        self.io = {g: Bundle(d, rows=[k for k in d if k in PER_PARTICLE])
+                   for g, d in groups.items()}
         self.fdt = np.float32 if real == ti.f32 else np.float64  # x, v, f storage
         self._network = None  # the FrozenNetwork of the last freeze, reused by the next
         self._loaded = False
@@ -338,26 +337,21 @@ class Engine:
         if n > self.cap:
             raise ValueError(f"engine sized for {self.cap} particles, bed has {n}")
         self.n = n
-        self.depth = float(depth) if depth is not None else 0.0
-        self.length, self.power_C, self.power_N = float(length), float(power_C), float(power_N)
-        self.width, self.height, self.gravity = float(width), float(height), float(gravity)
-        self.max_overlap = float(max_overlap)
-        self.skin = float(skin)
         self.parallel = n >= PARALLEL_MIN
         self.frozen_parallel = n >= FROZEN_PARALLEL_MIN
         self.network = None  # frozen network (CSR) and its integrators, built by freeze()
         for b in self.io.values():
             b.live = n
-        extent = (self.width, self.height) if D == 2 else (self.width, self.depth, self.height)
-        self.nl.configure(n, extent, cell_size(r, self.skin), self.skin, own_count=False)
+        extent, skin = _extent(dict(width=width, height=height, depth=depth, dim=D)), float(skin)
+        self.nl.configure(n, extent, cell_size(r, skin), skin, own_count=False)
         sizes = {"nl_" + k: v for k, v in self.nl.sizes.items()}
         if n == 0:  # nothing to step: the count (a pooled engine's was another bed's) and sizes
             self.push("setup", dict(sizes, nlive=0))
             return
         k = np.zeros(K_SLOTS)
-        k[K_GRAVITY], k[K_MAX_OVERLAP], k[K_SKIN] = self.gravity, self.max_overlap, self.skin
-        k[K_LENGTH], k[K_POWER_C], k[K_POWER_N] = self.length, self.power_C, self.power_N
-        k[K_HEIGHT] = self.height
+        k[K_GRAVITY], k[K_MAX_OVERLAP], k[K_SKIN] = gravity, max_overlap, skin
+        k[K_LENGTH], k[K_POWER_C], k[K_POWER_N] = length, power_C, power_N
+        k[K_HEIGHT] = extent[-1]
         setup = dict(r=r, m=mass, inv_m=1.0 / np.asarray(mass, np.float64),
                      inv_I=1.0 / np.asarray(inertia, np.float64),
                      inv_C=1.0 / np.asarray(heat_cap, np.float64), mat=mat, k=k, nlive=n,
@@ -368,8 +362,7 @@ class Engine:
         zeros = {g: {k: 0 for k in self.io[g].names} for g in ("motion", "walls")}
         self.push("motion", {**zeros["motion"], "x": np.asarray(x, self.fdt)})
         self.push("heat", dict(T=T, Q=0))
-        walls = [0.0, self.width, 0.0, self.height] if D == 2 else \
-            [0.0, self.width, 0.0, self.depth, 0.0, self.height]
+        walls = [v for e in extent for v in (0.0, e)]  # each axis: the low wall, the high one
         self.push("walls", {**zeros["walls"], "wall_pos": walls})
         if self._loaded:  # a new engine's fields start at zero; a reused one's are cleared
             for g in ("history", "flags"):

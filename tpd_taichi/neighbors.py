@@ -24,6 +24,7 @@ import numpy as np
 import taichi as ti
 
 from .contact import zero_tangent
+from .transfer import Bundle
 
 
 # slots of NeighborList.gi: cells per axis (3), cells, slabs, cells per slab, sweep blocks
@@ -119,7 +120,6 @@ class NeighborList:
                              f"{self.grid_rows - 1} cells, asked for {n} and {ncell}")
         self.n, self.skin = int(n), float(skin)
         self.nc, self.ncell = nc, ncell
-        self.ncx, self.ncy = nc[0], nc[1]
         self.inv_c = tuple(c / e for c, e in zip(nc, extent))
         # a slab: the cells of one index along the last (vertical) axis (the half list's
         # sweep, see block_range)
@@ -138,8 +138,6 @@ class NeighborList:
         self.sizes = dict(gi=gi, inv_c=inv, skin=self.skin)
         if own_count:
             if self._io is None:
-                from .transfer import Bundle
-
                 self._io = Bundle(dict(self.size_fields(), live=self.live))
             self._io.push(dict(self.sizes, live=self.n))
 
@@ -361,13 +359,19 @@ class NeighborList:
 
     def pairs(self) -> tuple[np.ndarray, np.ndarray]:
         """Current list as unique pairs (i < j), sorted; includes pairs within the skin."""
-        nb, cnt = self.nbr.to_numpy()[:self.n], self.count.to_numpy()[:self.n]
-        ii = np.repeat(np.arange(self.n), cnt)
-        jj = np.concatenate([nb[i, :c] for i, c in enumerate(cnt)]) if self.n else np.zeros(0, int)
-        keep = ii < jj
-        i, j = ii[keep], jj[keep]
-        s = np.lexsort((j, i))
-        return i[s], j[s]
+        return list_pairs(self.nbr.to_numpy()[:self.n], self.count.to_numpy()[:self.n])
+
+
+def list_pairs(nbr: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unique pairs (i < j), sorted, of a Verlet list given as its slots (n, capacity) and
+    the slots used per particle (n,)."""
+    n = len(count)
+    ii = np.repeat(np.arange(n), count)
+    jj = np.concatenate([nbr[i, :c] for i, c in enumerate(count)]) if n else np.zeros(0, int)
+    keep = ii < jj
+    i, j = ii[keep], jj[keep]
+    s = np.lexsort((j, i))
+    return i[s], j[s]
 
 
 def brute_force_pairs(x: np.ndarray, r: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:

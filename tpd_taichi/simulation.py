@@ -313,10 +313,11 @@ class Simulation:
         x_ref (N, dim) m, the positions at that build; skin (m), neighbors.skin times the mean
         radius. The list is rebuilt before any particle moves more than skin / 2 from x_ref,
         so every touching pair (:meth:`contacts`) is in it."""
-        nl = self.engine.nl
-        i, j = nl.pairs()
-        return dict(i=i, j=j, x_ref=self.engine.pull("history")["nl_x_ref"],
-                    skin=float(nl.skin))
+        from .neighbors import list_pairs
+
+        h = self.engine.pull("history")  # the list and its reference positions, one copy
+        i, j = list_pairs(h["nl_nbr"], h["nl_count"])
+        return dict(i=i, j=j, x_ref=h["nl_x_ref"], skin=float(self.engine.nl.skin))
 
     @property
     def frozen_parallel(self) -> bool:
