@@ -83,17 +83,16 @@ class NeighborList:
         self.cell_of = ti.field(ti.i32, rows_)
         self.slot = ti.field(ti.i32, rows_)
         self.sorted = ti.field(ti.i32, rows_)
-        self.nbr = ti.field(ti.i32, (rows_, capacity))
+        # the slot tables (particle, slot) are laid out slot-major: slot k of consecutive
+        # particles is contiguous (see slot_table)
+        self.nbr = slot_table(ti.i32, rows_, capacity)
         self.count = ti.field(ti.i32, rows_)
-        self.new_nbr = ti.field(ti.i32, (rows_, capacity))
+        self.new_nbr = slot_table(ti.i32, rows_, capacity)
         self.new_count = ti.field(ti.i32, rows_)
         hist = (rows_, capacity) if friction else (1, 1)
-        if self.dim == 2:
-            self.xi = ti.field(ti.f64, hist)  # tangential spring displacement per slot (m)
-            self.new_xi = ti.field(ti.f64, hist)
-        else:
-            self.xi = ti.Vector.field(3, ti.f64, hist)
-            self.new_xi = ti.Vector.field(3, ti.f64, hist)
+        comp = None if self.dim == 2 else 3  # the spring: along t in 2-D, a 3-vector in 3-D
+        self.xi = slot_table(ti.f64, *hist, comp)  # tangential spring displacement (m)
+        self.new_xi = slot_table(ti.f64, *hist, comp)
         self.x_ref = ti.Vector.field(self.dim, ti.f64, rows_)  # positions at the last build (m)
         self.rebuild = ti.field(ti.i32, ())
         self.overflow = ti.field(ti.i32, ())  # particle id + 1 of an overflowing list, or 0
@@ -360,6 +359,24 @@ class NeighborList:
     def pairs(self) -> tuple[np.ndarray, np.ndarray]:
         """Current list as unique pairs (i < j), sorted; includes pairs within the skin."""
         return list_pairs(self.nbr.to_numpy()[:self.n], self.count.to_numpy()[:self.n])
+
+
+def slot_table(dtype, rows: int, slots: int, comp: int | None = None):
+    """A (rows, slots) field of a Verlet list (neighbour ids or spring histories; comp:
+    components of a vector entry), laid out slot-major: entry (i, k) is next to (i + 1, k).
+
+    A half list's row holds a few pairs (2-D: about 3 of 16 or 24 slots), so row-major rows
+    used one or two cache lines out of every two or three, a sparse stride whose speed
+    depended on where the table landed: the 2-D 100k coupled step cost 35-45 % more CPU
+    when the spring table started at 0-40 bytes into a cache line than at 48 or 56 (CPU,
+    1 thread, every other layout the same, December 2026), and each table offset depends on
+    every field allocated before it. Slot-major, the first slots of consecutive particles
+    are dense streams; the step measured as fast as the best row-major layout or faster, on
+    1 and 2 threads, in 2-D and 3-D, and with a rebuild every step (bench/ab.py). Kernels
+    index (i, k) either way."""
+    f = ti.field(dtype) if comp is None else ti.Vector.field(comp, dtype)
+    ti.root.dense(ti.j, slots).dense(ti.i, rows).place(f)
+    return f
 
 
 def list_pairs(nbr: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
