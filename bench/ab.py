@@ -98,8 +98,8 @@ def main() -> None:
     for t in trees:
         c = [d["cpu_ns"] for d in runs[t]]
         med = statistics.median(c)
-        print(f"  {med:7.1f}  ({med / ref:4.2f} x the first)  runs {' '.join(f'{x:.0f}' for x in c)}"
-              f"  {t}")
+        each = " ".join(f"{x:.0f}" for x in c)
+        print(f"  {med:7.1f}  ({med / ref:4.2f} x the first)  runs {each}  {t}")
 
 
 if __name__ == "__main__":

@@ -371,9 +371,12 @@ def slot_table(dtype, rows: int, slots: int, comp: int | None = None):
     when the spring table started at 0-40 bytes into a cache line than at 48 or 56 (CPU,
     1 thread, every other layout the same, December 2026), and each table offset depends on
     every field allocated before it. Slot-major, the first slots of consecutive particles
-    are dense streams; the step measured as fast as the best row-major layout or faster, on
-    1 and 2 threads, in 2-D and 3-D, and with a rebuild every step (bench/ab.py). Kernels
-    index (i, k) either way."""
+    are dense streams: the step measured as fast as the best row-major layout or faster on 1
+    and 2 threads in 2-D and 3-D, also with a rebuild every step, except the 2-D 100k bed at the
+    default capacity 16 on 1 thread (8 % slower than it, 18 % faster than the layout it
+    replaced; bench/ab.py, README "Against LAMMPS"). On a GPU the threads of consecutive
+    particles read consecutive entries (not tested: no GPU lent). Kernels index (i, k)
+    either way."""
     f = ti.field(dtype) if comp is None else ti.Vector.field(comp, dtype)
     ti.root.dense(ti.j, slots).dense(ti.i, rows).place(f)
     return f
