@@ -363,7 +363,7 @@ class Simulation:
     def step(self, n: int = 1, heat: bool = False) -> None:
         """Advance n coupled DEM steps of dt_mech (explicit heat too when heat=True)."""
         if self._mode != "coupled":
-            self._prime()
+            self._prime(heat)
         self._advance_coupled(n, heat)
 
     # ------------------------------------------------------------------ running
@@ -536,10 +536,13 @@ class Simulation:
         lim, ratio = self._heat_limit
         return self._h_last / lim if self._h_last else ratio
 
-    def _prime(self) -> None:
+    def _prime(self, heat: bool = False) -> None:
+        # heat: the variant of the step kernel the stepping after it uses (the force pass of
+        # a prime with heat also sets the heat flows Q and wall_q of the current state): a
+        # run that only steps with heat compiles one variant, not two
         self.engine.clear_failure()
         try:
-            self.engine.prime(self.dt_mech, False)
+            self.engine.prime(self.dt_mech, heat)
         except OverflowError as ex:
             raise self._where().error(str(ex)) from None
         self._mode = "coupled"

@@ -568,7 +568,7 @@ class HeatCoupled(Heat):
         if top.mechanics == "piston" and "load" in [sim.stage_log.get(n, {}).get("kind")
                                                     for n in sim.stage_log]:
             arm_piston(sim, sim.dt_mech, on=True)  # keep the load while heating
-        sim._prime()
+        sim._prime(heat=True)
         warn_no_contacts(self.st, *(len(lst["i"]) for lst in sim._contact_lists()))
         return self.run_steps(sim, advance, grid)
 
