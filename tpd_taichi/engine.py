@@ -53,6 +53,8 @@ PARALLEL_MIN = 15000          # coupled DEM: parallel wins clearly at 100k (1.5-
 # Taichi 1.7's smallest block of a parallel CPU loop (cpu_block_dim_adaptive): the half list's
 # slab sweep spaces its blocks this far apart in its loop so that each thread gets one
 SLAB_GRAIN = 512
+# what Engine._interact_step does after the force pass
+FORCES, KICK, KICK_DRIFT = 0, 1, 2
 # None: the half Verlet list on the CPU, the full one on a GPU; False: the full list on the
 # CPU too (the tests restore half-list checkpoints into it, as a GPU run would)
 HALF_LIST = None
@@ -902,21 +904,26 @@ class Engine:
         return self._status()
 
     @ti.kernel
-    def _interact_kick_drift(self, dt: ti.f64, heat: ti.template()) -> ti.i32:
-        # large beds: one parallel launch per step (the rebuild runs between launches)
+    def _interact_step(self, dt: ti.f64, mode: ti.i32, heat: ti.template()) -> ti.i32:
+        # large beds: one parallel launch per step (the rebuild runs between launches): the
+        # force pass, then with mode KICK_DRIFT the kick of this step fused with the drift of
+        # the next (kick_drift), with KICK the kick alone (the last step, kick), with FORCES
+        # nothing more (prime). One kernel for the three: each copy of the force pass was a
+        # compilation of its own. The mode is tested inside the loop, which Taichi
+        # parallelises only at the kernel's top level.
         self.interact(dt, heat)
-        self.kick_drift(dt, heat)
+        if mode != FORCES:
+            self.step_no[None] += 1
+        for i in range(self.nlive[None]):
+            if mode != FORCES:
+                self._finish(i, dt, heat)
+                if mode == KICK_DRIFT:
+                    self._start(i, dt)
+        if mode != FORCES:
+            self._finish_walls(dt, heat)
+            if mode == KICK_DRIFT:
+                self.wall_pos[self.top] += dt * self.v_top[None]
         return self._status()
-
-    @ti.kernel
-    def _interact_kick(self, dt: ti.f64, heat: ti.template()) -> ti.i32:
-        self.interact(dt, heat)
-        self.kick(dt, heat)
-        return self._status()
-
-    @ti.kernel
-    def _interact_kernel(self, dt: ti.f64, heat: ti.template()):
-        self.interact(dt, heat)
 
     def step(self, dt: float, nsteps: int, heat: bool) -> int:
         """Advance up to nsteps coupled steps of dt (s); stops early on a failure flag.
@@ -935,10 +942,7 @@ class Engine:
             if self.always_rebuild or status & 2:
                 if nl._build_kernel(self.x, self.r):
                     return k
-            if k < nsteps - 1:
-                status = self._interact_kick_drift(dt, heat)
-            else:
-                self._interact_kick(dt, heat)
+            status = self._interact_step(dt, KICK_DRIFT if k < nsteps - 1 else KICK, heat)
         return nsteps
 
     # ------------------------------------------------------------------ FIRE minimiser
@@ -1077,7 +1081,7 @@ class Engine:
         leaves the tangential springs as they are)."""
         self.nl.build(self.x, self.r)
         if self.parallel:
-            self._interact_kernel(0.0, heat)
+            self._interact_step(0.0, FORCES, heat)
         else:
             self._steps_serial(0.0, -1, heat)
 
