@@ -448,8 +448,13 @@ class RunWriter:
 
     def truncate(self, nframes: int, series_length: int, stages: list[str]) -> None:
         """Drop what a stopped run wrote after its checkpoint: frames from ``nframes`` on,
-        series rows from ``series_length`` on, and the logs of stages not in ``stages``."""
-        with self._writing("the truncated run"):
+        series rows from ``series_length`` on, and the logs of stages not in ``stages``.
+
+        A run killed in the middle of a write (SIGKILL, power loss) can leave the objects it
+        was writing damaged (HDF5 metadata pointing past the end of the file), so that
+        deleting them fails; the file is then rebuilt from what the checkpoint covers
+        (:meth:`_rebuild`)."""
+        try:
             for name in list(self.frames):
                 if int(name) >= nframes:
                     del self.frames[name]
@@ -458,9 +463,59 @@ class RunWriter:
             for name in list(self.stages):
                 if name not in stages:
                     del self.stages[name]
-            self.nframes = nframes
             self.f.attrs["status"] = "running"
             self.f.flush()
+        except Exception:  # noqa: BLE001 - h5py reports a damaged object as OSError/KeyError/...
+            with self._writing("the truncated run"):
+                self._rebuild(nframes, series_length, stages)
+        self.nframes = nframes
+
+    def _rebuild(self, nframes: int, series_length: int, stages: list[str]) -> None:
+        """Replace the part file by a fresh one holding its attributes, header, checks, the
+        frames before ``nframes``, the series rows before ``series_length``, the logs of
+        ``stages`` and the newest valid checkpoint: nothing written after that checkpoint
+        is read (it may be damaged)."""
+        with contextlib.suppress(Exception):
+            self.f.close()
+        tmp = self.part.with_name(self.part.name + ".rebuild")
+        with h5py.File(self.part, "r") as src, h5py.File(tmp, "w") as dst:
+            for k, v in src.attrs.items():
+                dst.attrs[k] = v
+            for name, obj in src.items():
+                if name == "frames":
+                    g = dst.create_group(name)
+                    for fr in obj:
+                        if int(fr) < nframes:
+                            src.copy(obj[fr], g, name=fr)
+                elif name == "stages":
+                    g = dst.create_group(name)
+                    for st in obj:
+                        if st in stages:
+                            src.copy(obj[st], g, name=st)
+                elif name == "series":
+                    g = dst.create_group(name)
+                    for k, v in obj.attrs.items():
+                        g.attrs[k] = v
+                    for fname, ds in obj.items():
+                        out = g.create_dataset(fname, data=ds[:series_length],
+                                               maxshape=ds.maxshape, chunks=ds.chunks,
+                                               **COMPRESSION)
+                        for k, v in ds.attrs.items():
+                            out.attrs[k] = v
+                elif name == "checkpoint":
+                    g = dst.create_group(name)
+                    valid = [sl for sl in obj.values() if sl.attrs.get("valid", False)]
+                    if valid:
+                        newest = max(valid, key=lambda sl: int(sl.attrs["seq"]))
+                        src.copy(newest, g, name=newest.name.rsplit("/", 1)[-1])
+                        g.attrs["seq"] = int(newest.attrs["seq"])
+                else:
+                    src.copy(obj, dst, name=name)
+            dst.attrs["status"] = "running"
+        os.replace(tmp, self.part)
+        self.f = h5py.File(self.part, "r+")
+        self.frames, self.stages = self.f["frames"], self.f["stages"]
+        self.checks, self.series = self.f["checks"], self.f["series"]
 
     # -------------------------------------------------------------- closing
     def _wants_xdmf(self) -> bool:

@@ -124,6 +124,43 @@ def test_killed_run_resumes_bit_identically(reference, tmp_path, stage):
         assert np.array_equal(final[k], reference["final"][k]), k
 
 
+def test_damaged_writes_after_the_checkpoint_are_dropped_by_rebuilding_the_file(
+        reference, tmp_path, monkeypatch):
+    """A kill in the middle of a write can leave the objects being written damaged (HDF5
+    metadata pointing past the end of the file: "Couldn't delete link (addr overflow ...)"
+    in a CI run of 24 December 2026), so that the resume cannot delete them. Simulated
+    here: deleting any frame fails. The resume rebuilds the file from what the checkpoint
+    covers and ends bit-identical to the run that never stopped."""
+    from tpd_taichi.simulation import Simulation
+
+    ticks = reference["ticks"]
+    inside = [k + 1 for k, name in enumerate(ticks) if name == "cn"]
+    out = tmp_path / "run.h5"
+    code = KILLER.format(scene=SCENE, out=str(out), tick=inside[(3 * len(inside)) // 4])
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == -9, r.stderr[-2000:]
+    refused = []
+    resize = h5py.Dataset.resize
+
+    def damaged(self, size, axis=None):
+        if self.name.startswith("/series/"):
+            refused.append(self.name)
+            raise OSError("Couldn't delete link (addr overflow, simulated)")
+        return resize(self, size, axis)
+
+    monkeypatch.setattr(h5py.Dataset, "resize", damaged)
+    sim = Simulation.resume(out)
+    assert refused, "the resume did not trim the series in place"
+    monkeypatch.setattr(h5py.Dataset, "resize", resize)
+    sim.run()
+    got, ref = _datasets(out), reference["data"]
+    assert got["@status"] == "complete" and set(got) == set(ref)
+    differ = [k for k in ref if k != "@status" and not _equal(ref[k], got[k])]
+    assert not differ, f"differs after resume: {differ[:8]}"
+
+
 def _equal(a, b) -> bool:
     if isinstance(a, dict):
         return a.keys() == b.keys() and all(_equal(a[k], b[k]) for k in a)
