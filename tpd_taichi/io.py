@@ -466,7 +466,7 @@ class RunWriter:
             self.f.attrs["status"] = "running"
             self.f.flush()
         except Exception:  # noqa: BLE001 - h5py reports a damaged object as OSError/KeyError/...
-            with self._writing("the truncated run"):
+            with self._writing("the truncated run (rebuilt)", self.part.stat().st_size):
                 self._rebuild(nframes, series_length, stages)
         self.nframes = nframes
 
@@ -478,6 +478,24 @@ class RunWriter:
         with contextlib.suppress(Exception):
             self.f.close()
         tmp = self.part.with_name(self.part.name + ".rebuild")
+        try:
+            self._copy_valid(tmp, nframes, series_length, stages)
+            fd = os.open(tmp, os.O_RDONLY)  # on the disk before it replaces the part file
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            os.replace(tmp, self.part)
+        finally:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+        self.f = h5py.File(self.part, "r+")
+        self.frames, self.stages = self.f["frames"], self.f["stages"]
+        self.checks, self.series = self.f["checks"], self.f["series"]
+
+    def _copy_valid(self, tmp: Path, nframes: int, series_length: int,
+                    stages: list[str]) -> None:
+        """Write to tmp the part file's content that the checkpoint covers (see _rebuild)."""
         with h5py.File(self.part, "r") as src, h5py.File(tmp, "w") as dst:
             for k, v in src.attrs.items():
                 dst.attrs[k] = v
@@ -497,6 +515,9 @@ class RunWriter:
                     for k, v in obj.attrs.items():
                         g.attrs[k] = v
                     for fname, ds in obj.items():
+                        if ds.shape[0] < series_length:
+                            raise ValueError(f"series/{fname} holds {ds.shape[0]} rows, the "
+                                             f"checkpoint {series_length}")
                         out = g.create_dataset(fname, data=ds[:series_length],
                                                maxshape=ds.maxshape, chunks=ds.chunks,
                                                **COMPRESSION)
@@ -512,10 +533,6 @@ class RunWriter:
                 else:
                     src.copy(obj, dst, name=name)
             dst.attrs["status"] = "running"
-        os.replace(tmp, self.part)
-        self.f = h5py.File(self.part, "r+")
-        self.frames, self.stages = self.f["frames"], self.f["stages"]
-        self.checks, self.series = self.f["checks"], self.f["series"]
 
     # -------------------------------------------------------------- closing
     def _wants_xdmf(self) -> bool:

@@ -129,8 +129,10 @@ def test_damaged_writes_after_the_checkpoint_are_dropped_by_rebuilding_the_file(
     """A kill in the middle of a write can leave the objects being written damaged (HDF5
     metadata pointing past the end of the file: "Couldn't delete link (addr overflow ...)"
     in a CI run of 24 December 2026), so that the resume cannot delete them. Simulated
-    here: deleting any frame fails. The resume rebuilds the file from what the checkpoint
-    covers and ends bit-identical to the run that never stopped."""
+    here: the killed run's file gets a frame, series rows and a stage log after its
+    checkpoint, and deleting any frame fails. The resume rebuilds the file from what the
+    checkpoint covers and ends bit-identical to the run that never stopped, attributes
+    included."""
     from tpd_taichi.simulation import Simulation
 
     ticks = reference["ticks"]
@@ -141,25 +143,39 @@ def test_damaged_writes_after_the_checkpoint_are_dropped_by_rebuilding_the_file(
     r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env,
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == -9, r.stderr[-2000:]
+    with h5py.File(tmp_path / "run.h5.part", "r+") as f:  # writes after the checkpoint
+        names = sorted(f["frames"], key=int)
+        f.copy(f["frames"][names[-1]], f["frames"], name=f"{int(names[-1]) + 1:05d}")
+        for ds in f["series"].values():
+            ds.resize(ds.shape[0] + 3, axis=0)
+        f["stages"].create_group("stray")
     refused = []
-    resize = h5py.Dataset.resize
+    delete = h5py.Group.__delitem__
 
-    def damaged(self, size, axis=None):
-        if self.name.startswith("/series/"):
-            refused.append(self.name)
+    def damaged(self, name):
+        if self.name == "/frames":
+            refused.append(name)
             raise OSError("Couldn't delete link (addr overflow, simulated)")
-        return resize(self, size, axis)
+        return delete(self, name)
 
-    monkeypatch.setattr(h5py.Dataset, "resize", damaged)
+    monkeypatch.setattr(h5py.Group, "__delitem__", damaged)
     sim = Simulation.resume(out)
-    assert refused, "the resume did not trim the series in place"
-    monkeypatch.setattr(h5py.Dataset, "resize", resize)
+    assert refused, "the resume did not try to delete the frame after the checkpoint"
+    monkeypatch.setattr(h5py.Group, "__delitem__", delete)
     sim.run()
     got, ref = _datasets(out), reference["data"]
     assert got["@status"] == "complete" and set(got) == set(ref)
     differ = [k for k in ref if k != "@status" and not _equal(ref[k], got[k])]
     assert not differ, f"differs after resume: {differ[:8]}"
-
+    with h5py.File(out, "r") as a, h5py.File(reference["path"], "r") as b:
+        attrs = lambda f: {n: dict(o.attrs) for n, o in  # noqa: E731
+                           [("/", f), ("series", f["series"])] + list(f["series"].items())}
+        ga, gb = attrs(a), attrs(b)
+        for d in (ga, gb):
+            d["/"].pop("created", None)
+        assert ga.keys() == gb.keys()
+        assert all(_equal(ga[k], gb[k]) for k in ga), "attributes lost or changed"
+        assert set(a["stages"]) == set(b["stages"]), "a stage log written after the checkpoint"
 
 def _equal(a, b) -> bool:
     if isinstance(a, dict):
