@@ -91,6 +91,15 @@ class RunLockedError(FileExistsError):
     """Another live process is writing a run into the same file (its lock file names it)."""
 
 
+def _fsync(path: Path) -> None:
+    """Write a closed file's data to the disk (before a rename makes it the file to keep)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def part_path(path: str | Path) -> Path:
     """The file a run is written to until it is closed: ``<run>.part`` beside the run file."""
     p = Path(path)
@@ -480,11 +489,7 @@ class RunWriter:
         tmp = self.part.with_name(self.part.name + ".rebuild")
         try:
             self._copy_valid(tmp, nframes, series_length, stages)
-            fd = os.open(tmp, os.O_RDONLY)  # on the disk before it replaces the part file
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
+            _fsync(tmp)  # on the disk before it replaces the part file
             os.replace(tmp, self.part)
         finally:
             with contextlib.suppress(OSError):
@@ -570,11 +575,7 @@ class RunWriter:
             try:
                 with h5py.File(self.part, "r") as chk:  # whole and readable before it replaces
                     chk.attrs["status"]
-                fd = os.open(self.part, os.O_RDONLY)
-                try:
-                    os.fsync(fd)
-                finally:
-                    os.close(fd)
+                _fsync(self.part)
                 os.replace(self.part, self.path)
             except Exception as e:  # noqa: BLE001
                 problem = f"could not finish {self.path} from {self.part}: {e}"
