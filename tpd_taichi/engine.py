@@ -73,10 +73,10 @@ FIRE_SLOTS = 6
 # in these share compiled kernels (see bucket)
 K_GRAVITY, K_MAX_OVERLAP, K_SKIN, K_LENGTH, K_POWER_C, K_POWER_N, K_HEIGHT = range(7)
 K_SLOTS = 7
-# the bed's arguments of Engine that are run-time values (Engine.load), not compiled in
 # the bundled fields with one row per particle (Bundle rows: n live rows of bucket(n))
 PER_PARTICLE = frozenset(("x", "v", "f", "omega", "tau", "T", "Q", "r", "m", "inv_m", "inv_I",
                           "inv_C", "mat", "xi_w", "nl_nbr", "nl_count", "nl_x_ref", "nl_xi"))
+# the bed's arguments of Engine that are run-time values (Engine.load), not compiled in
 RUNTIME_ARGS = ("x", "r", "T", "mass", "inertia", "heat_cap", "mat", "pair", "wall", "width",
                 "height", "depth", "gravity", "max_overlap", "skin", "length", "power_C",
                 "power_N")
@@ -910,7 +910,9 @@ class Engine:
         # the next (kick_drift), with KICK the kick alone (the last step, kick), with FORCES
         # nothing more (prime). One kernel for the three: each copy of the force pass was a
         # compilation of its own. The mode is tested inside the loop, which Taichi
-        # parallelises only at the kernel's top level.
+        # parallelises only at the kernel's top level. The serial kernel keeps kick and
+        # kick_drift: the same sequence with the mode tested in its loop moved the serial
+        # results in the last bits (quickstart, December 2026), and those are the shipped ones.
         self.interact(dt, heat)
         if mode != FORCES:
             self.step_no[None] += 1
