@@ -55,7 +55,10 @@ L0 = 6.35e-3     # m
 
 
 # The longest file first: with the files spread over workers (pytest-xdist, --dist loadfile in
-# pyproject's addopts) a file that starts last sets the wall time of the whole run.
+# pyproject's addopts) a file that starts last sets the wall time of the whole run. xdist
+# hands the files out in this order only with --no-loadscope-reorder (addopts): by default
+# (since xdist 3.5) it sorts them by their number of tests, which put this file's two tests
+# last: it started at 189 s of a 392 s run and the other worker idled for its last 167 s.
 FIRST = ("test_readme.py",)
 
 
