@@ -294,6 +294,9 @@ class Engine:
         # damping, the 2-D coupled step (20k, 1 thread, its kernels unchanged) measured 7 %
         # slower in alternating runs, here within the noise (24 Dec 2026)
         self.spin_damping = ti.field(ti.f64, ())
+        # bit w: particle i touched wall w at its last evaluation, so its wall spring may be
+        # nonzero (see _walls); all bits set where unknown (a bed loaded, a state restored)
+        self.wall_mask = ti.field(ti.i32, hist[0])
         groups = dict(
             motion=dict(x=self.x, v=self.v, f=self.f, omega=self.omega, tau=self.tau),
             heat=dict(T=self.T, Q=self.Q),  # apart: samples read T alone
@@ -732,7 +735,7 @@ class Engine:
                 self.flag(FAIL_OVERLAP, i)
         elif ti.static(self.friction):
             self.xi_w[i, w] = self.zero_t()
-        return F, tq, q
+        return F, tq, q, delta > 0.0
 
     @ti.func
     def interact(self, dt, heat: ti.template()):
@@ -795,17 +798,36 @@ class Engine:
     @ti.func
     def _walls(self, i, dt, F, tq, q, heat: ti.template()):
         """Add the walls' contacts of particle i to its (F N, tau N m, Q W)."""
-        xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
-        ri, mi, Ti = self.r[i], self.m[i], self.T[i]
-        ma = self.mat[i]
-        if ti.static(self.dim == 2):  # unrolled: the arithmetic of the shipped 2-D results
-            for w in ti.static(range(self.nw)):
-                F, tq, q = self._wall_term(i, w, xi_, ri, mi, ma, vi, wi, Ti, dt, F, tq, q,
-                                           heat)
-        else:  # a run-time loop over the six walls: the 3-D kernels compile 30 % faster
-            for w in range(self.nw):
-                F, tq, q = self._wall_term(i, w, xi_, ri, mi, ma, vi, wi, Ti, dt, F, tq, q,
-                                           heat)
+        xi_, ri = self.xf(i), self.r[i]
+        # Most particles touch no wall: for them the walls' loop changed nothing but to
+        # rewrite their zero wall springs. So it runs only for a particle within reach of a
+        # wall (some gap < r_i, the loop's own contact test) or with a wall spring that may
+        # be nonzero (wall_mask: a bit per wall touched at its last evaluation); the results
+        # are those of the loop for every particle.
+        reach = False
+        for w in ti.static(range(self.nw)):
+            reach = reach or self.wall_gap(w, xi_) < ri
+        if ti.static(self.friction):
+            reach = reach or self.wall_mask[i] != 0
+        if reach:
+            vi, wi = ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
+            mi, Ti = self.m[i], self.T[i]
+            ma = self.mat[i]
+            mask = 0
+            if ti.static(self.dim == 2):  # unrolled: the arithmetic of the shipped 2-D results
+                for w in ti.static(range(self.nw)):
+                    F, tq, q, on = self._wall_term(i, w, xi_, ri, mi, ma, vi, wi, Ti, dt, F,
+                                                   tq, q, heat)
+                    if on:
+                        mask |= 1 << w
+            else:  # a run-time loop over the six walls: the 3-D kernels compile 30 % faster
+                for w in range(self.nw):
+                    F, tq, q, on = self._wall_term(i, w, xi_, ri, mi, ma, vi, wi, Ti, dt, F,
+                                                   tq, q, heat)
+                    if on:
+                        mask |= 1 << w
+            if ti.static(self.friction):
+                self.wall_mask[i] = mask
         return F, tq, q
 
     @ti.func
@@ -1332,6 +1354,13 @@ class Engine:
     def push(self, group: str, arrays: dict) -> None:
         """Overwrite some or all fields of a group (see :meth:`pull`) from arrays by name."""
         self.io[group].push(arrays)
+        if group == "history" and self.friction:  # wall springs restored: any may be nonzero
+            self._unknown_wall_springs()
+
+    @ti.kernel
+    def _unknown_wall_springs(self):
+        for i in self.wall_mask:
+            self.wall_mask[i] = -1
 
     def get_state(self) -> dict:
         """The time-varying fields as NumPy arrays: everything a bit-identical restart needs
