@@ -159,17 +159,29 @@ def tangential_mindlin_3d(xi, n, v_t, dt, c, m_eff, g_eff, a_geo, mu, fn):
     """
     xn = xi.dot(n)
     xp = xi - xn * n
-    pn2 = xp.dot(xp)
-    if xn != 0.0 and pn2 > 0.0:  # |xp|^2 = |xi|^2 - xn^2: one root restores the length
-        xp *= ti.sqrt((pn2 + xn * xn) / pn2)
+    x2 = xi.dot(xi)
+    inv_x2 = 1.0 / ti.max(x2, 1e-300)  # from the stored spring alone: off the path from n
+    if xn != 0.0 and x2 > 0.0:
+        # the length |xi| / |xp| = 1 / sqrt(1 - u), u = xn^2 / |xi|^2 (about the square of
+        # the angle the contact turned in one step): its series to u^2 is exact to
+        # 5 u^3 / 16 < 1e-18 for u < 1e-6, with no root or division once n is known (the
+        # root and division after n were a tenth of the 3-D force pass, December 2026)
+        u = xn * xn * inv_x2
+        if u < 1e-6:
+            xp *= 1.0 + u * (0.5 + 0.375 * u)
+        else:
+            pn2 = xp.dot(xp)
+            if pn2 > 0.0:  # |xp|^2 = |xi|^2 - xn^2: one root restores the length
+                xp *= ti.sqrt((pn2 + xn * xn) / pn2)
     k_t = 8.0 * g_eff * a_geo
+    inv_kt = 1.0 / ti.max(k_t, 1e-300)
     xi_new = xp + v_t * dt
     ft = -k_t * xi_new - c * ti.sqrt(m_eff * k_t) * v_t
     cap = mu * fn
     f2 = ft.dot(ft)
     if f2 > cap * cap:  # slip (a root only here)
         ft *= cap / ti.sqrt(f2)
-        xi_new = -ft / k_t if k_t > 0 else ti.Vector([0.0, 0.0, 0.0])
+        xi_new = ft * -inv_kt if k_t > 0 else ti.Vector([0.0, 0.0, 0.0])
     return ft, xi_new
 
 
