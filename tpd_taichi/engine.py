@@ -344,6 +344,8 @@ class Engine:
         self.n = n
         self.parallel = n >= PARALLEL_MIN
         self.frozen_parallel = n >= FROZEN_PARALLEL_MIN
+        if self.parallel or self.frozen_parallel:  # a core per worker thread (see there)
+            runtime.pin_cpu_workers()
         self.network = None  # frozen network (CSR) and its integrators, built by freeze()
         for b in self.io.values():
             b.live = n

@@ -70,7 +70,7 @@ def init(arch: str = "cpu", threads: int | None = None, offline_cache: bool = Tr
     if arch in ("cuda", "vulkan", "gpu") and real in ("x64", "arm64"):
         warnings.warn(f"arch {arch!r} is not available here; Taichi fell back to the CPU",
                       RuntimeWarning, stacklevel=2)
-    _state.update(arch=real, threads=threads, key=key)
+    _state.update(arch=real, threads=threads, key=key, pinned=None)
     return real
 
 
@@ -186,7 +186,100 @@ def reset() -> None:
     if _state["arch"] is not None:
         ti.reset()
     _forget_fields()
-    _state.update(arch=None, threads=None, key=None)
+    _state.update(arch=None, threads=None, key=None, pinned=None)
+
+
+def pin_cpu_workers() -> list[int]:
+    """Bind each of Taichi's CPU worker threads to a CPU of its own, once per initialisation;
+    returns the CPUs used ([] when not pinned).
+
+    Why: Taichi hands a parallel loop to a pool of worker threads that sleep between loops,
+    and Linux is free to wake both on one CPU. On this project's 2-core VM a loop of two
+    equal blocks (the half list's sweep phases have two) then ran one block after the
+    other: two 3 ms blocks took 5-6 ms in half of 20 launches, 2.5-3.0 ms in all 20 with
+    the workers pinned; a profile of the 3-D coupled step showed one worker doing a whole
+    sweep phase while the other slept; the 20k 3-D step (2 threads) took 15-45 % less wall
+    time pinned in five alternating runs of each (December 2026). Pinning is what
+    ``OMP_PROC_BIND`` or MPI's ``--bind-to core`` do for other codes. It is skipped (returns []) unless the CPU backend runs 2 or more threads,
+    the process may run on at least as many CPUs (its affinity mask, e.g. under taskset),
+    ``TPD_PIN_THREADS`` is not ``0``, and the workers can be told apart: they are the
+    threads whose CPU time (Linux schedstat) grows while a short parallel loop runs.
+    """
+    import os
+    import threading
+
+    if _state.get("pinned") is not None:
+        return _state["pinned"]
+    _state["pinned"] = []
+    nthreads = _state.get("threads")
+    if _state["arch"] not in ("x64", "arm64") or os.environ.get("TPD_PIN_THREADS") == "0":
+        return []
+    if not hasattr(os, "sched_setaffinity"):
+        return []
+    cpus = sorted(os.sched_getaffinity(0))
+    nthreads = len(cpus) if nthreads is None else int(nthreads)
+    if nthreads < 2 or len(cpus) < nthreads:
+        return []
+
+    def cpu_ns() -> dict:
+        out = {}
+        for t in os.listdir("/proc/self/task"):
+            try:
+                with open(f"/proc/self/task/{t}/schedstat") as f:
+                    out[int(t)] = int(f.read().split()[0])
+            except (OSError, ValueError, IndexError):
+                pass
+        return out
+
+    import numpy as np
+
+    kernel, out = _spin_kernel(), np.zeros(1)
+    kernel(2 * nthreads, 1, out)  # compiled (or loaded) and the workers started
+    me = threading.get_native_id()
+    workers: set = set()
+    for _ in range(4):  # a worker woken late may get no chunk of one launch: a few launches
+        before = cpu_ns()
+        kernel(8 * nthreads, 20000, out)  # 8 chunks of about 0.2 ms per worker
+        after = cpu_ns()
+        workers |= {t for t in after if t != me and after[t] > before.get(t, after[t])}
+        if len(workers) >= nthreads:
+            break
+    if len(workers) != nthreads:  # other threads ran too, or a worker never did: leave it
+        return []
+    try:
+        for c, t in zip(cpus, sorted(workers)):
+            os.sched_setaffinity(t, {c})
+    except OSError:
+        return []
+    _state["pinned"] = cpus[:nthreads]
+    return _state["pinned"]
+
+
+def _spin_kernel():
+    """A parallel loop of ``chunks`` chunks (one per 512 iterations, Taichi's CPU grain),
+    each ``work`` sine evaluations, their sum written to ``out[0]``: the calibration load of
+    :func:`pin_cpu_workers`."""
+    import taichi as ti
+
+    k = _state.get("spin")
+    if k is not None and k[0] == _state["generation"]:
+        return k[1]
+
+    def spin(chunks, work, out):
+        total = 0.0
+        for t in range(chunks * 512):
+            if t % 512 == 0:
+                acc = 0.0
+                for q in range(work):
+                    acc += ti.sin(q * 1e-3 + t)
+                total += acc
+        out[0] = total
+
+    # the annotations as objects (this module's are strings: from __future__ import annotations)
+    spin.__annotations__ = {"chunks": ti.i32, "work": ti.i32, "out": ti.types.ndarray()}
+    spin = ti.kernel(spin)
+    _state["spin"] = (_state["generation"], spin)
+    return spin
 
 
 def current_arch() -> str | None:

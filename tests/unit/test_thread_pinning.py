@@ -1,0 +1,77 @@
+"""Taichi's CPU worker threads are bound one per CPU (runtime.pin_cpu_workers), and only they:
+the threads that run a parallel loop afterwards are exactly the pinned ones, each on a CPU of
+its own, and TPD_PIN_THREADS=0 leaves every thread free."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+CPUS = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+
+PROBE = textwrap.dedent("""
+    import json, os, threading
+    import numpy as np
+    import taichi as ti
+    from tpd_taichi import runtime
+    runtime.init("cpu", threads=2)
+    pinned = runtime.pin_cpu_workers()
+
+    def cpu_ns():
+        out = {}
+        for t in os.listdir("/proc/self/task"):
+            with open(f"/proc/self/task/{t}/schedstat") as f:
+                out[int(t)] = int(f.read().split()[0])
+        return out
+
+    @ti.kernel
+    def load(out: ti.types.ndarray()):
+        for t in range(64 * 512):
+            if t % 512 == 0:
+                acc = 0.0
+                for q in range(20000):
+                    acc += ti.sin(q * 1e-3 + t)
+                out[t // 512] = acc
+
+    out = np.zeros(64)
+    load(out)
+    ran = set()
+    for _ in range(3):
+        b = cpu_ns(); load(out); a = cpu_ns()
+        ran |= {t for t in a if t != threading.get_native_id() and a[t] > b.get(t, a[t])}
+    bound = {t: sorted(os.sched_getaffinity(t)) for t in cpu_ns()}
+    print(json.dumps(dict(pinned=pinned, ran=sorted(ran),
+                          single={str(t): c for t, c in bound.items() if len(c) == 1})))
+""")
+
+
+def probe(tmp_path, env_extra: dict) -> dict:
+    import json
+
+    script = tmp_path / "probe.py"  # a file: Taichi reads a kernel's source from it
+    script.write_text(PROBE)
+    env = dict(os.environ, **env_extra)
+    p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.skipif(len(CPUS) < 2 or not os.path.exists("/proc/self/task"),
+                    reason="needs 2 CPUs and Linux's /proc")
+def test_the_workers_that_run_kernels_are_pinned_one_per_cpu(tmp_path):
+    d = probe(tmp_path, {})
+    assert d["pinned"] == CPUS[:2]
+    single = {int(t): c for t, c in d["single"].items()}
+    assert len(single) == 2 and sorted(c[0] for c in single.values()) == CPUS[:2]
+    assert set(d["ran"]) <= set(single), "a thread that ran the loop was not pinned"
+    assert d["ran"], "no worker thread ran the parallel loop"
+
+
+@pytest.mark.skipif(len(CPUS) < 2 or not os.path.exists("/proc/self/task"),
+                    reason="needs 2 CPUs and Linux's /proc")
+def test_pinning_can_be_switched_off(tmp_path):
+    d = probe(tmp_path, {"TPD_PIN_THREADS": "0"})
+    assert d["pinned"] == [] and d["single"] == {}
