@@ -295,7 +295,8 @@ class Engine:
         # slower in alternating runs, here within the noise (24 Dec 2026)
         self.spin_damping = ti.field(ti.f64, ())
         # bit w: particle i touched wall w at its last evaluation, so its wall spring may be
-        # nonzero (see _walls); all bits set where unknown (a bed loaded, a state restored)
+        # nonzero (see _walls); all bits set where unknown (history pushed: a state restored,
+        # a reused engine loaded)
         self.wall_mask = ti.field(ti.i32, hist[0])
         groups = dict(
             motion=dict(x=self.x, v=self.v, f=self.f, omega=self.omega, tau=self.tau),

@@ -200,10 +200,13 @@ def pin_cpu_workers() -> list[int]:
     the workers pinned; a profile of the 3-D coupled step showed one worker doing a whole
     sweep phase while the other slept; the 20k 3-D step (2 threads) took 15-45 % less wall
     time pinned in five alternating runs of each (December 2026). Pinning is what
-    ``OMP_PROC_BIND`` or MPI's ``--bind-to core`` do for other codes. It is skipped (returns []) unless the CPU backend runs 2 or more threads,
-    the process may run on at least as many CPUs (its affinity mask, e.g. under taskset),
+    ``OMP_PROC_BIND`` or MPI's ``--bind-to core`` do for other codes.
+
+    It is skipped (returns []) unless the CPU backend runs 2 or more threads, the process
+    may run on at least as many CPUs (its affinity mask, e.g. under taskset),
     ``TPD_PIN_THREADS`` is not ``0``, and the workers can be told apart: they are the
-    threads whose CPU time (Linux schedstat) grows while a short parallel loop runs.
+    threads whose CPU time (Linux schedstat) grows while a short parallel loop runs. The
+    calling thread (which runs serial kernels) is never bound.
     """
     import os
     import threading
