@@ -162,10 +162,11 @@ def tangential_mindlin_3d(xi, n, v_t, dt, c, m_eff, g_eff, a_geo, mu, fn):
     x2 = xi.dot(xi)
     inv_x2 = 1.0 / ti.max(x2, 1e-300)  # from the stored spring alone: off the path from n
     if xn != 0.0 and x2 > 0.0:
-        # the length |xi| / |xp| = 1 / sqrt(1 - u), u = xn^2 / |xi|^2 (about the square of
-        # the angle the contact turned in one step): its series to u^2 is exact to
-        # 5 u^3 / 16 < 1e-18 for u < 1e-6, with no root or division once n is known (the
-        # root and division after n were a tenth of the 3-D force pass, December 2026)
+        # the length |xi| / |xp| = 1 / sqrt(1 - u), u = xn^2 / |xi|^2 (at most the square of
+        # the angle n turned in one step): its series to u^2 is exact to 5 u^3 / 16 < 1e-18
+        # for u < 1e-6, with no root or division that waits for n (1 / |xi|^2 and 1 / k_t
+        # do not depend on it; the root and division after n were a tenth of the 3-D force
+        # pass, December 2026)
         u = xn * xn * inv_x2
         if u < 1e-6:
             xp *= 1.0 + u * (0.5 + 0.375 * u)

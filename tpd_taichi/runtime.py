@@ -202,11 +202,13 @@ def pin_cpu_workers() -> list[int]:
     time pinned in five alternating runs of each (December 2026). Pinning is what
     ``OMP_PROC_BIND`` or MPI's ``--bind-to core`` do for other codes.
 
-    It is skipped (returns []) unless the CPU backend runs 2 or more threads, the process
-    may run on at least as many CPUs (its affinity mask, e.g. under taskset),
-    ``TPD_PIN_THREADS`` is not ``0``, and the workers can be told apart: they are the
-    threads whose CPU time (Linux schedstat) grows while a short parallel loop runs. The
-    calling thread (which runs serial kernels) is never bound.
+    It is skipped (returns []) unless the CPU backend runs 2 or more worker threads, one
+    for each CPU the process may run on (its affinity mask, e.g. under taskset: several
+    processes with fewer threads than CPUs, a sweep's workers, are left to the scheduler
+    rather than all bound to the same first CPUs), ``TPD_PIN_THREADS`` is not ``0``, Linux's
+    ``/proc/self/task`` is there, and the workers can be told apart: they are the threads
+    whose CPU time (schedstat) grows while a short parallel loop runs. The calling thread
+    (which runs serial kernels) is never bound; a bind that fails part way is undone.
     """
     import os
     import threading
@@ -214,14 +216,15 @@ def pin_cpu_workers() -> list[int]:
     if _state.get("pinned") is not None:
         return _state["pinned"]
     _state["pinned"] = []
-    nthreads = _state.get("threads")
     if _state["arch"] not in ("x64", "arm64") or os.environ.get("TPD_PIN_THREADS") == "0":
         return []
-    if not hasattr(os, "sched_setaffinity"):
+    if not hasattr(os, "sched_setaffinity") or not os.path.isdir("/proc/self/task"):
         return []
+    import taichi as ti
+
     cpus = sorted(os.sched_getaffinity(0))
-    nthreads = len(cpus) if nthreads is None else int(nthreads)
-    if nthreads < 2 or len(cpus) < nthreads:
+    nthreads = int(ti.lang.impl.current_cfg().cpu_max_num_threads)  # the pool's size
+    if nthreads < 2 or len(cpus) != nthreads:
         return []
 
     def cpu_ns() -> dict:
@@ -240,7 +243,7 @@ def pin_cpu_workers() -> list[int]:
     kernel(2 * nthreads, 1, out)  # compiled (or loaded) and the workers started
     me = threading.get_native_id()
     workers: set = set()
-    for _ in range(4):  # a worker woken late may get no chunk of one launch: a few launches
+    for _ in range(4):  # a few launches, should a worker's time not register in one
         before = cpu_ns()
         kernel(8 * nthreads, 20000, out)  # 8 chunks of about 0.2 ms per worker
         after = cpu_ns()
@@ -249,10 +252,17 @@ def pin_cpu_workers() -> list[int]:
             break
     if len(workers) != nthreads:  # other threads ran too, or a worker never did: leave it
         return []
+    saved = {}
     try:
         for c, t in zip(cpus, sorted(workers)):
+            saved[t] = os.sched_getaffinity(t)
             os.sched_setaffinity(t, {c})
-    except OSError:
+    except OSError:  # a thread gone, or not allowed: leave every thread as it was
+        for t, mask in saved.items():
+            try:
+                os.sched_setaffinity(t, mask)
+            except OSError:
+                pass
         return []
     _state["pinned"] = cpus[:nthreads]
     return _state["pinned"]

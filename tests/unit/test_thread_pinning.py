@@ -1,6 +1,7 @@
 """Taichi's CPU worker threads are bound one per CPU (runtime.pin_cpu_workers), and only they:
-the threads that run a parallel loop afterwards are exactly the pinned ones, each on a CPU of
-its own, and TPD_PIN_THREADS=0 leaves every thread free."""
+in a process allowed two CPUs with two worker threads, the threads that run a parallel loop
+afterwards are exactly the pinned ones, each on a CPU of its own, and TPD_PIN_THREADS=0
+leaves every thread free."""
 
 import os
 import subprocess
@@ -12,7 +13,8 @@ import pytest
 CPUS = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
 
 PROBE = textwrap.dedent("""
-    import json, os, threading
+    import json, os, sys, threading
+    os.sched_setaffinity(0, [int(c) for c in sys.argv[1].split(",")])  # two CPUs, two workers
     import numpy as np
     import taichi as ti
     from tpd_taichi import runtime
@@ -53,8 +55,9 @@ def probe(tmp_path, env_extra: dict) -> dict:
     script = tmp_path / "probe.py"  # a file: Taichi reads a kernel's source from it
     script.write_text(PROBE)
     env = dict(os.environ, **env_extra)
-    p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env,
-                       timeout=300)
+    two = ",".join(str(c) for c in CPUS[:2])
+    p = subprocess.run([sys.executable, str(script), two], capture_output=True, text=True,
+                       env=env, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     return json.loads(p.stdout.strip().splitlines()[-1])
 
@@ -62,7 +65,7 @@ def probe(tmp_path, env_extra: dict) -> dict:
 @pytest.mark.skipif(len(CPUS) < 2 or not os.path.exists("/proc/self/task"),
                     reason="needs 2 CPUs and Linux's /proc")
 def test_the_workers_that_run_kernels_are_pinned_one_per_cpu(tmp_path):
-    d = probe(tmp_path, {})
+    d = probe(tmp_path, {"TPD_PIN_THREADS": "1"})   # whatever the calling shell set
     assert d["pinned"] == CPUS[:2]
     single = {int(t): c for t, c in d["single"].items()}
     assert len(single) == 2 and sorted(c[0] for c in single.values()) == CPUS[:2]
