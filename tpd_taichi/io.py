@@ -236,9 +236,7 @@ class RunWriter:
                     with self._writing(f"a copy of {src}"):
                         shutil.copyfile(src, self.part)
                 with self._writing("the reopened run"):
-                    self.f = h5py.File(self.part, "r+")
-                    self.frames, self.stages = self.f["frames"], self.f["stages"]
-                    self.checks, self.series = self.f["checks"], self.f["series"]
+                    self._reopen()
                     self.nframes = len(self.frames)
         except BaseException:
             if self.f is not None:
@@ -494,6 +492,10 @@ class RunWriter:
         finally:
             with contextlib.suppress(OSError):
                 tmp.unlink()
+        self._reopen()
+
+    def _reopen(self) -> None:
+        """Open the part file for appending, with the handles of its groups."""
         self.f = h5py.File(self.part, "r+")
         self.frames, self.stages = self.f["frames"], self.f["stages"]
         self.checks, self.series = self.f["checks"], self.f["series"]
