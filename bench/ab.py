@@ -39,17 +39,13 @@ def worker(tree: str, dim: int, n: int, threads: int, steps: int, mode: str) -> 
 
     sys.path.insert(0, tree)
     import tpd_taichi as tp
-    from tpd_taichi import runtime
 
     if not Path(tp.__file__).resolve().is_relative_to(Path(tree).resolve()):
         raise SystemExit(f"imported {tp.__file__}, not the tree {tree}")
     sys.path.insert(0, str(HERE))
     import vs_lammps
 
-    runtime.init("cpu", threads=threads)
-    sim = tp.Simulation(tp.Scene.from_dict(vs_lammps.scene(n, dim)), threads=threads)
-    sim.set_state(x=sim.particles()["x"] * (1.0 - vs_lammps.EPS))
-    sim.engine.set_wall_heating([w == "bottom" for w in sim.wall_names])
+    sim, _ = vs_lammps.touching_bed(n, dim, threads)
     if mode != "auto":
         sim.engine.parallel = mode == "parallel"
     sim.step(21, heat=True)

@@ -38,14 +38,9 @@ HERE = Path(__file__).resolve().parent
 WORKER = r"""
 import json, os, sys, time
 sys.path.insert(0, {bench!r})
-import tpd_taichi as tp
-from tpd_taichi import runtime
 import vs_lammps
 dim, n, threads, steps, out = {dim}, {n}, {threads}, {steps}, {out!r}
-runtime.init("cpu", threads=threads)
-sim = tp.Simulation(tp.Scene.from_dict(vs_lammps.scene(n, dim)), threads=threads)
-sim.set_state(x=sim.particles()["x"] * (1.0 - vs_lammps.EPS))
-sim.engine.set_wall_heating([w == "bottom" for w in sim.wall_names])
+sim, _ = vs_lammps.touching_bed(n, dim, threads)
 sim.step(21, heat=True)                      # compiled, lists built
 maps = []
 with open("/proc/self/maps") as f, open("/proc/self/mem", "rb") as mem:
@@ -116,6 +111,8 @@ def main() -> None:
                     rows.append((int(m.group(1), 16), m.group(2).strip()))
     rows.sort()
     total = sum(ips.values())
+    if total == 0:
+        raise SystemExit("no samples: the steps ended before perf began; raise --steps")
     in_jit = sum(ips.get(addr, 0) for addr, _ in rows)
     print(f"{a.dim}-D, {speed['n']} particles, {a.threads} thread(s): "
           f"{speed['ns_per_particle_step']:.1f} ns wall per particle-step while sampled")

@@ -95,9 +95,10 @@ def scene(n: int, dim: int) -> dict:
             "stages": [{"kind": "heat", "mechanics": "coupled", "duration": 1.0}]}
 
 
-def tpd_worker(n: int, dim: int, steps: int, threads: int, out: str) -> dict:
-    import numpy as np
-
+def touching_bed(n: int, dim: int, threads: int):
+    """(Simulation, x): this benchmark's bed in tpd on ``threads`` CPU threads, compressed
+    so that every neighbour pair overlaps, the bottom wall heating; x (m) its positions.
+    bench/ab.py and bench/profile_jit.py step the same bed."""
     import tpd_taichi as tp
     from tpd_taichi import runtime
 
@@ -106,6 +107,13 @@ def tpd_worker(n: int, dim: int, steps: int, threads: int, out: str) -> dict:
     x = sim.particles()["x"] * (1.0 - EPS)             # every neighbour pair overlaps
     sim.set_state(x=x)
     sim.engine.set_wall_heating([w == "bottom" for w in sim.wall_names])
+    return sim, x
+
+
+def tpd_worker(n: int, dim: int, steps: int, threads: int, out: str) -> dict:
+    import numpy as np
+
+    sim, x = touching_bed(n, dim, threads)
     np.savez(out, x=x, r=sim.bed.r, box=np.array(sim.bed.extent), dt=sim.dt_mech)
     sim.step(1, heat=True)                              # JIT
     sim.step(20, heat=True)
