@@ -79,10 +79,13 @@ def _memoise_source_positions() -> None:
 
     Taichi 1.7 formats a caret-annotated source excerpt (``textwrap``) for every AST node of
     every kernel it translates, even when the compiled kernel then comes from the offline
-    cache: about a third of the Python-side cost of translating a kernel. The string depends
-    only on the function's source and the node's position, so it is computed once per
-    position and reused; the strings, hence Taichi's messages and cache keys, are unchanged
-    (the same fix as Genesis-Embodied-AI/quadrants#858). Skipped if Taichi's internals moved.
+    cache: about a third of the Python-side cost of translating a kernel. For a node on one
+    line that fits Taichi's 80 columns (most nodes) the string is written out directly (the
+    line, its carets); otherwise it depends only on the function's source and the node's
+    position, so it is computed once per position and reused (the same fix as
+    Genesis-Embodied-AI/quadrants#858). The strings, hence Taichi's messages and cache keys,
+    are unchanged (tests/unit/test_startup_memo.py compares every node of every kernel of
+    this package). Skipped if Taichi's internals moved.
     """
     try:
         from taichi.lang.ast.ast_transformer_utils import ASTTransformerContext
@@ -94,6 +97,22 @@ def _memoise_source_positions() -> None:
     memo: dict = {}
 
     def get_pos_info(self, node):
+        ln = node.lineno
+        if ln == node.end_lineno:  # most nodes: the string written out, no wrapping needed
+            line = self.src[ln - 1]
+            a, b = self.indent + node.col_offset, self.indent + node.end_col_offset
+            # Taichi wraps the line and its caret line at 80 columns (textwrap), which for
+            # lines that fit and hold no whitespace but spaces (isprintable: no tab, no
+            # control or Unicode space) only drops their trailing spaces
+            if len(line) <= 80 and b <= 80 and line.isprintable():
+                head = (f'File "{self.file}", line {ln + self.lineno_offset}, '
+                        f'in {self.func.func.__name__}:\n')
+                code = line.rstrip(" ")
+                if not code:
+                    return head + "\n\n"
+                if b <= a:   # no carets: an empty hint line, and zip() pairs nothing
+                    return head
+                return f"{head}{code}\n{' ' * a}{'^' * (b - a)}\n"
         body = getattr(node, "body", None)
         key = (self.file, self.lineno_offset, self.func.func.__name__, self.indent,
                type(node).__name__, node.lineno, node.end_lineno, node.col_offset,
@@ -104,6 +123,7 @@ def _memoise_source_positions() -> None:
         return s
 
     get_pos_info._tpd_memo = True
+    get_pos_info._tpd_orig = orig   # for the test that compares the two
     ASTTransformerContext.get_pos_info = get_pos_info
 
 

@@ -2,6 +2,7 @@
 
 import importlib.util
 import sys
+from pathlib import Path
 
 from taichi.lang import kernel_impl
 
@@ -34,3 +35,65 @@ def test_equal_functions_of_two_files_keep_their_own_source(tmp_path):
             assert kernel_impl.getsourcefile(mod.helper).endswith(f"memo_mod_{k}.py")
     lines.append("changed by the caller")  # a caller's edit never reaches the memo
     assert len(kernel_impl.getsourcelines(mods[1].helper)[0]) == 2
+
+
+def _contexts():
+    """(ctx, tree) as Taichi builds them for every Taichi function and kernel of the package
+    (its own source look-up: the lines, filled as Taichi fills them, and their indent)."""
+    import ast
+    import inspect
+    import textwrap
+    import types
+
+    import tpd_taichi
+
+    pkg = Path(tpd_taichi.__file__).parent
+    for path in sorted(pkg.glob("*.py")):
+        src_all = path.read_text().splitlines()
+        tree = ast.parse("\n".join(src_all))
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.FunctionDef):
+                continue
+            names = {ast.unparse(d).split("(")[0] for d in node.decorator_list}
+            if not names & {"ti.func", "ti.kernel", "ti.real_func"}:
+                continue
+            first = min([d.lineno for d in node.decorator_list] + [node.lineno])
+            src = [textwrap.fill(ln, tabsize=4, width=9999)
+                   for ln in src_all[first - 1:node.end_lineno]]
+            indent = len(src[0]) - len(src[0].lstrip())
+            sub = ast.parse(textwrap.dedent("\n".join(src)))
+            ctx = types.SimpleNamespace(file=str(path), lineno_offset=first - 1, indent=indent,
+                                        src=src, func=types.SimpleNamespace(
+                                            func=types.SimpleNamespace(__name__=node.name)))
+            yield ctx, sub
+
+
+def test_position_strings_equal_taichis_own_for_every_node_of_the_package():
+    """The fast position strings are Taichi's, character for character: every statement
+    and expression of every kernel and Taichi function here, and lines made to trip
+    textwrap (trailing spaces, a tab, a Unicode space, a line past 80 columns, no carets)."""
+    import ast
+    import types
+
+    from taichi.lang.ast.ast_transformer_utils import ASTTransformerContext
+
+    runtime.init("cpu")
+    fast = ASTTransformerContext.get_pos_info
+    orig = fast._tpd_orig
+    nodes = 0
+    for ctx, tree in _contexts():
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.stmt, ast.expr)):
+                assert fast(ctx, node) == orig(ctx, node), (ctx.file, node.lineno)
+                nodes += 1
+    assert nodes > 5000
+    odd = ["x = a + b   ", "x = a +\tb", "x = a +\u00a0b", "y = " + "a + " * 30 + "b", "   ",
+           "é = 1"]
+    for k, line in enumerate(odd):   # a file each: the memo's key has no line text
+        ctx = types.SimpleNamespace(file=f"odd_{k}.py", lineno_offset=0, indent=0, src=[line],
+                                    func=types.SimpleNamespace(
+                                        func=types.SimpleNamespace(__name__="g")))
+        for a, b in ((0, 1), (2, 2), (4, len(line)), (len(line), len(line))):
+            node = types.SimpleNamespace(lineno=1, end_lineno=1, col_offset=a,
+                                         end_col_offset=b, body=None)
+            assert fast(ctx, node) == orig(ctx, node), (line, a, b)
