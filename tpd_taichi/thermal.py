@@ -519,6 +519,7 @@ def slowest_mode_time(net: dict, heat_capacity, wall_active) -> float:
     Sparse shift-invert Lanczos, so it works for 20k beds."""
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
+    from scipy.sparse.linalg import LinearOperator, eigsh, splu
 
     off, j, H, wH = net["offsets"], net["j"], net["H"], net["wall_H"]
     n = len(off) - 1
@@ -537,11 +538,7 @@ def slowest_mode_time(net: dict, heat_capacity, wall_active) -> float:
     if M.shape[0] < 200:
         lam = float(np.linalg.eigvalsh(M.toarray()).min())
     else:  # shift-invert at 0 with an SPD-friendly factorisation (minimum degree on A + A^T,
-        # no pivoting: half the fill of eigsh's own COLAMD LU, about 0.1 s less at 20k);
-        # imported here: scipy.sparse.linalg takes 0.13 s to import, a small bed's run needs
-        # none of it
-        from scipy.sparse.linalg import LinearOperator, eigsh, splu
-
+        # no pivoting: half the fill of eigsh's own COLAMD LU, about 0.1 s less at 20k)
         M = M.tocsc()
         lu = splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                   options=dict(SymmetricMode=True))
