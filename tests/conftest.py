@@ -30,17 +30,47 @@ ROOT = Path(__file__).resolve().parents[1]
 # forwarding and dead-store elimination across a kernel): the suite is mostly compilation,
 # and this halves it (the fast set with a cold kernel cache on the 2-core machine: 22 min 46 s
 # -> 10 min 12 s; quickstart --max-steps 10: 17-20 s -> 9-10 s) at an equal run speed (20k
-# cylinders, 1 thread: 1.31e7 particle-steps/s either way). The arithmetic moves in the last
+# cylinders, 1 thread: 1.31e7 particle-steps/s either way). It also compiles them without
+# Taichi's "advanced" IR optimisations (LLVM's own -O3 still runs on every kernel): four
+# physics files (test_3d, test_law_matrix, test_heat_balance, test_resume: 58 tests), one
+# process, empty kernel cache, alternating: 166 and 157 s with them, 98 and 125 s without
+# (24 Dec 2026); the kernels then run slower in 2-D (vs_lammps's 20k bed, 1 thread: 62 -> 78
+# ns per particle-step) and alike in 3-D (182 and 181 ns), which the suite's short runs do
+# not feel. The arithmetic moves in the last
 # bits (fast-math contractions follow the IR), so the suite's results agree with a user's
 # run to tolerance, not bit for bit: every comparison within the suite compiles both sides
 # alike, and the README test runs its commands (whose figures the README quotes) without it.
 # A variable the user set is left alone; TPD_TEST_SET_ENV names those this file set (read
 # by suite_only_env() in this process, the xdist workers and any later import of this file).
-TEST_ENV = {"TI_CFG_OPTIMIZATION": "0"}
+TEST_ENV = {"TI_CFG_OPTIMIZATION": "0", "TI_ADVANCED_OPTIMIZATION": "0"}
 if "TPD_TEST_SET_ENV" not in os.environ:
     os.environ["TPD_TEST_SET_ENV"] = ",".join(k for k in TEST_ENV if k not in os.environ)
     for _k, _v in TEST_ENV.items():
         os.environ.setdefault(_k, _v)
+
+
+def _trim_field_tracebacks() -> None:
+    """Taichi keeps the Python stack of every field's declaration (for its message about a
+    field never placed): the whole stack, formatted with Python 3.11's caret lines, at each
+    of the suite's thousands of fields. Under pytest the stack is some 60 frames deep: 1.5 s
+    of 43 s for test_heat_balance and test_law_matrix (1 608 fields, empty kernel cache).
+    The suite keeps the innermost frames only (where the field was declared); programs are
+    not changed."""
+    import traceback
+
+    from taichi.lang import _ndarray, impl, matrix, util
+
+    def get_traceback(stacklevel=1):
+        s = traceback.extract_stack(limit=8 + stacklevel)[: -1 - stacklevel]
+        return "".join(traceback.format_list(s))
+
+    orig = util.get_traceback
+    if getattr(orig, "_tpd_trimmed", False):
+        return
+    get_traceback._tpd_trimmed = True
+    for m in (impl, matrix, _ndarray, util):
+        if getattr(m, "get_traceback", None) is orig:
+            m.get_traceback = get_traceback
 
 
 def suite_only_env() -> list[str]:
@@ -71,6 +101,7 @@ def taichi_cpu():
     """Initialise Taichi for each test module (CPU, f64) and drop its state afterwards: a
     process holds a limited number of Taichi SNode trees, and the whole suite in one process
     builds hundreds of Simulations (compiled kernels come back from the offline cache)."""
+    _trim_field_tracebacks()  # here, not at import: xdist's controller never imports Taichi
     arch = runtime.init("cpu")
     yield arch
     runtime.reset()

@@ -17,7 +17,11 @@ What runs, and how:
   ``--max-steps 50`` appended unless they give ``--max-steps`` themselves. The paper bed takes
   8 minutes as written, its sweeps 20-50.
   ``python bench/vs_lammps.py`` gets ``--sizes 2000 --steps 100`` appended (the last
-  ``--sizes`` wins): as written it runs 20k and 100k beds in both codes, minutes each.
+  ``--sizes`` wins): as written it runs 20k and 100k beds in both codes, minutes each. In the
+  fast test it also compiles as the rest of the suite does (conftest's TEST_ENV, which the
+  other commands drop: they run as written): it prints figures that no test checks, and its
+  kernels (the coupled heat step at a capacity of its own) were 49 s of the fast test's
+  175 s with an empty kernel cache, about half of that with the suite's settings.
 * In the fast set (:func:`test_readme_commands`), ``tpd sweep`` and ``tpd pack`` commands are
   only parsed (every argument valid for ``tpd``): each case starts a process of its own, about
   10 s even with the cap, and their code is tested in test_sweep.py.
@@ -137,6 +141,15 @@ def _workspace(tmp: Path) -> tuple[Path, dict]:
     return work, env
 
 
+def _suite_compiled(cmd: str, env: dict, full_length: bool) -> dict:
+    """The environment a command runs in: the benchmark's, in the fast test, with the suite's
+    compile settings put back (see the module docstring)."""
+    w = _words(cmd)
+    if full_length or not (len(w) >= 2 and w[0] == "python" and w[1] in BENCH_CAP):
+        return env
+    return dict(env, **{k: os.environ[k] for k in suite_only_env() if k in os.environ})
+
+
 def _run(cmd: str, work: Path, env: dict, timeout: float) -> None:
     p = subprocess.run(["bash", "-o", "pipefail", "-c", cmd], cwd=work, env=env,
                        capture_output=True, text=True, timeout=timeout)
@@ -162,7 +175,8 @@ def run_readme(tmp: Path, run_slow_verbs: bool, full_length: bool,
             if w[0] == "tpd" and w[1] in SLOW_VERBS and not run_slow_verbs:
                 build_parser().parse_args(w[1:])          # valid arguments, not run
                 continue
-            _run(cmd if full_length else prepared(cmd), work, env, timeout)
+            _run(cmd if full_length else prepared(cmd), work,
+                 _suite_compiled(cmd, env, full_length), timeout)
         if n_pass == 1:
             for k, body in enumerate(blocks("python")):
                 (work / f"readme_block_{k}.py").write_text(body)
@@ -210,6 +224,12 @@ def test_commands_and_the_cap_rule():
     assert prepared("tpd info outputs/paper_bed/run.h5") == "tpd info outputs/paper_bed/run.h5"
     assert prepared("python bench/vs_lammps.py --dim 3 --sizes 20000 100000") == \
         "python bench/vs_lammps.py --dim 3 --sizes 20000 100000 --sizes 2000 --steps 100"
+    # the suite's compile settings come back for the benchmark only, in the fast test only
+    env = {"PATH": "/bin"}
+    suite = {k: os.environ[k] for k in suite_only_env() if k in os.environ}
+    assert _suite_compiled("python bench/vs_lammps.py --dim 3", env, False) == dict(env, **suite)
+    assert _suite_compiled("python bench/vs_lammps.py --dim 3", env, True) == env
+    assert _suite_compiled("tpd run scenes/paper_bed.toml --force", env, False) == env
 
 
 def test_runnable_blocks_have_no_placeholders():
