@@ -58,6 +58,10 @@ FORCES, KICK, KICK_DRIFT = 0, 1, 2
 # None: the half Verlet list on the CPU, the full one on a GPU; False: the full list on the
 # CPU too (the tests restore half-list checkpoints into it, as a GPU run would)
 HALF_LIST = None
+# None: on the CPU the per-particle fields that the pair loop reads or writes for each
+# neighbour j are interleaved per particle (see Engine.__init__); False: a field each (as
+# on a GPU, where a warp reads one field of consecutive particles)
+AOS_LAYOUT = None
 FROZEN_PARALLEL_MIN = 200000  # frozen heat: serial passes still win at 100k on 2 cores
 
 # Piston servo: growth per step of its in-contact travel cap while the force is below half the
@@ -220,23 +224,37 @@ class Engine:
         self.spin = bool(spin_damping)
         self.normal, self.cond, self.real = normal, conductance, real
         nm = pair["E"].shape[0]
-        self.x = ti.Vector.field(D, real, cap)        # position (m)
-        self.v = ti.Vector.field(D, real, cap)        # velocity (m/s)
-        self.f = ti.Vector.field(D, real, cap)        # force incl. gravity (N)
+        aos = runtime.current_arch() in ("x64", "arm64") and AOS_LAYOUT is not False
+        rows = None if aos else cap                   # aos: placed below
+        self.x = ti.Vector.field(D, real, rows)       # position (m)
+        self.v = ti.Vector.field(D, real, rows)       # velocity (m/s)
+        self.f = ti.Vector.field(D, real, rows)       # force incl. gravity (N)
         if D == 2:
-            self.omega = ti.field(real, cap)          # angular velocity about z (rad/s)
-            self.tau = ti.field(real, cap)            # torque (N m)
+            self.omega = ti.field(real, rows)         # angular velocity about z (rad/s)
+            self.tau = ti.field(real, rows)           # torque (N m)
         else:
-            self.omega = ti.Vector.field(3, real, cap)
-            self.tau = ti.Vector.field(3, real, cap)
-        self.T = ti.field(ti.f64, cap)                # temperature (K)
-        self.Q = ti.field(ti.f64, cap)                # net heat flow into the particle (W)
-        self.r = ti.field(ti.f64, cap)                # radius (m)
-        self.m = ti.field(ti.f64, cap)                # mass (kg)
+            self.omega = ti.Vector.field(3, real, rows)
+            self.tau = ti.Vector.field(3, real, rows)
+        self.T = ti.field(ti.f64, rows)               # temperature (K)
+        self.Q = ti.field(ti.f64, rows)               # net heat flow into the particle (W)
+        self.r = ti.field(ti.f64, rows)               # radius (m)
+        self.m = ti.field(ti.f64, rows)               # mass (kg)
+        self.mat = ti.field(ti.i32, rows)
+        if aos:
+            # what the pair loop reads and writes for each neighbour j, interleaved per
+            # particle: the contact test (x, r), the contact (v, omega, m), the reaction (f,
+            # tau, Q): 3 cache lines per neighbour instead of 8 (plus mat and T, which stay
+            # contiguous: the frozen heat passes stream T alone). In-process A/B against a
+            # field each, vs_lammps beds of 20k, median ns per particle-step: 3-D 1 thread
+            # 0.957, 2 threads 0.996 and 0.923, 2-D 1 thread 0.946; frozen heat unchanged;
+            # results identical bit for bit (24 Dec 2026)
+            groups = ((self.x, self.r), (self.v, self.omega, self.m), (self.mat,), (self.T,),
+                      (self.f, self.tau, self.Q))
+            for group in groups:
+                ti.root.dense(ti.i, cap).place(*group)
         self.inv_m = ti.field(ti.f64, cap)
         self.inv_I = ti.field(ti.f64, cap)
         self.inv_C = ti.field(ti.f64, cap)            # 1 / heat capacity (K/J)
-        self.mat = ti.field(ti.i32, cap)
         self.pE = ti.field(ti.f64, (nm, nm))
         self.pEr = ti.field(ti.f64, (nm, nm))      # real E* (Pa)
         self.pAs = ti.field(ti.f64, (nm, nm))      # (E*_model / E*_real)^(1/3)
@@ -1487,7 +1505,8 @@ def _pool_key(kw: dict) -> tuple:
     grid = grid_rows(r, float(kw["skin"]), _extent(kw))
     rest = tuple(sorted((k, str(v) if k == "real" else repr(v))
                         for k, v in kw.items() if k not in RUNTIME_ARGS))
-    return (bucket(len(r)), grid, np.asarray(kw["pair"]["E"]).shape, HALF_LIST) + rest
+    return (bucket(len(r)), grid, np.asarray(kw["pair"]["E"]).shape, HALF_LIST,
+            AOS_LAYOUT) + rest
 
 
 def engine_for(**kw) -> Engine:
