@@ -39,7 +39,8 @@ ROOT = Path(__file__).resolve().parents[1]
 # not feel. The arithmetic moves in the last
 # bits (fast-math contractions follow the IR), so the suite's results agree with a user's
 # run to tolerance, not bit for bit: every comparison within the suite compiles both sides
-# alike, and the README test runs its commands (whose figures the README quotes) without it.
+# alike, and the README test runs its commands (whose figures the README quotes) without
+# them, all but the LAMMPS comparison (see tests/test_readme.py).
 # A variable the user set is left alone; TPD_TEST_SET_ENV names those this file set (read
 # by suite_only_env() in this process, the xdist workers and any later import of this file).
 TEST_ENV = {"TI_CFG_OPTIMIZATION": "0", "TI_ADVANCED_OPTIMIZATION": "0"}
@@ -58,7 +59,7 @@ def _trim_field_tracebacks() -> None:
     not changed."""
     import traceback
 
-    from taichi.lang import _ndarray, impl, matrix, util
+    from taichi.lang import _ndarray, impl, matrix, snode, util
 
     def get_traceback(stacklevel=1):
         s = traceback.extract_stack(limit=8 + stacklevel)[: -1 - stacklevel]
@@ -68,7 +69,7 @@ def _trim_field_tracebacks() -> None:
     if getattr(orig, "_tpd_trimmed", False):
         return
     get_traceback._tpd_trimmed = True
-    for m in (impl, matrix, _ndarray, util):
+    for m in (impl, matrix, _ndarray, snode, util):
         if getattr(m, "get_traceback", None) is orig:
             m.get_traceback = get_traceback
 
@@ -304,14 +305,17 @@ def check_force_pass_against_listings(sim) -> tuple[dict, dict]:
 def restored_copy(sim, full_list: bool = False):
     """A new Simulation of sim's scene holding sim's engine state and stepping mode, restored
     the way :meth:`Simulation.resume` restores a checkpoint (Engine.set_state). full_list:
-    the new engine keeps the full neighbour list (both directions, a GPU's) on the CPU."""
+    the new engine keeps the full neighbour list (both directions) and the field layout (a
+    field each) of a GPU on the CPU."""
     from tpd_taichi import engine
 
-    old, engine.HALF_LIST = engine.HALF_LIST, (False if full_list else engine.HALF_LIST)
+    old = engine.HALF_LIST, engine.AOS_LAYOUT
+    if full_list:
+        engine.HALF_LIST = engine.AOS_LAYOUT = False
     try:
         new = tpd_taichi.Simulation(sim.scene)
     finally:
-        engine.HALF_LIST = old
+        engine.HALF_LIST, engine.AOS_LAYOUT = old
     assert new.engine.half != full_list
     new.engine.set_state(sim.engine.get_state())
     new._mode = sim._mode

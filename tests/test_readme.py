@@ -17,8 +17,8 @@ What runs, and how:
   ``--max-steps 50`` appended unless they give ``--max-steps`` themselves. The paper bed takes
   8 minutes as written, its sweeps 20-50.
   ``python bench/vs_lammps.py`` gets ``--sizes 2000 --steps 100`` appended (the last
-  ``--sizes`` wins): as written it runs 20k and 100k beds in both codes, minutes each. In the
-  fast test it also compiles as the rest of the suite does (conftest's TEST_ENV, which the
+  ``--sizes`` wins): as written it runs 20k and 100k beds in both codes, minutes each. Unless
+  the commands run at full length it also compiles as the rest of the suite does (conftest's TEST_ENV, which the
   other commands drop: they run as written): it prints figures that no test checks, and its
   kernels (the coupled heat step at a capacity of its own) were 49 s of the fast test's
   175 s with an empty kernel cache, about half of that with the suite's settings.
@@ -142,8 +142,8 @@ def _workspace(tmp: Path) -> tuple[Path, dict]:
 
 
 def _suite_compiled(cmd: str, env: dict, full_length: bool) -> dict:
-    """The environment a command runs in: the benchmark's, in the fast test, with the suite's
-    compile settings put back (see the module docstring)."""
+    """The environment a command runs in: the benchmark's, unless at full length, with the
+    suite's compile settings put back (see the module docstring)."""
     w = _words(cmd)
     if full_length or not (len(w) >= 2 and w[0] == "python" and w[1] in BENCH_CAP):
         return env
@@ -224,7 +224,7 @@ def test_commands_and_the_cap_rule():
     assert prepared("tpd info outputs/paper_bed/run.h5") == "tpd info outputs/paper_bed/run.h5"
     assert prepared("python bench/vs_lammps.py --dim 3 --sizes 20000 100000") == \
         "python bench/vs_lammps.py --dim 3 --sizes 20000 100000 --sizes 2000 --steps 100"
-    # the suite's compile settings come back for the benchmark only, in the fast test only
+    # the suite's compile settings come back for the benchmark only, not at full length
     env = {"PATH": "/bin"}
     suite = {k: os.environ[k] for k in suite_only_env() if k in os.environ}
     assert _suite_compiled("python bench/vs_lammps.py --dim 3", env, False) == dict(env, **suite)

@@ -239,22 +239,22 @@ class Engine:
         self.Q = ti.field(ti.f64, rows)               # net heat flow into the particle (W)
         self.r = ti.field(ti.f64, rows)               # radius (m)
         self.m = ti.field(ti.f64, rows)               # mass (kg)
-        self.mat = ti.field(ti.i32, rows)
         if aos:
             # what the pair loop reads and writes for each neighbour j, interleaved per
             # particle: the contact test (x, r), the contact (v, omega, m), the reaction (f,
-            # tau, Q): 3 cache lines per neighbour instead of 8 (plus mat and T, which stay
-            # contiguous: the frozen heat passes stream T alone). In-process A/B against a
-            # field each, vs_lammps beds of 20k, median ns per particle-step: 3-D 1 thread
-            # 0.957, 2 threads 0.996 and 0.923, 2-D 1 thread 0.946; frozen heat unchanged;
-            # results identical bit for bit (24 Dec 2026)
-            groups = ((self.x, self.r), (self.v, self.omega, self.m), (self.mat,), (self.T,),
+            # tau, Q): three structs per neighbour instead of eight fields (mat and T stay
+            # fields of their own: the frozen heat passes stream T alone). In-process A/B
+            # against a field each, vs_lammps beds of 20k, median ns per particle-step:
+            # 3-D 1 thread 0.957, 2 threads 0.996 and 0.923, 2-D 1 thread 0.946; frozen heat
+            # unchanged; results identical bit for bit (24 Dec 2026)
+            groups = ((self.x, self.r), (self.v, self.omega, self.m), (self.T,),
                       (self.f, self.tau, self.Q))
             for group in groups:
                 ti.root.dense(ti.i, cap).place(*group)
         self.inv_m = ti.field(ti.f64, cap)
         self.inv_I = ti.field(ti.f64, cap)
         self.inv_C = ti.field(ti.f64, cap)            # 1 / heat capacity (K/J)
+        self.mat = ti.field(ti.i32, cap)
         self.pE = ti.field(ti.f64, (nm, nm))
         self.pEr = ti.field(ti.f64, (nm, nm))      # real E* (Pa)
         self.pAs = ti.field(ti.f64, (nm, nm))      # (E*_model / E*_real)^(1/3)

@@ -142,6 +142,34 @@ def test_checkpoint_moves_between_half_and_full_lists(dim):
                                    err_msg=k)
 
 
+@pytest.mark.parametrize("dim", DIMS)
+def test_interleaved_fields_step_like_a_field_each_bit_for_bit(dim):
+    """On the CPU the fields the pair loop reads for each neighbour are interleaved per
+    particle (engine.AOS_LAYOUT); a GPU keeps a field each. Only the memory layout differs:
+    the same bed stepped with either layout ends in the same state, bit for bit."""
+    from tpd_taichi import engine
+
+    sims = []
+    for layout in (None, False):
+        old, engine.AOS_LAYOUT = engine.AOS_LAYOUT, layout
+        try:
+            sims.append(tp.Simulation(tp.Scene.from_dict(_scene(dim))))
+        finally:
+            engine.AOS_LAYOUT = old
+    # x and r share a cell of one dense node when interleaved, not when a field each
+    same = [s.engine.x.snode.parent()._id == s.engine.r.snode.parent()._id for s in sims]
+    assert same == [True, False]
+    x = sims[0].particles()["x"] * (1.0 - 3e-3)
+    v = np.random.default_rng(7).normal(0.0, 0.05, x.shape)
+    for sim in sims:
+        sim.set_state(x=x, v=v, T=np.linspace(300.0, 360.0, sim.n))
+        sim.step(200, heat=True)
+    a, b = (s.particles() for s in sims)
+    assert np.ptp(a["T"]) > 0 and len(sims[0].contacts()["i"]) > sims[0].n // 2
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
 def test_half_list_checkpoint_too_full_for_a_full_list_engine_names_the_key():
     """A half-list checkpoint whose pairs fit neighbors.capacity in one direction but not in
     both (a GPU resuming a CPU run at a tight capacity) is refused with the key to raise: a

@@ -80,20 +80,23 @@ def test_position_strings_equal_taichis_own_for_every_node_of_the_package():
     runtime.init("cpu")
     fast = ASTTransformerContext.get_pos_info
     orig = fast._tpd_orig
-    nodes = 0
+    nodes = direct = 0
     for ctx, tree in _contexts():
         for node in ast.walk(tree):
             if isinstance(node, (ast.stmt, ast.expr)):
                 assert fast(ctx, node) == orig(ctx, node), (ctx.file, node.lineno)
                 nodes += 1
-    assert nodes > 5000
+                line = ctx.src[node.lineno - 1]
+                direct += (node.lineno == node.end_lineno and len(line) <= 80
+                           and ctx.indent + node.end_col_offset <= 80 and line.isprintable())
+    assert nodes > 5000 and direct > nodes // 2   # most nodes take the written-out branch
     odd = ["x = a + b   ", "x = a +\tb", "x = a +\u00a0b", "y = " + "a + " * 30 + "b", "   ",
            "é = 1"]
     for k, line in enumerate(odd):   # a file each: the memo's key has no line text
         ctx = types.SimpleNamespace(file=f"odd_{k}.py", lineno_offset=0, indent=0, src=[line],
                                     func=types.SimpleNamespace(
                                         func=types.SimpleNamespace(__name__="g")))
-        for a, b in ((0, 1), (2, 2), (4, len(line)), (len(line), len(line))):
+        for a, b in ((0, 1), (2, 2), (3, 1), (4, len(line)), (len(line), len(line))):
             node = types.SimpleNamespace(lineno=1, end_lineno=1, col_offset=a,
                                          end_col_offset=b, body=None)
             assert fast(ctx, node) == orig(ctx, node), (line, a, b)
