@@ -36,11 +36,11 @@ ROOT = Path(__file__).resolve().parents[1]
 # process, empty kernel cache, alternating: 166 and 157 s with them, 98 and 125 s without
 # (24 Dec 2026); the kernels then run slower in 2-D (vs_lammps's 20k bed, 1 thread: 62 -> 78
 # ns per particle-step) and alike in 3-D (182 and 181 ns), which the suite's short runs do
-# not feel. The arithmetic moves in the last
-# bits (fast-math contractions follow the IR), so the suite's results agree with a user's
-# run to tolerance, not bit for bit: every comparison within the suite compiles both sides
-# alike, and the README test runs its commands (whose figures the README quotes) without
-# them, all but the LAMMPS comparison (see tests/test_readme.py).
+# not feel. The arithmetic moves in the last bits (fast-math contractions follow the IR),
+# so the suite's results agree with a user's run to tolerance, not bit for bit: every
+# comparison within the suite compiles both sides alike, and the README test runs its
+# commands (whose figures the README quotes) without them, all but the LAMMPS comparison
+# (see tests/test_readme.py).
 # A variable the user set is left alone; TPD_TEST_SET_ENV names those this file set (read
 # by suite_only_env() in this process, the xdist workers and any later import of this file).
 TEST_ENV = {"TI_CFG_OPTIMIZATION": "0", "TI_ADVANCED_OPTIMIZATION": "0"}

@@ -18,10 +18,10 @@ What runs, and how:
   8 minutes as written, its sweeps 20-50.
   ``python bench/vs_lammps.py`` gets ``--sizes 2000 --steps 100`` appended (the last
   ``--sizes`` wins): as written it runs 20k and 100k beds in both codes, minutes each. Unless
-  the commands run at full length it also compiles as the rest of the suite does (conftest's TEST_ENV, which the
-  other commands drop: they run as written): it prints figures that no test checks, and its
-  kernels (the coupled heat step at a capacity of its own) were 49 s of the fast test's
-  175 s with an empty kernel cache, about half of that with the suite's settings.
+  the commands run at full length it also compiles as the rest of the suite does (conftest's
+  TEST_ENV, which the other commands drop: they run as written): it prints figures that no
+  test checks, and its kernels (the coupled heat step at a capacity of its own) were 49 s of
+  the fast test's 175 s with an empty kernel cache and Taichi's full optimisation.
 * In the fast set (:func:`test_readme_commands`), ``tpd sweep`` and ``tpd pack`` commands are
   only parsed (every argument valid for ``tpd``): each case starts a process of its own, about
   10 s even with the cap, and their code is tested in test_sweep.py.

@@ -41,7 +41,6 @@ def _contexts():
     """(ctx, tree) as Taichi builds them for every Taichi function and kernel of the package
     (its own source look-up: the lines, filled as Taichi fills them, and their indent)."""
     import ast
-    import inspect
     import textwrap
     import types
 
