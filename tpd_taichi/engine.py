@@ -224,7 +224,7 @@ class Engine:
         self.spin = bool(spin_damping)
         self.normal, self.cond, self.real = normal, conductance, real
         nm = pair["E"].shape[0]
-        aos = runtime.current_arch() in ("x64", "arm64") and AOS_LAYOUT is not False
+        aos = runtime.on_cpu() and AOS_LAYOUT is not False
         rows = None if aos else cap                   # aos: placed below
         self.x = ti.Vector.field(D, real, rows)       # position (m)
         self.v = ti.Vector.field(D, real, rows)       # velocity (m/s)
@@ -296,7 +296,7 @@ class Engine:
         extent = _extent(dict(width=width, height=height, depth=depth, dim=D))
         # on the CPU a half Verlet list, each pair evaluated once (see interact; 2-D too since
         # 20 December 2026); a GPU keeps the full list (one thread per particle, no sweep)
-        self.half = runtime.current_arch() in ("x64", "arm64") and HALF_LIST is not False
+        self.half = runtime.on_cpu() and HALF_LIST is not False
         self.nl = NeighborList(n, capacity, extent, cell_size(r, float(skin)),
                                float(skin), self.friction, half=self.half,
                                tasks=ti.lang.impl.current_cfg().cpu_max_num_threads,

@@ -14,6 +14,7 @@ import io
 import warnings
 
 ARCHES = ("cpu", "cuda", "vulkan", "gpu")
+CPU_ARCHES = ("x64", "arm64")   # the arch names Taichi reports for its CPU backend
 
 _state: dict = {"arch": None, "threads": None, "generation": 0}
 
@@ -67,7 +68,7 @@ def init(arch: str = "cpu", threads: int | None = None, offline_cache: bool = Tr
     with contextlib.redirect_stdout(io.StringIO()):  # ti.init prints its arch; we report it
         ti.init(**kwargs)
     real = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
-    if arch in ("cuda", "vulkan", "gpu") and real in ("x64", "arm64"):
+    if arch in ("cuda", "vulkan", "gpu") and real in CPU_ARCHES:
         warnings.warn(f"arch {arch!r} is not available here; Taichi fell back to the CPU",
                       RuntimeWarning, stacklevel=2)
     _state.update(arch=real, threads=threads, key=key, pinned=None)
@@ -236,7 +237,7 @@ def pin_cpu_workers() -> list[int]:
     if _state.get("pinned") is not None:
         return _state["pinned"]
     _state["pinned"] = []
-    if _state["arch"] not in ("x64", "arm64") or os.environ.get("TPD_PIN_THREADS") == "0":
+    if not on_cpu() or os.environ.get("TPD_PIN_THREADS") == "0":
         return []
     if not hasattr(os, "sched_setaffinity") or not os.path.isdir("/proc/self/task"):
         return []
@@ -318,3 +319,8 @@ def _spin_kernel():
 def current_arch() -> str | None:
     """The arch Taichi runs on, or None when not initialised."""
     return _state["arch"]
+
+
+def on_cpu() -> bool:
+    """Whether Taichi runs on its CPU backend (False before initialisation)."""
+    return _state["arch"] in CPU_ARCHES

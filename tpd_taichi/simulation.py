@@ -165,7 +165,7 @@ class Simulation:
         self.engine.push("walls", dict(wall_T=wt))
         if threads == 1:
             self.engine.parallel = self.engine.frozen_parallel = False
-        if self.arch not in ("x64", "arm64"):  # a GPU: one thread per particle, never serial
+        if self.arch not in runtime.CPU_ARCHES:  # a GPU: one thread per particle, never serial
             self.engine.parallel = self.engine.frozen_parallel = True
 
     def _engine(self, bed, pair, wall, skin):
