@@ -99,12 +99,17 @@ def is_quickstart(words: list[str]) -> bool:
 BENCH_CAP = {"bench/vs_lammps.py": ["--sizes", "2000", "--steps", "100"]}
 
 
+def is_bench(words: list[str]) -> bool:
+    """A benchmark of BENCH_CAP run with python."""
+    return len(words) >= 2 and words[0] == "python" and words[1] in BENCH_CAP
+
+
 def prepared(cmd: str) -> str:
     """The command as the test runs it: ``--max-steps 50`` appended to ``tpd run|sweep|pack``
     on a scene other than the quickstart, ``--sizes 2000 --steps 100`` to the LAMMPS
     comparison (see the module docstring), else as written."""
     w = _words(cmd)
-    if len(w) >= 2 and w[0] == "python" and w[1] in BENCH_CAP:
+    if is_bench(w):
         cap = BENCH_CAP[w[1]]
     elif len(w) >= 2 and w[0] == "tpd" and w[1] in ("run", "sweep", "pack") \
             and not is_quickstart(w) and "--max-steps" not in w:
@@ -144,8 +149,7 @@ def _workspace(tmp: Path) -> tuple[Path, dict]:
 def _suite_compiled(cmd: str, env: dict, full_length: bool) -> dict:
     """The environment a command runs in: the benchmark's, unless at full length, with the
     suite's compile settings put back (see the module docstring)."""
-    w = _words(cmd)
-    if full_length or not (len(w) >= 2 and w[0] == "python" and w[1] in BENCH_CAP):
+    if full_length or not is_bench(_words(cmd)):
         return env
     return dict(env, **{k: os.environ[k] for k in suite_only_env() if k in os.environ})
 
