@@ -8,6 +8,7 @@ contact tests are created afterwards with ``Simulation.set_state``).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import os
@@ -302,20 +303,29 @@ def check_force_pass_against_listings(sim) -> tuple[dict, dict]:
     return c, w
 
 
+@contextlib.contextmanager
+def engine_flags(**flags):
+    """Engines built inside take these module switches of tpd_taichi.engine (HALF_LIST,
+    AOS_LAYOUT: part of the engine pool's key); the old values come back afterwards."""
+    from tpd_taichi import engine
+
+    old = {k: getattr(engine, k) for k in flags}
+    for k, v in flags.items():
+        setattr(engine, k, v)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            setattr(engine, k, v)
+
+
 def restored_copy(sim, full_list: bool = False):
     """A new Simulation of sim's scene holding sim's engine state and stepping mode, restored
     the way :meth:`Simulation.resume` restores a checkpoint (Engine.set_state). full_list:
     the new engine keeps the full neighbour list (both directions) and the field layout (a
     field each) of a GPU on the CPU."""
-    from tpd_taichi import engine
-
-    old = engine.HALF_LIST, engine.AOS_LAYOUT
-    if full_list:
-        engine.HALF_LIST = engine.AOS_LAYOUT = False
-    try:
+    with engine_flags(**(dict(HALF_LIST=False, AOS_LAYOUT=False) if full_list else {})):
         new = tpd_taichi.Simulation(sim.scene)
-    finally:
-        engine.HALF_LIST, engine.AOS_LAYOUT = old
     assert new.engine.half != full_list
     new.engine.set_state(sim.engine.get_state())
     new._mode = sim._mode

@@ -147,15 +147,12 @@ def test_interleaved_fields_step_like_a_field_each_bit_for_bit(dim):
     """On the CPU the fields the pair loop reads for each neighbour are interleaved per
     particle (engine.AOS_LAYOUT); a GPU keeps a field each. Only the memory layout differs:
     the same bed stepped with either layout ends in the same state, bit for bit."""
-    from tpd_taichi import engine
+    from conftest import engine_flags
 
     sims = []
     for layout in (None, False):
-        old, engine.AOS_LAYOUT = engine.AOS_LAYOUT, layout
-        try:
+        with engine_flags(AOS_LAYOUT=layout):
             sims.append(tp.Simulation(tp.Scene.from_dict(_scene(dim))))
-        finally:
-            engine.AOS_LAYOUT = old
     # x and r share a cell of one dense node when interleaved, not when a field each
     same = [s.engine.x.snode.parent()._id == s.engine.r.snode.parent()._id for s in sims]
     assert same == [True, False]
