@@ -36,7 +36,7 @@ from .contact import tangential_mindlin, tangential_mindlin_3d, zero_tangent
 from .models import CONDUCTANCE, NORMAL, kernel_func as law
 from .neighbors import GI_NBLOCK, NeighborList
 from .thermal import FrozenNetwork
-from .transfer import Bundle
+from .transfer import bundles
 
 # A parallel Taichi launch costs about 100 us on the 2-core CI machine (thread wake-up), more
 # than a whole serial step of a 20k bed's frozen heat pass; measured in bench/throughput.py.
@@ -336,11 +336,11 @@ class Engine:
                        **{"nl_" + k: f for k, f in self.nl.size_fields().items()}),
             flags=dict(fail=self.fail, fail_count=self.fail_count,
                        fail_step=self.fail_step, nl_overflow=self.nl.overflow,
-                       nl_overflow_need=self.nl.overflow_need, fire=self.fire))
+                       nl_overflow_need=self.nl.overflow_need, fire=self.fire),
+            masks=dict(wall_mask=self.wall_mask))  # see _walls
         # host copies go through a few bundles (one kernel per bundle, both ways, instead of
         # one per field: see tpd_taichi.transfer); per-particle fields have n live rows
-        self.io = {g: Bundle(d, rows=[k for k in d if k in PER_PARTICLE])
-                   for g, d in groups.items()}
+        self.io = bundles(groups, rows=PER_PARTICLE)
         self.fdt = np.float32 if real == ti.f32 else np.float64  # x, v, f storage
         self._network = None  # the FrozenNetwork of the last freeze, reused by the next
         self._loaded = False
@@ -1130,14 +1130,13 @@ class Engine:
         else:
             self._steps_serial(0.0, -1, heat)
 
-    @ti.kernel
     def reset_history(self):
-        """Forget all tangential springs (after positions were overwritten)."""
-        if ti.static(self.friction):
-            for i, k in self.nl.xi:
-                self.nl.xi[i, k] = self.zero_t()
-            for i, w in self.xi_w:
-                self.xi_w[i, w] = self.zero_t()
+        """Forget all tangential springs (after positions were overwritten); none of the wall
+        springs is then nonzero (wall_mask clear). Through the copy kernel (no kernel of its
+        own to load at start-up)."""
+        if self.friction:
+            self.io["history"].push(dict(nl_xi=0, xi_w=0))
+            self.push("masks", dict(wall_mask=0))
 
     # ------------------------------------------------------------------ frozen network
     @ti.kernel
@@ -1378,10 +1377,8 @@ class Engine:
         if group == "history" and self.friction:  # wall springs restored: any may be nonzero
             self._unknown_wall_springs()
 
-    @ti.kernel
     def _unknown_wall_springs(self):
-        for i in self.wall_mask:
-            self.wall_mask[i] = -1
+        self.push("masks", dict(wall_mask=-1))
 
     def get_state(self) -> dict:
         """The time-varying fields as NumPy arrays: everything a bit-identical restart needs

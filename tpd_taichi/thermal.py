@@ -48,7 +48,7 @@ import numpy as np
 import taichi as ti
 
 from .models import HEAT_INTEGRATORS
-from .transfer import Bundle
+from .transfer import bundles
 
 INTEGRATORS = tuple(HEAT_INTEGRATORS)  # the rows of tpd_taichi.models.HEAT_INTEGRATORS
 THETA = {w: r.theta for w, r in HEAT_INTEGRATORS.items() if r.theta is not None}
@@ -100,7 +100,6 @@ class FrozenNetwork:
         self.fj = ti.field(ti.i32, self.nnz_rows)
         self.fH = ti.field(ti.f64, self.nnz_rows)
         self.wH = ti.field(ti.f64, (rows, engine.nw))
-        self._csr = Bundle(dict(off=self.off, j=self.fj, H=self.fH, wall_H=self.wH))
         self.parallel = parallel
         self.T2 = ti.field(ti.f64, rows)          # explicit ping-pong buffer (K)
         self.Hsum = ti.field(ti.f64, rows)        # sum_j H_ij (W/K)
@@ -119,8 +118,11 @@ class FrozenNetwork:
         self.viol = ti.field(ti.i32, ())       # violations seen
         self.viol_at = ti.field(ti.i64, 2)     # (pass, particle) of the first one
         self.viol_T = ti.field(ti.f64, ())     # its temperature (K)
-        self._counters = Bundle(dict(bounds=self.bounds, passes=self.passes, viol=self.viol,
-                                     viol_at=self.viol_at, viol_T=self.viol_T))
+        io = bundles(dict(csr=dict(off=self.off, j=self.fj, H=self.fH, wall_H=self.wH),
+                          counters=dict(bounds=self.bounds, passes=self.passes, viol=self.viol,
+                                        viol_at=self.viol_at, viol_T=self.viol_T),
+                          walls=dict(wall_Hsum=self.wall_Hsum)))
+        self._csr, self._counters, self._walls = io["csr"], io["counters"], io["walls"]
 
     def load(self, off, j, H, wall_H, parallel: bool) -> None:
         """Take the network of the engine's current bed: CSR offsets (n + 1), neighbours j and
@@ -174,7 +176,7 @@ class FrozenNetwork:
         wH = self.wall_H
         sums = np.zeros(self.e.cap)
         sums[:len(wH)] = (wH * np.asarray(active, bool)[None, :]).sum(axis=1)
-        self.wall_Hsum.from_numpy(sums)
+        self._walls.push(dict(wall_Hsum=sums))
 
     # -------------------------------------------------------------- shared pieces
     @ti.func

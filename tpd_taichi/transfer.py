@@ -4,7 +4,8 @@
 small kernel per field, the first time each field is copied: about 25-30 ms each on a 2-core
 CPU with a warm cache, and a Simulation copies some 70 fields (state, walls, tables). A
 :class:`Bundle` copies a fixed group of fields through one flat f64 buffer with one kernel
-for both directions, so a group costs one kernel instantiation however many fields it holds.
+for both directions, so a group costs one kernel instantiation however many fields it holds;
+the bundles made together by :func:`bundles` (an engine's six groups) share one kernel.
 
 The copies are exact: f32, i32 and i64 values round-trip through f64 unchanged (integers up
 to 2^53).
@@ -37,12 +38,13 @@ def _layout(fld):
 
 
 @ti.func
-def _lin(I, shape: ti.template()):
-    """Row-major linear index of the grouped index I in a field of this shape."""
-    k = 0
-    for d in ti.static(range(len(shape))):
-        k = k * shape[d] + I[d]
-    return k
+def _index(k, shape: ti.template()):
+    """The grouped index of row-major linear index k in a field of this shape."""
+    I = ti.Vector(ti.static([0] * len(shape)))
+    for d in ti.static(range(len(shape) - 1, -1, -1)):
+        I[d] = k % shape[d]
+        k //= shape[d]
+    return I
 
 
 @ti.func
@@ -62,6 +64,60 @@ def _move(f: ti.template(), I: ti.template(), comp: ti.template(), buf: ti.templ
 
 
 @ti.data_oriented
+class _Copier:
+    """The one copy kernel of a set of bundles (see :func:`bundles`): bundle ``which`` to or
+    from its buffer. A kernel costs its translation and loading at every run's start-up
+    (about 10-30 ms each on a 2-core CPU with a warm cache) and its compilation with a cold
+    one, whatever it holds: so a set of bundles shares one, each field once in it, the
+    fields of one shape in one loop (one parallel task, not one per field)."""
+
+    def __init__(self):
+        self.plans = []  # per bundle: [(shape, [(field, offset, components, comps)])]
+        self.used = False  # the kernel is compiled with the bundles added before its first use
+
+    def add(self, spec, fields) -> int:
+        if self.used:
+            raise RuntimeError("a bundle added to a copy kernel already in use")
+        by_shape: dict = {}  # shape -> the fields of that shape, in order of first appearance
+        for (off, shape, ncomp, cshape, _), f in zip(spec, fields):
+            comps = list(itertools.product(*[range(c) for c in cshape]))  # () for a scalar
+            by_shape.setdefault(shape, []).append((f, off, ncomp, comps))
+        self.plans.append(list(by_shape.items()))
+        return len(self.plans) - 1
+
+    @ti.kernel
+    def copy(self, buf: ti.types.ndarray(dtype=ti.f64, ndim=1), out: ti.i32, which: ti.i32):
+        """Every field of bundle `which` into buf (out = 1) or from it (out = 0). Direction
+        and bundle are run-time arguments: one kernel for all (the other bundles' loops run
+        no iteration)."""
+        for b in ti.static(range(len(self.plans))):
+            for g in ti.static(range(len(self.plans[b]))):
+                shape, items = ti.static(self.plans[b][g])
+                if ti.static(len(shape) == 0):
+                    if which == b:
+                        for q in ti.static(range(len(items))):
+                            f, off, ncomp, comps = ti.static(items[q])
+                            for c in ti.static(range(ncomp)):
+                                _move(f, None, comps[c], buf, off + c, out)
+                else:
+                    for k in range(ti.select(which == b, ti.static(math.prod(shape)), 0)):
+                        I = _index(k, shape)
+                        for q in ti.static(range(len(items))):
+                            f, off, ncomp, comps = ti.static(items[q])
+                            for c in ti.static(range(ncomp)):
+                                _move(f, I, comps[c], buf, off + k * ncomp + c, out)
+
+
+def bundles(groups: dict, rows=()) -> dict:
+    """Bundles of several groups of fields (name -> {field name: field}) sharing one copy
+    kernel (one kernel to compile and load at start-up, not one per group); ``rows`` as in
+    :class:`Bundle`, for every group (each takes the names it holds)."""
+    rows = frozenset(rows)
+    copier = _Copier()
+    return {g: Bundle(fields, rows=rows & set(fields), _copier=copier)
+            for g, fields in groups.items()}
+
+
 class Bundle:
     """A fixed, named group of fields copied to and from NumPy in one launch each way.
 
@@ -70,9 +126,11 @@ class Bundle:
         rows: names of the fields whose first axis is a capacity of which only the first
             :attr:`live` rows are in use (pull returns those rows, push writes them and zeros
             the rest); ``live`` starts at the full first axis.
+
+    Several groups share one kernel through :func:`bundles`.
     """
 
-    def __init__(self, fields: dict, rows=()):
+    def __init__(self, fields: dict, rows=(), _copier: "_Copier | None" = None):
         self.rows = frozenset(rows)
         unknown = self.rows - set(fields)
         if unknown:
@@ -87,30 +145,16 @@ class Bundle:
             self.spec.append((off, shape, ncomp, cshape, dt))
             off += math.prod(shape) * ncomp
         self.size = max(off, 1)
-
-    @ti.kernel
-    def _copy(self, buf: ti.types.ndarray(dtype=ti.f64, ndim=1), out: ti.i32):
-        """Every field into buf (out = 1) or from it (out = 0), in one traversal. The
-        direction is a run-time argument: one kernel per bundle, not one per direction (each
-        kernel costs its translation and loading at a run's start-up)."""
-        for q in ti.static(range(len(self.fields))):
-            f = ti.static(self.fields[q])
-            off, shape, ncomp, cshape, _ = ti.static(self.spec[q])
-            comps = ti.static(list(itertools.product(*[range(c) for c in cshape])))
-            if ti.static(len(shape) == 0):
-                for c in ti.static(range(ncomp)):
-                    _move(f, None, comps[c], buf, off + c, out)
-            else:
-                for I in ti.grouped(f):
-                    base = off + _lin(I, shape) * ncomp
-                    for c in ti.static(range(ncomp)):
-                        _move(f, I, comps[c], buf, base + c, out)
+        self._copier = _copier if _copier is not None else _Copier()
+        self._which = self._copier.add(self.spec, self.fields)
 
     def _pack(self, buf):
-        self._copy(buf, 1)
+        self._copier.used = True
+        self._copier.copy(buf, 1, self._which)
 
     def _unpack(self, buf):
-        self._copy(buf, 0)
+        self._copier.used = True
+        self._copier.copy(buf, 0, self._which)
 
     def _shape(self, name, shape):
         """The shape a field is seen with: its live rows only, for a field in rows."""
