@@ -169,8 +169,13 @@ def _simulate(a, build, out, log, frames_dir):
     """Build (``build()`` returns the Simulation) and run, turning every way a run can end
     into a message and an exit code: (sim, None) when done, else (None or sim, code)."""
     from .io import RunWriteError
-    from .render import RenderError
     from .simulation import SimulationError
+
+    bad_input = (FileExistsError,)
+    if frames_dir is not None or getattr(a, "view", False):  # a run that draws pictures
+        from .render import RenderError  # a large module: imported where it can be raised
+
+        bad_input += (RenderError,)
 
     sim = None
     try:
@@ -212,7 +217,7 @@ def _simulate(a, build, out, log, frames_dir):
         _err(f"{e}; the run stopped (status 'failed'); what was written before stays "
              f"readable in {out if out is not None and out.exists() else 'the .part file'}")
         return sim, EXIT_SIM
-    except (FileExistsError, RenderError) as e:
+    except bad_input as e:
         _err(str(e))
         return sim, EXIT_INPUT
     return sim, None
