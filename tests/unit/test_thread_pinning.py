@@ -21,12 +21,21 @@ PROBE = textwrap.dedent("""
     runtime.init("cpu", threads=2)
     pinned = runtime.pin_cpu_workers()
 
-    def cpu_ns():
+    def cpu_ns():  # a thread that ends meanwhile (Taichi's version check) is left out
         out = {}
         for t in os.listdir("/proc/self/task"):
-            with open(f"/proc/self/task/{t}/schedstat") as f:
-                out[int(t)] = int(f.read().split()[0])
+            try:
+                with open(f"/proc/self/task/{t}/schedstat") as f:
+                    out[int(t)] = int(f.read().split()[0])
+            except OSError:
+                pass
         return out
+
+    def cpus_of(t):
+        try:
+            return sorted(os.sched_getaffinity(t))
+        except OSError:
+            return []
 
     @ti.kernel
     def load(out: ti.types.ndarray()):
@@ -43,7 +52,7 @@ PROBE = textwrap.dedent("""
     for _ in range(3):
         b = cpu_ns(); load(out); a = cpu_ns()
         ran |= {t for t in a if t != threading.get_native_id() and a[t] > b.get(t, a[t])}
-    bound = {t: sorted(os.sched_getaffinity(t)) for t in cpu_ns()}
+    bound = {t: cpus_of(t) for t in cpu_ns()}
     print(json.dumps(dict(pinned=pinned, ran=sorted(ran),
                           single={str(t): c for t, c in bound.items() if len(c) == 1})))
 """)
