@@ -40,8 +40,9 @@ ROOT = Path(__file__).resolve().parents[1]
 # not feel. The arithmetic moves in the last bits (fast-math contractions follow the IR),
 # so the suite's results agree with a user's run to tolerance, not bit for bit: every
 # comparison within the suite compiles both sides alike, and the README test runs its
-# commands (whose figures the README quotes) without them, all but the LAMMPS comparison
-# (see tests/test_readme.py).
+# quickstart commands (whose figures the README quotes) without them, only the commands it
+# shortens (the LAMMPS comparison, the runs on other scenes) with them (see
+# tests/test_readme.py).
 # A variable the user set is left alone; TPD_TEST_SET_ENV names those this file set (read
 # by suite_only_env() in this process, the xdist workers and any later import of this file).
 TEST_ENV = {"TI_CFG_OPTIMIZATION": "0", "TI_ADVANCED_OPTIMIZATION": "0"}

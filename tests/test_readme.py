@@ -17,11 +17,17 @@ What runs, and how:
   ``--max-steps 50`` appended unless they give ``--max-steps`` themselves. The paper bed takes
   8 minutes as written, its sweeps 20-50.
   ``python bench/vs_lammps.py`` gets ``--sizes 2000 --steps 100`` appended (the last
-  ``--sizes`` wins): as written it runs 20k and 100k beds in both codes, minutes each. Unless
-  the commands run at full length it also compiles as the rest of the suite does (conftest's
-  TEST_ENV, which the other commands drop: they run as written): it prints figures that no
-  test checks, and its kernels (the coupled heat step at a capacity of its own) were 49 s of
-  the fast test's 175 s with an empty kernel cache and Taichi's full optimisation.
+  ``--sizes`` wins): as written it runs 20k and 100k beds in both codes, minutes each.
+* Unless the commands run at full length, the commands so shortened (the benchmark, the runs
+  on other scenes than the quickstart) also compile as the rest of the suite does (conftest's
+  TEST_ENV), and share its kernels; the others (the quickstart's, whose run the figure check
+  reads, and every command that compiles nothing) drop TEST_ENV: they run as written. The
+  compile settings change a packed bed in its last bits, which a packing amplifies: the
+  quickstart's fitted diffusivity moved by 2 % under them, past the figure check's 1 %. The
+  shortened commands print figures that no test checks. With an empty kernel cache, one
+  process, back to back: the fast test 172 s with only the benchmark so compiled, 122 s
+  with the shortened runs too (25 December 2026); the benchmark's kernels alone were 49 s
+  of 175 s before.
 * In the fast set (:func:`test_readme_commands`), ``tpd sweep`` and ``tpd pack`` commands are
   only parsed (every argument valid for ``tpd``): each case starts a process of its own, about
   10 s even with the cap, and their code is tested in test_sweep.py.
@@ -147,9 +153,10 @@ def _workspace(tmp: Path) -> tuple[Path, dict]:
 
 
 def _suite_compiled(cmd: str, env: dict, full_length: bool) -> dict:
-    """The environment a command runs in: the benchmark's, unless at full length, with the
+    """The environment a command runs in: that of a command the test shortens (the
+    benchmark, a run on a scene other than the quickstart), unless at full length, with the
     suite's compile settings put back (see the module docstring)."""
-    if full_length or not is_bench(_words(cmd)):
+    if full_length or prepared(cmd) == cmd:
         return env
     return dict(env, **{k: os.environ[k] for k in suite_only_env() if k in os.environ})
 
@@ -228,12 +235,18 @@ def test_commands_and_the_cap_rule():
     assert prepared("tpd info outputs/paper_bed/run.h5") == "tpd info outputs/paper_bed/run.h5"
     assert prepared("python bench/vs_lammps.py --dim 3 --sizes 20000 100000") == \
         "python bench/vs_lammps.py --dim 3 --sizes 20000 100000 --sizes 2000 --steps 100"
-    # the suite's compile settings come back for the benchmark only, not at full length
+    # the suite's compile settings come back for the shortened commands only (the benchmark,
+    # runs on other scenes than the quickstart, whose figures the test checks), not at full
+    # length
     env = {"PATH": "/bin"}
     suite = {k: os.environ[k] for k in suite_only_env() if k in os.environ}
     assert _suite_compiled("python bench/vs_lammps.py --dim 3", env, False) == dict(env, **suite)
     assert _suite_compiled("python bench/vs_lammps.py --dim 3", env, True) == env
-    assert _suite_compiled("tpd run scenes/paper_bed.toml --force", env, False) == env
+    assert _suite_compiled("tpd run scenes/paper_bed.toml --force", env, False) == \
+        dict(env, **suite)
+    assert _suite_compiled("tpd run scenes/paper_bed.toml --force", env, True) == env
+    assert _suite_compiled("tpd run --force", env, False) == env
+    assert _suite_compiled("tpd run scenes/quickstart.toml -o x --force", env, False) == env
 
 
 def test_runnable_blocks_have_no_placeholders():
