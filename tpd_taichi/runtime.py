@@ -228,8 +228,11 @@ def pin_cpu_workers() -> list[int]:
     processes with fewer threads than CPUs, a sweep's workers, are left to the scheduler
     rather than all bound to the same first CPUs), ``TPD_PIN_THREADS`` is not ``0``, Linux's
     ``/proc/self/task`` is there, and the workers can be told apart: they are the threads
-    whose CPU time (schedstat) grows while a short parallel loop runs. The calling thread
-    (which runs serial kernels) is never bound; a bind that fails part way is undone.
+    whose CPU time (schedstat) grows while a short parallel loop runs, Python's own threads
+    left out (Taichi's version check runs one at import, at every start on a machine without
+    network: it was taken for a worker, and the pinning skipped, in one test run of 25
+    December 2026). The calling thread (which runs serial kernels) is never bound; a bind
+    that fails part way is undone.
     """
     import os
     import threading
@@ -262,13 +265,15 @@ def pin_cpu_workers() -> list[int]:
 
     kernel, out = _spin_kernel(), np.zeros(1)
     kernel(2 * nthreads, 1, out)  # compiled (or loaded) and the workers started
-    me = threading.get_native_id()
     workers: set = set()
     for _ in range(4):  # a few launches, should a worker's time not register in one
         before = cpu_ns()
         kernel(8 * nthreads, 20000, out)  # 8 chunks of about 0.2 ms per worker
         after = cpu_ns()
-        workers |= {t for t in after if t != me and after[t] > before.get(t, after[t])}
+        # Taichi's workers are not Python threads: a Python thread that ran meanwhile (this
+        # one, Taichi's version check at import, a user's) is none of them
+        python = {t.native_id for t in threading.enumerate()} | {threading.get_native_id()}
+        workers |= {t for t in after if t not in python and after[t] > before.get(t, after[t])}
         if len(workers) >= nthreads:
             break
     if len(workers) != nthreads:  # other threads ran too, or a worker never did: leave it

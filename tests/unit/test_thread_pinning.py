@@ -1,7 +1,8 @@
 """Taichi's CPU worker threads are bound one per CPU (runtime.pin_cpu_workers), and only they:
 in a process allowed two CPUs with two worker threads, the threads that run a parallel loop
-afterwards are exactly the pinned ones, each on a CPU of its own, and TPD_PIN_THREADS=0
-leaves every thread free."""
+afterwards are exactly the pinned ones, each on a CPU of its own, also with a Python thread
+busy meanwhile (Taichi's version check is one), and TPD_PIN_THREADS=0 leaves every thread
+free."""
 
 import os
 import subprocess
@@ -19,6 +20,11 @@ PROBE = textwrap.dedent("""
     import taichi as ti
     from tpd_taichi import runtime
     runtime.init("cpu", threads=2)
+    if os.environ.get("PROBE_BUSY_THREAD") == "1":  # a Python thread burning CPU meanwhile
+        def busy():
+            while True:
+                sum(range(1000))
+        threading.Thread(target=busy, daemon=True).start()
     pinned = runtime.pin_cpu_workers()
 
     def cpu_ns():  # a thread that ends meanwhile (Taichi's version check) is left out
@@ -80,6 +86,18 @@ def test_the_workers_that_run_kernels_are_pinned_one_per_cpu(tmp_path):
     assert len(single) == 2 and sorted(c[0] for c in single.values()) == CPUS[:2]
     assert set(d["ran"]) <= set(single), "a thread that ran the loop was not pinned"
     assert d["ran"], "no worker thread ran the parallel loop"
+
+
+@pytest.mark.skipif(len(CPUS) < 2 or not os.path.exists("/proc/self/task"),
+                    reason="needs 2 CPUs and Linux's /proc")
+def test_a_busy_python_thread_is_not_taken_for_a_worker(tmp_path):
+    """A Python thread that runs while the workers are told apart (Taichi's version-check
+    thread, at every start on a machine without network) is not a Taichi worker: the
+    pinning still binds the two workers, and only them."""
+    d = probe(tmp_path, {"TPD_PIN_THREADS": "1", "PROBE_BUSY_THREAD": "1"})
+    assert d["pinned"] == CPUS[:2]
+    single = {int(t): c for t, c in d["single"].items()}
+    assert len(single) == 2 and sorted(c[0] for c in single.values()) == CPUS[:2]
 
 
 @pytest.mark.skipif(len(CPUS) < 2 or not os.path.exists("/proc/self/task"),
