@@ -314,7 +314,7 @@ class Engine:
         self.spin_damping = ti.field(ti.f64, ())
         # bit w: particle i touched wall w at its last evaluation, so its wall spring may be
         # nonzero (see _walls); all bits set where unknown (history pushed: a state restored,
-        # a reused engine loaded)
+        # a reused engine loaded), cleared with the springs (reset_history)
         self.wall_mask = ti.field(ti.i32, hist[0])
         groups = dict(
             motion=dict(x=self.x, v=self.v, f=self.f, omega=self.omega, tau=self.tau),
@@ -338,8 +338,10 @@ class Engine:
                        fail_step=self.fail_step, nl_overflow=self.nl.overflow,
                        nl_overflow_need=self.nl.overflow_need, fire=self.fire),
             masks=dict(wall_mask=self.wall_mask))  # see _walls
-        # host copies go through a few bundles (one kernel per bundle, both ways, instead of
-        # one per field: see tpd_taichi.transfer); per-particle fields have n live rows
+        if self.friction:  # cleared whole, with no read-back (reset_history)
+            groups["springs"] = dict(nl_xi=self.nl.xi, xi_w=self.xi_w, wall_mask=self.wall_mask)
+        # host copies go through these bundles, all with one kernel (both ways, instead of a
+        # kernel per field: see tpd_taichi.transfer); per-particle fields have n live rows
         self.io = bundles(groups, rows=PER_PARTICLE)
         self.fdt = np.float32 if real == ti.f32 else np.float64  # x, v, f storage
         self._network = None  # the FrozenNetwork of the last freeze, reused by the next
@@ -1133,10 +1135,9 @@ class Engine:
     def reset_history(self):
         """Forget all tangential springs (after positions were overwritten); none of the wall
         springs is then nonzero (wall_mask clear). Through the copy kernel (no kernel of its
-        own to load at start-up)."""
+        own to load at start-up), one launch."""
         if self.friction:
-            self.io["history"].push(dict(nl_xi=0, xi_w=0))
-            self.push("masks", dict(wall_mask=0))
+            self.push("springs", dict(nl_xi=0, xi_w=0, wall_mask=0))
 
     # ------------------------------------------------------------------ frozen network
     @ti.kernel
@@ -1368,7 +1369,9 @@ class Engine:
         piston_boost, wall_T, wall_on, wall_q, wall_energy, step_no, damping), history (the
         Verlet list: nl_nbr, nl_count, nl_x_ref, nl_rebuild, nl_builds, and with friction
         nl_xi, xi_w), setup (r, m, inv_m, inv_I, inv_C, mat and the pair / wall tables), flags
-        (the failure record, the neighbour-list overflow, the FIRE minimiser's state)."""
+        (the failure record, the neighbour-list overflow, the FIRE minimiser's state), masks
+        (wall_mask, see _walls) and with friction springs (nl_xi, xi_w, wall_mask: what
+        :meth:`reset_history` clears)."""
         return self.io[group].pull()
 
     def push(self, group: str, arrays: dict) -> None:

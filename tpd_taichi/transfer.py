@@ -5,7 +5,8 @@ small kernel per field, the first time each field is copied: about 25-30 ms each
 CPU with a warm cache, and a Simulation copies some 70 fields (state, walls, tables). A
 :class:`Bundle` copies a fixed group of fields through one flat f64 buffer with one kernel
 for both directions, so a group costs one kernel instantiation however many fields it holds;
-the bundles made together by :func:`bundles` (an engine's six groups) share one kernel.
+the bundles made together by :func:`bundles` (an engine's groups) share one kernel, and each
+copy is one parallel loop.
 
 The copies are exact: f32, i32 and i64 values round-trip through f64 unchanged (integers up
 to 2^53).
@@ -68,8 +69,11 @@ class _Copier:
     """The one copy kernel of a set of bundles (see :func:`bundles`): bundle ``which`` to or
     from its buffer. A kernel costs its translation and loading at every run's start-up
     (about 10-30 ms each on a 2-core CPU with a warm cache) and its compilation with a cold
-    one, whatever it holds: so a set of bundles shares one, each field once in it, the
-    fields of one shape in one loop (one parallel task, not one per field)."""
+    one, whatever it holds; so a set of bundles shares one, each field once in it. And each
+    launch runs one parallel loop over the elements of its bundle's largest field, whatever
+    the bundle holds: on the CPU every parallel loop of a launch wakes Taichi's thread pool
+    (about 0.1 ms on a 2-core VM, even for a loop of no iteration), which a loop per field,
+    or per bundle and shape, paid for every field or bundle at every copy."""
 
     def __init__(self):
         self.plans = []  # per bundle: [(shape, [(field, offset, components, comps)])]
@@ -86,26 +90,28 @@ class _Copier:
         return len(self.plans) - 1
 
     @ti.kernel
-    def copy(self, buf: ti.types.ndarray(dtype=ti.f64, ndim=1), out: ti.i32, which: ti.i32):
-        """Every field of bundle `which` into buf (out = 1) or from it (out = 0). Direction
-        and bundle are run-time arguments: one kernel for all (the other bundles' loops run
-        no iteration)."""
-        for b in ti.static(range(len(self.plans))):
-            for g in ti.static(range(len(self.plans[b]))):
-                shape, items = ti.static(self.plans[b][g])
-                if ti.static(len(shape) == 0):
-                    if which == b:
-                        for q in ti.static(range(len(items))):
-                            f, off, ncomp, comps = ti.static(items[q])
-                            for c in ti.static(range(ncomp)):
-                                _move(f, None, comps[c], buf, off + c, out)
-                else:
-                    for k in range(ti.select(which == b, ti.static(math.prod(shape)), 0)):
-                        I = _index(k, shape)
-                        for q in ti.static(range(len(items))):
-                            f, off, ncomp, comps = ti.static(items[q])
-                            for c in ti.static(range(ncomp)):
-                                _move(f, I, comps[c], buf, off + k * ncomp + c, out)
+    def copy(self, buf: ti.types.ndarray(dtype=ti.f64, ndim=1), out: ti.i32, which: ti.i32,
+             span: ti.i32):
+        """Every field of bundle `which` into buf (out = 1) or from it (out = 0); span: the
+        element count of its largest field (1 for 0-D fields only). Direction and bundle are
+        run-time arguments: one kernel for all, one parallel loop per launch."""
+        for k in range(span):
+            for b in ti.static(range(len(self.plans))):
+                if which == b:
+                    for g in ti.static(range(len(self.plans[b]))):
+                        shape, items = ti.static(self.plans[b][g])
+                        if ti.static(len(shape) == 0):
+                            if k == 0:
+                                for q in ti.static(range(len(items))):
+                                    f, off, ncomp, comps = ti.static(items[q])
+                                    for c in ti.static(range(ncomp)):
+                                        _move(f, None, comps[c], buf, off + c, out)
+                        elif k < ti.static(math.prod(shape)):
+                            I = _index(k, shape)
+                            for q in ti.static(range(len(items))):
+                                f, off, ncomp, comps = ti.static(items[q])
+                                for c in ti.static(range(ncomp)):
+                                    _move(f, I, comps[c], buf, off + k * ncomp + c, out)
 
 
 def bundles(groups: dict, rows=()) -> dict:
@@ -147,14 +153,15 @@ class Bundle:
         self.size = max(off, 1)
         self._copier = _copier if _copier is not None else _Copier()
         self._which = self._copier.add(self.spec, self.fields)
+        self._span = max([math.prod(sp[1]) for sp in self.spec] + [1])  # the copy loop's length
 
     def _pack(self, buf):
         self._copier.used = True
-        self._copier.copy(buf, 1, self._which)
+        self._copier.copy(buf, 1, self._which, self._span)
 
     def _unpack(self, buf):
         self._copier.used = True
-        self._copier.copy(buf, 0, self._which)
+        self._copier.copy(buf, 0, self._which, self._span)
 
     def _shape(self, name, shape):
         """The shape a field is seen with: its live rows only, for a field in rows."""

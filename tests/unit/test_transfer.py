@@ -78,3 +78,14 @@ def test_bundles_sharing_one_kernel_copy_each_group_alone():
     bs["a"].push(dict(x=np.ones((2, 2))))
     assert np.array_equal(a["x"].to_numpy(), np.vstack([np.ones((2, 2)), np.zeros((3, 2))]))
     assert np.array_equal(bs["b"].pull()["y"], wb["y"])  # the other group's rows untouched
+
+
+def test_a_bundle_cannot_join_a_copy_kernel_in_use():
+    """The shared kernel compiles the bundles it held at its first copy: a later one is
+    refused, not silently left out of it."""
+    import pytest
+
+    first = bundles(dict(a=dict(x=ti.field(ti.f64, shape=3))))["a"]
+    first.push(dict(x=np.arange(3.0)))
+    with pytest.raises(RuntimeError, match="in use"):
+        Bundle(dict(y=ti.field(ti.f64, shape=3)), _copier=first._copier)
