@@ -265,15 +265,19 @@ def pin_cpu_workers() -> list[int]:
 
     kernel, out = _spin_kernel(), np.zeros(1)
     kernel(2 * nthreads, 1, out)  # compiled (or loaded) and the workers started
+    # Taichi's workers are not Python threads: a Python thread that runs meanwhile (this
+    # one, Taichi's version check at import, a user's) is none of them; those seen before or
+    # after any launch are left out (one may end in between)
+    python = {threading.get_native_id()}
     workers: set = set()
     for _ in range(4):  # a few launches, should a worker's time not register in one
+        python |= {t.native_id for t in threading.enumerate()}
         before = cpu_ns()
         kernel(8 * nthreads, 20000, out)  # 8 chunks of about 0.2 ms per worker
         after = cpu_ns()
-        # Taichi's workers are not Python threads: a Python thread that ran meanwhile (this
-        # one, Taichi's version check at import, a user's) is none of them
-        python = {t.native_id for t in threading.enumerate()} | {threading.get_native_id()}
-        workers |= {t for t in after if t not in python and after[t] > before.get(t, after[t])}
+        python |= {t.native_id for t in threading.enumerate()}
+        workers |= {t for t in after if after[t] > before.get(t, after[t])}
+        workers -= python
         if len(workers) >= nthreads:
             break
     if len(workers) != nthreads:  # other threads ran too, or a worker never did: leave it

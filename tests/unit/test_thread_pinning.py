@@ -57,7 +57,8 @@ PROBE = textwrap.dedent("""
     ran = set()
     for _ in range(3):
         b = cpu_ns(); load(out); a = cpu_ns()
-        ran |= {t for t in a if t != threading.get_native_id() and a[t] > b.get(t, a[t])}
+        python = {t.native_id for t in threading.enumerate()}  # not Taichi's workers
+        ran |= {t for t in a if t not in python and a[t] > b.get(t, a[t])}
     bound = {t: cpus_of(t) for t in cpu_ns()}
     print(json.dumps(dict(pinned=pinned, ran=sorted(ran),
                           single={str(t): c for t, c in bound.items() if len(c) == 1})))
