@@ -158,11 +158,16 @@ def test_interleaved_fields_step_like_a_field_each_bit_for_bit(dim):
     assert same == [True, False]
     x = sims[0].particles()["x"] * (1.0 - 3e-3)
     v = np.random.default_rng(7).normal(0.0, 0.05, x.shape)
+    T0 = np.linspace(300.0, 360.0, sims[0].n)
     for sim in sims:
-        sim.set_state(x=x, v=v, T=np.linspace(300.0, 360.0, sim.n))
+        sim.set_state(x=x, v=v, T=T0)
+    # the pair loop has work: most particles touch at the start (the 3-D bed flies apart
+    # within the 200 steps, 9 contacts of 64 spheres left at the end)
+    assert len(sims[0].contacts()["i"]) > sims[0].n // 2
+    for sim in sims:
         sim.step(200, heat=True)
     a, b = (s.particles() for s in sims)
-    assert np.ptp(a["T"]) > 0 and len(sims[0].contacts()["i"]) > sims[0].n // 2
+    assert np.abs(a["T"] - T0).max() > 1e-9  # heat flowed (1e-6 to 1e-5 K; round-off 6e-14)
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
