@@ -1366,9 +1366,9 @@ class Engine:
         """Copies of a group of fields as NumPy arrays, by name, in one launch. Groups:
         motion (x, v, f, omega, tau), heat (T, Q), walls (wall_pos, v_top, piston_on,
         piston_target, piston_vmax, wall_force, piston_fe, piston_fdsum,
-        piston_boost, wall_T, wall_on, wall_q, wall_energy, step_no, damping), history (the
-        Verlet list: nl_nbr, nl_count, nl_x_ref, nl_rebuild, nl_builds, and with friction
-        nl_xi, xi_w), setup (r, m, inv_m, inv_I, inv_C, mat and the pair / wall tables), flags
+        piston_boost, wall_T, wall_on, wall_q, wall_energy, step_no, damping, spin_damping),
+        history (the Verlet list: nl_nbr, nl_count, nl_x_ref, nl_rebuild, nl_builds, and with
+        friction nl_xi, xi_w), setup (r, m, inv_m, inv_I, inv_C, mat and the pair / wall tables), flags
         (the failure record, the neighbour-list overflow, the FIRE minimiser's state), masks
         (wall_mask, see _walls) and with friction springs (nl_xi, xi_w, wall_mask: what
         :meth:`reset_history` clears)."""
@@ -1377,8 +1377,9 @@ class Engine:
     def push(self, group: str, arrays: dict) -> None:
         """Overwrite some or all fields of a group (see :meth:`pull`) from arrays by name."""
         self.io[group].push(arrays)
-        if group == "history" and self.friction:  # wall springs restored: any may be nonzero
-            self._unknown_wall_springs()
+        if self.friction and (group == "history" or
+                              (group == "springs" and "wall_mask" not in arrays)):
+            self._unknown_wall_springs()  # wall springs written: any may be nonzero
 
     def _unknown_wall_springs(self):
         self.push("masks", dict(wall_mask=-1))

@@ -69,7 +69,8 @@ class _Copier:
     """The one copy kernel of a set of bundles (see :func:`bundles`): bundle ``which`` to or
     from its buffer. A kernel costs its translation and loading at every run's start-up
     (about 10-30 ms each on a 2-core CPU with a warm cache) and its compilation with a cold
-    one, whatever it holds; so a set of bundles shares one, each field once in it. And each
+    one, whatever it holds; so a set of bundles shares one, each field once per bundle that
+    holds it. And each
     launch runs one parallel loop over the elements of its bundle's largest field, whatever
     the bundle holds: on the CPU every parallel loop of a launch wakes Taichi's thread pool
     (about 0.1 ms on a 2-core VM, even for a loop of no iteration), which a loop per field,
@@ -151,6 +152,10 @@ class Bundle:
             self.spec.append((off, shape, ncomp, cshape, dt))
             off += math.prod(shape) * ncomp
         self.size = max(off, 1)
+        if self.size > 2**31 - 1:  # the kernel's buffer offsets are i32
+            raise ValueError(f"{self.size} values in one copy of the fields {self.names}: more "
+                             f"than the 2^31 - 1 a copy kernel can index (fewer particles or a "
+                             f"smaller neighbors.capacity)")
         self._copier = _copier if _copier is not None else _Copier()
         self._which = self._copier.add(self.spec, self.fields)
         self._span = max([math.prod(sp[1]) for sp in self.spec] + [1])  # the copy loop's length

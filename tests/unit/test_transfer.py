@@ -7,8 +7,8 @@ from tpd_taichi.transfer import Bundle, bundles
 
 
 def test_bundle_round_trips_every_kind_of_field_exactly():
-    """f64 vectors, f32 and i32 scalars, i64 and f64 0-D fields and a matrix field (some of
-    one shape, which share a loop of the kernel): pushed values come back bit for bit (f32
+    """f64 vectors, f32 and i32 scalars, i64 and f64 0-D fields and a matrix field, of several
+    shapes (some alike) in the kernel's one loop: pushed values come back bit for bit (f32
     and integers up to 2^53 through the f64 buffer); a partial push leaves the fields it does
     not name as they were."""
     rng = np.random.default_rng(0)
