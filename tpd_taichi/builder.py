@@ -146,7 +146,10 @@ def estimate_memory(scene: Scene, n: int, width: float, height: float, r_max: fl
     * ``network``: the frozen contact network (CSR, at most N x capacity i32 + f64);
     * ``contacts``: the contact listing buffers (N capacity / 2 rows of 2 i32 + 5 f64) and
       one frame's host copy of the contacts (PAIRS_PER_PARTICLE N rows of 7 values);
-    * ``cells``: the cell grid (two i32 per cell of edge 2 r_max + skin over the box).
+    * ``cells``: the cell grid (two i32 per cell of edge 2 r_max + skin over the box);
+    * ``copies``: the host buffer of the engine's largest group of fields copied at once, its
+      Verlet history (nbr, count, reference positions and with friction the springs, per
+      particle row; f64), ``copy_values`` long (its copy kernel indexes it with 32 bits).
 
     Frames and the time series go to the run file as they are made (see
     :func:`estimate_disk`). Taichi's own runtime (a few hundred MB) is not included.
@@ -160,6 +163,11 @@ def estimate_memory(scene: Scene, n: int, width: float, height: float, r_max: fl
         ncy = max(1.0, float(np.floor(np.float64(height) / cell)))
         if depth is not None:  # 3-D: the cells also stack along y, and springs are vectors
             ncy *= max(1.0, float(np.floor(np.float64(depth) / cell)))
+    dim = 2 if depth is None else 3
+    rows = 2.0 * n + 16 if n <= 65536 else n + 16400  # the engine's capacity bucket, at most
+    comp = 1 if dim == 2 else 3  # components of a tangential spring
+    hist = cap + 1 + dim + ((cap + 2 * dim) * comp if fric else 0)  # values per particle row
+    copy_values = rows * hist + 2
     if depth is not None and fric:
         cap = cap * 3
     parts = {
@@ -168,8 +176,10 @@ def estimate_memory(scene: Scene, n: int, width: float, height: float, r_max: fl
         "network": n * cap * (4 + 8),
         "contacts": n * (cap / 2.0) * (2 * 4 + 5 * 8) + n * PAIRS_PER_PARTICLE * 7 * 8,
         "cells": 2 * 4 * ncx * ncy,
+        "copies": 8 * copy_values,
     }
-    return dict(parts, total=sum(parts.values()), slots=n * cap, n_cells=ncx * ncy)
+    return dict(parts, total=sum(parts.values()), slots=n * cap, n_cells=ncx * ncy,
+                copy_values=copy_values)
 
 
 def memory_limit() -> tuple[float, str]:
@@ -221,7 +231,7 @@ def check_memory(scene: Scene, n: int, width: float, height: float, r_max: float
     cap = scene.neighbors["capacity"]
     limit, origin = memory_limit()
     if est["total"] > limit:
-        names = ("particles", "neighbors", "network", "contacts", "cells")
+        names = ("particles", "neighbors", "network", "contacts", "cells", "copies")
         # the key to change: the box if the rest fits, the capacity if the default fits
         default_cap = NEIGHBOR_KEYS["capacity"].default
         if est["total"] - est["cells"] <= limit:
@@ -243,6 +253,11 @@ def check_memory(scene: Scene, n: int, width: float, height: float, r_max: float
                         f"{est['slots']:.3g} neighbour slots; expected at most 2^31 - 1 "
                         "(Taichi's 32-bit field indices): fewer particles or a smaller "
                         "neighbors.capacity")
+    if est["slots"] <= TAICHI_MAX_ELEMENTS and est["copy_values"] > TAICHI_MAX_ELEMENTS:
+        problems.append(f"{src}: {key}: {n:.6g} particles with neighbors.capacity {cap} hold "
+                        f"{est['copy_values']:.3g} values of contact history, which the engine "
+                        "copies in one buffer; expected at most 2^31 - 1 (its copy kernel's "
+                        "32-bit indices): fewer particles or a smaller neighbors.capacity")
     if est["n_cells"] > TAICHI_MAX_ELEMENTS:
         problems.append(f"{src}: box.width: the box {width:.4g} x {height:.4g} m holds "
                         f"{est['n_cells']:.3g} neighbour cells of edge 2 r_max + skin; expected at "

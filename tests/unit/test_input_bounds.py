@@ -101,6 +101,17 @@ def test_large_capacity_on_a_large_bed_names_the_capacity():
     _one(_problems(build_bed, sc), "neighbors.capacity", "2e+06 particles", "estimated")
 
 
+def test_contact_history_past_the_copy_kernels_indices_is_refused(monkeypatch):
+    """2e6 particles x capacity 1000 neighbour slots fit Taichi's 32-bit field indices, but
+    their contact history (slots and springs, about 2 x 1000 values a particle) does not
+    fit the engine's copy buffer: refused before anything is built, naming the key."""
+    monkeypatch.setenv("TPD_MEMORY_LIMIT", str(10 ** 15))   # the memory is not the question
+    sc = Scene.from_dict(make_scene({"neighbors.capacity": 1000, "particles.generate.nx": 2000,
+                                     "particles.generate.ny": 1000}))
+    _one(_problems(build_bed, sc), "particles.generate.nx", "2e+06 particles",
+         "contact history", "2^31 - 1", "neighbors.capacity")
+
+
 def test_frames_and_series_every_bounded():
     d = make_scene()
     d["stages"][1]["frames"] = 1_000_000_000
