@@ -163,8 +163,10 @@ def estimate_memory(scene: Scene, n: int, width: float, height: float, r_max: fl
         ncy = max(1.0, float(np.floor(np.float64(height) / cell)))
         if depth is not None:  # 3-D: the cells also stack along y, and springs are vectors
             ncy *= max(1.0, float(np.floor(np.float64(depth) / cell)))
+    from .engine import bucket
+
     dim = 2 if depth is None else 3
-    rows = 2.0 * n + 16 if n <= 65536 else n + 16400  # the engine's capacity bucket, at most
+    rows = float(bucket(int(n))) if math.isfinite(n) else n  # the engine's rows
     comp = 1 if dim == 2 else 3  # components of a tangential spring
     hist = cap + 1 + dim + ((cap + 2 * dim) * comp if fric else 0)  # values per particle row
     copy_values = rows * hist + 2

@@ -1368,8 +1368,9 @@ class Engine:
         piston_target, piston_vmax, wall_force, piston_fe, piston_fdsum,
         piston_boost, wall_T, wall_on, wall_q, wall_energy, step_no, damping, spin_damping),
         history (the Verlet list: nl_nbr, nl_count, nl_x_ref, nl_rebuild, nl_builds, and with
-        friction nl_xi, xi_w), setup (r, m, inv_m, inv_I, inv_C, mat and the pair / wall tables), flags
-        (the failure record, the neighbour-list overflow, the FIRE minimiser's state), masks
+        friction nl_xi, xi_w), setup (r, m, inv_m, inv_I, inv_C, mat and the pair / wall
+        tables), flags (the failure record, the neighbour-list overflow, the FIRE minimiser's
+        state), masks
         (wall_mask, see _walls) and with friction springs (nl_xi, xi_w, wall_mask: what
         :meth:`reset_history` clears)."""
         return self.io[group].pull()

@@ -266,9 +266,10 @@ def pin_cpu_workers() -> list[int]:
     kernel, out = _spin_kernel(), np.zeros(1)
     kernel(2 * nthreads, 1, out)  # compiled (or loaded) and the workers started
     # Taichi's workers are not Python threads: a Python thread that runs meanwhile (this
-    # one, Taichi's version check at import, a user's) is none of them; those seen before or
-    # after any launch are left out (one may end in between)
-    python = {threading.get_native_id()}
+    # one, Taichi's version check at import, a user's; threading.enumerate() lists them all)
+    # is none of them; those seen before or after any launch are left out (one may end in
+    # between)
+    python: set = set()
     workers: set = set()
     for _ in range(4):  # a few launches, should a worker's time not register in one
         python |= {t.native_id for t in threading.enumerate()}

@@ -70,11 +70,11 @@ class _Copier:
     from its buffer. A kernel costs its translation and loading at every run's start-up
     (about 10-30 ms each on a 2-core CPU with a warm cache) and its compilation with a cold
     one, whatever it holds; so a set of bundles shares one, each field once per bundle that
-    holds it. And each
-    launch runs one parallel loop over the elements of its bundle's largest field, whatever
-    the bundle holds: on the CPU every parallel loop of a launch wakes Taichi's thread pool
-    (about 0.1 ms on a 2-core VM, even for a loop of no iteration), which a loop per field,
-    or per bundle and shape, paid for every field or bundle at every copy."""
+    holds it. And each launch runs one parallel loop over the elements of its bundle's
+    largest field, whatever the bundle holds: on the CPU every parallel loop of a launch
+    wakes Taichi's thread pool (about 0.1 ms on a 2-core VM, even for a loop of no
+    iteration), which a loop per field, or per bundle and shape, paid for every field or
+    bundle at every copy."""
 
     def __init__(self):
         self.plans = []  # per bundle: [(shape, [(field, offset, components, comps)])]
@@ -160,13 +160,16 @@ class Bundle:
         self._which = self._copier.add(self.spec, self.fields)
         self._span = max([math.prod(sp[1]) for sp in self.spec] + [1])  # the copy loop's length
 
-    def _pack(self, buf):
+    def _copy(self, buf, out: int):
+        """Every field into buf (out = 1) or from it (out = 0)."""
         self._copier.used = True
-        self._copier.copy(buf, 1, self._which, self._span)
+        self._copier.copy(buf, out, self._which, self._span)
+
+    def _pack(self, buf):
+        self._copy(buf, 1)
 
     def _unpack(self, buf):
-        self._copier.used = True
-        self._copier.copy(buf, 0, self._which, self._span)
+        self._copy(buf, 0)
 
     def _shape(self, name, shape):
         """The shape a field is seen with: its live rows only, for a field in rows."""
