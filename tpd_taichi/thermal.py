@@ -430,7 +430,10 @@ class FrozenNetwork:
             self._cg_iteration(theta)
             k += 1
         self._cg_finish(dt, theta)
-        return k
+        out = k  # the iterations, or -1 - k when CG stopped at maxit unconverged (one launch
+        if self.sc[0] > tol2 * self.sc[1]:  # returns both: no host read of sc after it)
+            out = -1 - k
+        return out
 
     @ti.kernel
     def _cg_setup_k(self, dt: ti.f64, theta: ti.f64) -> ti.f64:
@@ -456,7 +459,7 @@ class FrozenNetwork:
         tol2 = tol * tol
         if not self.parallel:
             k = int(self._theta_serial(dt, theta, tol2, maxit))
-            return k, self.sc[0] <= tol2 * self.sc[1]
+            return (k, True) if k >= 0 else (-1 - k, False)
         rz = rz0 = self._cg_setup_k(dt, theta)
         k = 0
         while k < maxit and rz > tol2 * rz0:
@@ -514,15 +517,18 @@ def reference_solution(net: dict, heat_capacity, T0, wall_active, wall_T, times)
     return np.array(out)
 
 
+DENSE_MODES_MAX = 1000  # slowest_mode_time: beds up to this size by dense NumPy, no SciPy
+
+
 def slowest_mode_time(net: dict, heat_capacity, wall_active) -> float:
     """1/lambda_min (s) of A v = lambda C v over the particles connected to an active wall:
     the decay time of the slowest thermal mode (inf when no active wall touches the bed).
     Particles without a path to a wall (rattlers) never change temperature and are left out.
-    Sparse shift-invert Lanczos, so it works for 20k beds."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-    from scipy.sparse.linalg import LinearOperator, eigsh, splu
 
+    Beds of up to DENSE_MODES_MAX particles: dense symmetric eigenvalues in NumPy (at 1000
+    about 0.06 s on a 2-core machine, less than importing SciPy's sparse modules, 0.2-0.25 s,
+    which a short run would otherwise pay for this diagnostic alone); larger ones: sparse
+    shift-invert Lanczos (SciPy), so that it works for 20k beds."""
     off, j, H, wH = net["offsets"], net["j"], net["H"], net["wall_H"]
     n = len(off) - 1
     act = np.asarray(wall_active, bool)
@@ -530,24 +536,57 @@ def slowest_mode_time(net: dict, heat_capacity, wall_active) -> float:
     if n == 0 or wsum.sum() <= 0:
         return math.inf
     rows = np.repeat(np.arange(n), np.diff(off))
+    if n <= DENSE_MODES_MAX:
+        lam = _slowest_rate_dense(n, rows, j, H, wsum, heat_capacity)
+    else:
+        lam = _slowest_rate_sparse(n, rows, j, H, wsum, heat_capacity)
+    return 1.0 / lam if lam > 0 else math.inf
+
+
+def _slowest_rate_dense(n, rows, j, H, wsum, heat_capacity) -> float:
+    """lambda_min of :func:`slowest_mode_time` by NumPy alone: the particles reached from an
+    active wall through stored contacts (either direction, as an undirected graph), then
+    every eigenvalue of the symmetric C^-1/2 A C^-1/2 on them."""
+    L = np.zeros((n, n))
+    np.add.at(L, (rows, j), H)
+    adj = np.zeros((n, n), bool)
+    adj[rows, j] = True
+    adj |= adj.T
+    keep = wsum > 0
+    front = keep.copy()
+    while front.any():  # breadth-first: one layer of neighbours per pass
+        front = adj[front].any(axis=0) & ~keep
+        keep |= front
+    A = np.diag(L.sum(axis=1) + wsum) - L
+    A = A[np.ix_(keep, keep)]
+    ci = 1.0 / np.sqrt(np.asarray(heat_capacity, float)[keep])
+    return float(np.linalg.eigvalsh(ci[:, None] * A * ci[None, :]).min())
+
+
+def _slowest_rate_sparse(n, rows, j, H, wsum, heat_capacity) -> float:
+    """lambda_min of :func:`slowest_mode_time` for large beds: connected components and
+    shift-invert Lanczos at 0 (SciPy)."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+    from scipy.sparse.linalg import LinearOperator, eigsh, splu
+
     L = sp.csr_matrix((H, (rows, j)), shape=(n, n))
     _, comp = connected_components(L, directed=False)
     keep = np.isin(comp, np.unique(comp[wsum > 0]))
     diag = np.asarray(L.sum(axis=1)).ravel() + wsum
     A = (sp.diags(diag) - L)[keep][:, keep]
     ci = 1.0 / np.sqrt(np.asarray(heat_capacity, float)[keep])
-    M = sp.diags(ci) @ A @ sp.diags(ci)  # symmetric C^-1/2 A C^-1/2, definite on `keep`
-    if M.shape[0] < 200:
-        lam = float(np.linalg.eigvalsh(M.toarray()).min())
-    else:  # shift-invert at 0 with an SPD-friendly factorisation (minimum degree on A + A^T,
-        # no pivoting: half the fill of eigsh's own COLAMD LU, about 0.1 s less at 20k)
-        M = M.tocsc()
-        lu = splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                  options=dict(SymmetricMode=True))
-        op = LinearOperator(M.shape, matvec=lu.solve, dtype=float)
-        lam = float(eigsh(M, k=1, sigma=0.0, which="LM", OPinv=op,
-                          return_eigenvectors=False)[0])
-    return 1.0 / lam if lam > 0 else math.inf
+    # symmetric C^-1/2 A C^-1/2, definite on `keep`; shift-invert at 0 with an SPD-friendly
+    # factorisation (minimum degree on A + A^T, no pivoting: half the fill of eigsh's own
+    # COLAMD LU, about 0.1 s less at 20k)
+    M = (sp.diags(ci) @ A @ sp.diags(ci)).tocsc()
+    if M.shape[0] < 200:  # few connected to a wall: Lanczos needs more than k + 1 rows
+        return float(np.linalg.eigvalsh(M.toarray()).min())
+    lu = splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+              options=dict(SymmetricMode=True))
+    op = LinearOperator(M.shape, matvec=lu.solve, dtype=float)
+    return float(eigsh(M, k=1, sigma=0.0, which="LM", OPinv=op,
+                       return_eigenvectors=False)[0])
 
 
 # ------------------------------------------------------------------------------ exponential

@@ -229,16 +229,18 @@ def test_exponential_wall_switched_on_mid_stage(tmp_path):
     assert _balance(sim) < 1e-8
 
 
-def test_slowest_mode_time_against_dense_eigenvalues():
-    """The sparse shift-invert estimate (beds of 200 or more) against the dense generalised
-    eigenproblem A v = lambda C v on the particles connected to the wall; a floating pair and
-    a rattler (no path to the wall) are left out."""
+@pytest.mark.parametrize("nx, ny", [(20, 15), (40, 30)])
+def test_slowest_mode_time_against_dense_eigenvalues(nx, ny):
+    """The estimate (NumPy's dense eigenvalues up to 1000 particles, 303 here; sparse
+    shift-invert above, 1203) against SciPy's dense generalised eigenproblem A v = lambda C v
+    on the particles connected to the wall; a floating pair and a rattler (no path to the
+    wall) are left out."""
     from scipy.linalg import eigh
 
-    from tpd_taichi.thermal import network_matrices, slowest_mode_time
+    from tpd_taichi.thermal import DENSE_MODES_MAX, network_matrices, slowest_mode_time
 
     rng = np.random.default_rng(3)
-    nx, ny = 20, 15
+    assert (nx * ny + 3 > DENSE_MODES_MAX) == (nx > 20)  # one case on each path
     n = nx * ny + 3                        # the lattice, a floating pair, a rattler
     pairs = [(q, q + 1) for q in range(nx * ny) if q % nx < nx - 1] + \
         [(q, q + nx) for q in range(nx * (ny - 1))] + [(nx * ny, nx * ny + 1)]
