@@ -143,6 +143,7 @@ def _memoise_sources() -> None:
     Skipped if Taichi's internals moved.
     """
     try:
+        import ast
         import inspect
         import textwrap
         import types
@@ -155,7 +156,8 @@ def _memoise_sources() -> None:
         return
     if not all(hasattr(m, n) for m in (kernel_impl, checkers)
                for n in ("getsourcefile", "getsourcelines")) \
-            or getattr(kernel_impl, "textwrap", None) is not textwrap:
+            or getattr(kernel_impl, "textwrap", None) is not textwrap \
+            or getattr(kernel_impl, "ast", None) is not ast:
         return
 
     def memo(fn, unwrap: bool):
@@ -190,11 +192,54 @@ def _memoise_sources() -> None:
         def __getattr__(self, name):
             return getattr(textwrap, name)
 
+    dedents: dict = {}
+
+    def dedent(text):
+        s = dedents.get(text)
+        if s is None:
+            s = dedents[text] = textwrap.dedent(text)
+        return s
+
+    trees: dict = {}
+    inline = [False]  # parse() is serving an inlined ti.func's translation
+
+    def parse(source, *args, **kw):
+        # an inlined ti.func's tree, parsed once per source text: its translation writes
+        # nothing into the tree but each node's result (node.ptr, set before it is read: the
+        # way a static loop's body, one tree, is translated once per iteration) and its
+        # emptied decorator list, so all its call sites can share one tree. A kernel's (or
+        # real function's) translation empties its argument list: parsed afresh each time.
+        if args or kw or not inline[0]:
+            return ast.parse(source, *args, **kw)
+        t = trees.get(source)
+        if t is None:
+            t = trees[source] = ast.parse(source)
+        return t
+
+    tree_and_ctx = kernel_impl._get_tree_and_ctx
+
+    def get_tree_and_ctx(self, *args, is_kernel=True, is_real_function=False, **kw):
+        inline[0] = not (is_kernel or is_real_function)
+        try:
+            return tree_and_ctx(self, *args, is_kernel=is_kernel,
+                                is_real_function=is_real_function, **kw)
+        finally:
+            inline[0] = False
+
+    class _Ast(types.ModuleType):  # ast with parse memoised; the rest unchanged
+        def __getattr__(self, name):
+            return getattr(ast, name)
+
     wrap = _TextWrap("textwrap")
     wrap.fill = fill
+    wrap.dedent = dedent
+    memo_ast = _Ast("ast")
+    memo_ast.parse = parse
     for m in (kernel_impl, checkers):
         m.getsourcelines, m.getsourcefile = lines, files
     kernel_impl.textwrap = wrap
+    kernel_impl.ast = memo_ast
+    kernel_impl._get_tree_and_ctx = get_tree_and_ctx
 
 
 def reset() -> None:
