@@ -139,11 +139,12 @@ def check_failure(engine, s0: int, dt: float, dt_mech: float, where: Where) -> N
     escaped particle); ``where`` is the run at the chunk's start, dt (s) its step."""
     from .engine import FAIL_TEXT
 
+    flags = engine.pull("flags")  # one launch for every flag read here
     try:
-        engine.nl.check_overflow()
+        engine.nl.check_overflow((flags["nl_overflow"], flags["nl_overflow_need"]))
     except OverflowError as ex:
-        raise where.error(str(ex), None, int(engine.step_no[None]) - s0, dt) from None
-    f = engine.read_failure()
+        raise where.error(str(ex), None, int(flags["step_no"]) - s0, dt) from None
+    f = engine.read_failure(flags)
     if f is None:
         return
     code, i, step = f

@@ -55,6 +55,9 @@ PARALLEL_MIN = 15000          # coupled DEM: parallel wins clearly at 100k (1.5-
 SLAB_GRAIN = 512
 # what Engine._interact_step does after the force pass
 FORCES, KICK, KICK_DRIFT = 0, 1, 2
+# Engine._steps_serial with no step: the list rebuilt and the force pass (prime), the list
+# rebuilt alone (build_list)
+PRIME, LIST_ONLY = -1, -2
 # None: the half Verlet list on the CPU, the full one on a GPU; False: the full list on the
 # CPU too (the tests restore half-list checkpoints into it, as a GPU run would)
 HALF_LIST = None
@@ -336,7 +339,8 @@ class Engine:
                        **{"nl_" + k: f for k, f in self.nl.size_fields().items()}),
             flags=dict(fail=self.fail, fail_count=self.fail_count,
                        fail_step=self.fail_step, nl_overflow=self.nl.overflow,
-                       nl_overflow_need=self.nl.overflow_need, fire=self.fire),
+                       nl_overflow_need=self.nl.overflow_need, fire=self.fire,
+                       step_no=self.step_no),  # also in walls: a chunk's checks read flags
             masks=dict(wall_mask=self.wall_mask))  # see _walls
         if self.friction:  # cleared whole, with no read-back (reset_history)
             groups["springs"] = dict(nl_xi=self.nl.xi, xi_w=self.xi_w, wall_mask=self.wall_mask)
@@ -346,6 +350,7 @@ class Engine:
         self.fdt = np.float32 if real == ti.f32 else np.float64  # x, v, f storage
         self._network = None  # the FrozenNetwork of the last freeze, reused by the next
         self._loaded = False
+        self._variant = False  # the heat variant of the serial step kernel compiled last
         self.load(x=x, r=r, T=T, mass=mass, inertia=inertia, heat_cap=heat_cap, mat=mat,
                   pair=pair, wall=wall, width=width, height=height, depth=depth,
                   gravity=gravity, max_overlap=max_overlap, skin=skin, length=length,
@@ -396,7 +401,7 @@ class Engine:
             for g in ("history", "flags"):
                 self.push(g, {k: 0 for k in self.io[g].names})
         self._loaded = True
-        self.nl.build(self.x, self.r)
+        self._list_stale = True  # built by the first prime, or by ensure_list when read first
 
     # ------------------------------------------------------------------ contact geometry
     @ti.func
@@ -909,26 +914,33 @@ class Engine:
     @ti.kernel
     def _steps_serial(self, dt: ti.f64, nsteps: ti.i32, heat: ti.template()) -> ti.i32:
         # small beds: one launch runs many steps (the loops are serial inside the while);
-        # nsteps < 0 is the force pass alone (prime), so that no second kernel compiles it
+        # nsteps < 0 runs no step: PRIME rebuilds the list and runs the force pass (prime),
+        # LIST_ONLY rebuilds the list alone (build_list), so that no second kernel compiles
+        # the list or the force pass (each kernel costs its translation and loading at every
+        # run's start-up); they return the overflow flag
         s = 0
         todo = nsteps
         if nsteps < 0:
             todo = 1
+            self.nl.rebuild[None] = 1
         else:
             self.drift(dt)
         while s < todo and self.fail[None] == 0 and self.nl.overflow[None] == 0:
-            if nsteps >= 0:
-                if ti.static(self.always_rebuild):
+            if ti.static(self.always_rebuild):
+                if nsteps >= 0:
                     self.nl.rebuild[None] = 1
-                if self.nl.rebuild[None]:
-                    self.nl.update(self.x, self.r)
-            self.interact(dt, heat)
+            if self.nl.rebuild[None]:
+                self.nl.update(self.x, self.r)
+            if nsteps != LIST_ONLY:
+                self.interact(dt, heat)
             if nsteps >= 0:
                 if s < nsteps - 1:
                     self.kick_drift(dt, heat)
                 else:
                     self.kick(dt, heat)
             s += 1
+        if nsteps < 0:
+            s = self.nl.overflow[None]
         return s
 
     @ti.func
@@ -980,6 +992,7 @@ class Engine:
         if nsteps <= 0:
             return 0
         if not self.parallel:
+            self._variant = heat
             return int(self._steps_serial(dt, nsteps, heat))
         nl = self.nl
         status = self._drift_kernel(dt)
@@ -1112,7 +1125,7 @@ class Engine:
         if not self.parallel:
             return int(self._fire_steps_serial(nsteps, *args))
         nl = self.nl
-        status = int(self.fail[None] != 0)
+        status = int(self.read("fail") != 0)
         for k in range(nsteps):
             if status & 1:
                 return k
@@ -1125,12 +1138,39 @@ class Engine:
 
     def prime(self, dt: float, heat: bool) -> None:
         """Compute forces for the current state before stepping (dt is not used: a zero step
-        leaves the tangential springs as they are)."""
-        self.nl.build(self.x, self.r)
+        leaves the tangential springs as they are); the neighbour list is rebuilt first
+        (OverflowError as NeighborList.build)."""
+        self._list_stale = False
         if self.parallel:
+            self.nl.build(self.x, self.r)
             self._interact_step(0.0, FORCES, heat)
         else:
-            self._steps_serial(0.0, -1, heat)
+            self._variant = heat
+            if self._steps_serial(0.0, PRIME, heat):
+                self.nl.check_overflow()
+
+    def build_list(self, heat: bool | None = None) -> None:
+        """Rebuild the neighbour list now (OverflowError as NeighborList.build). A small bed
+        (the serial path) rebuilds it in the serial step kernel, in its heat variant `heat`
+        (None: the one compiled last, else without heat): no kernel of its own to load."""
+        self._list_stale = False
+        if heat is not None:
+            self._variant = heat
+        if self.parallel:
+            self.nl.build(self.x, self.r)
+        elif self._steps_serial(0.0, LIST_ONLY, self._variant):
+            self.nl.check_overflow()
+
+    def ensure_list(self) -> None:
+        """Build the neighbour list if nothing has since the bed was loaded or its positions
+        replaced (:meth:`invalidate_list`); what reads the list calls this first."""
+        if self._list_stale:
+            self.build_list()
+
+    def invalidate_list(self) -> None:
+        """The positions were replaced: the list is rebuilt by the next prime, or by the
+        first read of it (:meth:`ensure_list`)."""
+        self._list_stale = True
 
     def reset_history(self):
         """Forget all tangential springs (after positions were overwritten); none of the wall
@@ -1211,6 +1251,7 @@ class Engine:
         pair rows of the list (both directions; a half list: each pair once, i < j; see
         :meth:`_both_ways`) (off: CSR offsets, owner i, j, fn, fd, ft, xi, a, H, q) and the dense
         (N, 2 dim) wall arrays (touch, fn, fd, ft, xi, a, H; zero where not touching)."""
+        self.ensure_list()
         n, nw, D = self.n, self.nw, self.dim
         cnt = np.zeros(n, np.int32)
         if n:
@@ -1261,7 +1302,7 @@ class Engine:
         Returns:
             dict with numpy arrays: offsets (N+1), j, H (W/K), wall_H (N, 2 dim) (W/K).
         """
-        self.nl.build(self.x, self.r)
+        self.build_list()
         lst = self._listing()
         off, p = self._both_ways(lst)
         j, H, wall_H = p["j"], p["H"], lst["walls"]["H"]
@@ -1382,6 +1423,46 @@ class Engine:
                               (group == "springs" and "wall_mask" not in arrays)):
             self._unknown_wall_springs()  # wall springs written: any may be nonzero
 
+    # the groups read() and write() reach, by field name (a name in both: the first)
+    CONTROL_GROUPS = ("flags", "walls")
+
+    def _control_group(self, name: str) -> str:
+        for g in self.CONTROL_GROUPS:
+            if name in self.io[g].names:
+                return g
+        raise KeyError(f"{name!r} is not a field of the groups {self.CONTROL_GROUPS}")
+
+    def read(self, *names):
+        """Values of fields of the flags and walls groups (see :meth:`pull`) by name, in one
+        launch per group: a number for a 0-D field (int or float), else an array; one name
+        gives its value, several a tuple. Instead of ``field[None]`` from Python, which
+        loads an accessor kernel per field and direction at its first use (about 4 ms each
+        with a warm cache on a 2-core CPU, some 15 of them in a short run) and then costs a
+        launch per value."""
+        got: dict = {}
+        for g in dict.fromkeys(self._control_group(n) for n in names):
+            got.update(self.pull(g))
+        vals = tuple(got[n].item() if got[n].ndim == 0 else got[n] for n in names)
+        return vals[0] if len(vals) == 1 else vals
+
+    def write(self, **values) -> None:
+        """Set fields of the flags and walls groups by name (see :meth:`read`): a number or
+        an array for the whole field, or {index: value} for some of its entries (e.g. one
+        wall's position); one read-back and one copy per group."""
+        by: dict = {}
+        for name, v in values.items():
+            by.setdefault(self._control_group(name), {})[name] = v
+        for g, vals in by.items():
+            cur = self.pull(g)
+            for name, v in vals.items():
+                if isinstance(v, dict):
+                    a = cur[name].copy()
+                    for i, x in v.items():
+                        a[i] = x
+                    v = a
+                cur[name] = v
+            self.push(g, cur)
+
     def _unknown_wall_springs(self):
         self.push("masks", dict(wall_mask=-1))
 
@@ -1392,6 +1473,7 @@ class Engine:
         springs in its order, wall positions and piston servo state, wall heat sums, the step
         counter). The neighbour list's scratch arrays are rebuilt by every rebuild and are not
         state."""
+        self.ensure_list()
         out = {}
         for g in self.STATE_GROUPS:
             out.update(self.pull(g))
@@ -1410,6 +1492,7 @@ class Engine:
             self.push(g, {k: arrays[k] if k in arrays or k not in self.STATE_DEFAULTS else
                           self.STATE_DEFAULTS[k] for k in self.io[g].names})
         self.nl.reslab()  # the half list's sweep must match the restored pairs
+        self._list_stale = False  # the list restored
         self.clear_failure()
 
     def _halve_list(self, arrays: dict) -> dict:
@@ -1473,16 +1556,16 @@ class Engine:
 
     def clear_failure(self) -> None:
         """Forget a recorded failure (the state was replaced or forces are recomputed)."""
-        self.fail[None] = 0
-        self.fail_count[None] = 0
+        self.write(fail=0, fail_count=0)
 
-    def read_failure(self):
+    def read_failure(self, flags: dict | None = None):
         """(code, particle, step) of the recorded failure, or None. step counts coupled steps
-        from 1 (the step during which it happened)."""
-        v = self.fail[None]
+        from 1 (the step during which it happened). flags: a pull("flags") already made."""
+        f = self.pull("flags") if flags is None else flags
+        v = int(f["fail"])
         if v == 0:
             return None
-        return v // (self.n + 1), v % (self.n + 1), int(self.fail_step[None]) + 1
+        return v // (self.n + 1), v % (self.n + 1), int(f["fail_step"]) + 1
 
 
 # ---------------------------------------------------------------------- engine pool

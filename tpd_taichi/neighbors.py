@@ -343,10 +343,13 @@ class NeighborList:
         if self._build_kernel(x, r):  # the launch returns the overflow flag
             self.check_overflow()
 
-    def check_overflow(self) -> None:
-        """Raises OverflowError naming the particle if a list overflowed since the last check."""
-        if self.overflow[None]:
-            i, need = self.overflow[None] - 1, self.overflow_need[None]
+    def check_overflow(self, flags: tuple | None = None) -> None:
+        """Raises OverflowError naming the particle if a list overflowed since the last check.
+        flags: (overflow, overflow_need) already read (else they are read here)."""
+        over, need = (self.overflow[None], self.overflow_need[None]) if flags is None \
+            else map(int, flags)
+        if over:
+            i = over - 1
             raise OverflowError(f"neighbour list overflow: particle {i} has {need} neighbours "
                                 f"within the skin, capacity is {self.capacity}; raise "
                                 f"neighbors.capacity to at least {need} or lower neighbors.skin")

@@ -167,6 +167,15 @@ class Simulation:
             self.engine.parallel = self.engine.frozen_parallel = False
         if self.arch not in runtime.CPU_ARCHES:  # a GPU: one thread per particle, never serial
             self.engine.parallel = self.engine.frozen_parallel = True
+        # the list now, so that a full one is a scene error before anything runs; in the
+        # variant of the step kernel the scene's stages step with (coupled heat stages
+        # alone: the heat one), so that a run compiles one
+        heat_only = any(st.kind == "heat" and st.mechanics == "coupled" for st in sc.stages) \
+            and not any(st.kind in ("pack", "load") for st in sc.stages)
+        try:
+            self.engine.build_list(heat=heat_only)
+        except OverflowError as ex:
+            raise SceneError([f"{sc.source}: neighbors.capacity: {ex}"]) from None
 
     def _engine(self, bed, pair, wall, skin):
         import weakref
@@ -255,12 +264,9 @@ class Simulation:
             e.push("motion", new)
         if T is not None:
             self._set_bounds(np.asarray(T, np.float64))
-        if x is not None:  # contacts() and frames read the list: make it current now
+        if x is not None:
             e.reset_history()  # springs of the old geometry do not carry over
-            try:
-                e.nl.build(e.x, e.r)
-            except OverflowError as ex:
-                raise self._where().error(str(ex)) from None
+            e.invalidate_list()  # rebuilt by the next prime, or first read
         e.clear_failure()  # a new state: an earlier failure no longer applies
         self._mode = None
 
@@ -268,16 +274,26 @@ class Simulation:
         """Touching pairs, each once (i < j): i, j, fn (N, elastic), fd (N, dashpot), ft (N,
         tangential: along t in 2-D, a vector in 3-D), xi (m, spring), a (m), H (W/K), q (W, j into
         i); see :meth:`tpd_taichi.engine.Engine.contacts` for the definitions."""
+        self._ensure_list()
         return self.engine.contacts()
+
+    def _ensure_list(self) -> None:
+        """The neighbour list current before it is read (a full one: a SimulationError)."""
+        try:
+            self.engine.ensure_list()
+        except OverflowError as ex:
+            raise self._where().error(str(ex)) from None
 
     def wall_contacts(self) -> dict:
         """Particle-wall contacts: i, wall (index into :attr:`wall_names`), fn, fd, ft (N), xi
         (m), a (m), H (W/K), q (W, from the wall into the particle)."""
+        self._ensure_list()
         w = self.engine.pull("walls")
         return self.engine.wall_contacts(w["wall_T"], w["wall_on"].astype(bool))
 
     def _contact_lists(self) -> tuple[dict, dict]:
         """(:meth:`contacts`, :meth:`wall_contacts`) from one pass of the listing kernel."""
+        self._ensure_list()
         w = self.engine.pull("walls")
         return self.engine.contact_lists(w["wall_T"], w["wall_on"].astype(bool))
 
@@ -315,6 +331,7 @@ class Simulation:
         so every touching pair (:meth:`contacts`) is in it."""
         from .neighbors import list_pairs
 
+        self._ensure_list()
         h = self.engine.pull("history")  # the list and its reference positions, one copy
         i, j = list_pairs(h["nl_nbr"], h["nl_count"])
         return dict(i=i, j=j, x_ref=h["nl_x_ref"], skin=float(self.engine.nl.skin))
@@ -553,7 +570,7 @@ class Simulation:
         dt = self.dt_mech if dt is None else dt
         e = self.engine
         where = self._where()
-        s0 = int(e.step_no[None])
+        s0 = e.read("step_no")
         done = e.step(dt, n, heat)
         check_failure(e, s0, dt, self.dt_mech, where)
         self.steps += done

@@ -271,7 +271,7 @@ class Mechanical(Stage):
             frac * sim.dt_rayleigh
         if resume is None:
             self.setup(sim, dt)
-            e.damping[None] = st.damping
+            e.write(damping=st.damping)
             sim._prime()
             if fire:
                 fire_start(e, sim.dt_mech)
@@ -279,7 +279,7 @@ class Mechanical(Stage):
             sim._mode = "coupled"
             if fire:
                 fire_restore(e, resume["fire"])
-        e.spin_damping[None] = st.spin_damping  # a constant of the stage, resumed or not
+        e.write(spin_damping=st.spin_damping)  # a constant of the stage, resumed or not
         thr = self.ke_threshold(sim)
         max_steps = int(math.ceil(st.max_time / dt))
         if sim.max_steps is not None:
@@ -348,11 +348,8 @@ class Mechanical(Stage):
                     "restarts)"
             sim.time = sim._base["t0"] + info["time"]
             # the velocities are FIRE's, not a dynamics': the bed is at rest to the criteria
-            e.v.fill(0.0)
-            e.omega.fill(0.0)
-            e.v_top[None] = 0.0
-        e.damping[None] = 0.0
-        e.spin_damping[None] = 0.0
+            e.push("motion", dict(v=0.0, omega=0.0))
+        e.write(damping=0.0, spin_damping=0.0, **(dict(v_top=0.0) if fire else {}))
         sim._mode = None  # the forces still hold the stage's damping: recompute before stepping
         self.finish(sim)
         return dict(converged=done or (sim.max_steps is not None and k >= sim.max_steps),
@@ -367,14 +364,16 @@ class Mechanical(Stage):
 
         e = sim.engine
         where = sim._where()
-        s0, t0 = int(e.step_no[None]), float(e.fire[FIRE_TIME])
+        s0, f = e.read("step_no", "fire")
+        t0 = float(f[FIRE_TIME])
         dt_max = stage_step_fraction(self.st, sim) * sim.dt_rayleigh
         done = e.fire_steps(n, dt_max=dt_max, dt_min=FIRE_PARAMS["dt_min"] * sim.dt_mech,
                             m_piston=piston_mass(sim) if self.load else 0.0,
                             **{k: v for k, v in FIRE_PARAMS.items() if k != "dt_min"})
-        check_failure(e, s0, float(e.fire[FIRE_DT]), sim.dt_mech, where)
+        f = e.read("fire")
+        check_failure(e, s0, float(f[FIRE_DT]), sim.dt_mech, where)
         sim.steps += done
-        sim.time += float(e.fire[FIRE_TIME]) - t0
+        sim.time += float(f[FIRE_TIME]) - t0
 
 
 class Pack(Mechanical):
@@ -385,16 +384,15 @@ class Pack(Mechanical):
         e = sim.engine
         how = stage_deposit(self.st)
         if how in ("drop", "roll"):
-            x, floor = e.pull("motion")["x"], float(e.wall_pos[2 * sim.dim - 2])
+            x, floor = e.pull("motion")["x"], float(e.read("wall_pos")[2 * sim.dim - 2])
             if how == "drop":
                 x = drop(x, sim.bed.r, floor)
             else:
                 x = self.rolled(sim, x, floor)
             sim.set_state(x=x, v=np.zeros_like(x))
-        e.piston_on[None] = 0
-        e.v_top[None] = 0.0
-        if sim.scene.walls["top"].mechanics == "piston":  # park the piston at the box top
-            e.wall_pos[sim.top] = sim.bed.height
+        park = sim.scene.walls["top"].mechanics == "piston"  # park it at the box top
+        e.write(piston_on=0, v_top=0.0, **(dict(wall_pos={sim.top: sim.bed.height})
+                                          if park else {}))
 
 
     def rolled(self, sim, x: np.ndarray, floor: float) -> np.ndarray:
@@ -432,8 +430,7 @@ class Load(Mechanical):
     def setup(self, sim, dt: float) -> None:
         e = sim.engine
         x, r = e.pull("motion")["x"], sim.bed.r
-        e.wall_pos[sim.top] = float(np.max(x[:, -1] + r))
-        e.v_top[None] = 0.0
+        e.write(wall_pos={sim.top: float(np.max(x[:, -1] + r))}, v_top=0.0)
         arm_piston(sim, dt, on=self.st.method != "fire")  # FIRE moves it as a dof
 
     def finish(self, sim) -> None:
@@ -448,11 +445,11 @@ def fire_start(e, dt: float) -> None:
     """A FIRE stage starts at rest at dt (s) with alpha0 (the forces are primed)."""
     from .engine import FIRE_ALPHA, FIRE_DT
 
-    e.v.fill(0.0)
-    e.omega.fill(0.0)
-    e.fire.fill(0.0)
-    e.fire[FIRE_DT] = dt
-    e.fire[FIRE_ALPHA] = FIRE_PARAMS["alpha0"]
+    e.push("motion", dict(v=0.0, omega=0.0))
+    f = np.zeros_like(e.read("fire"))
+    f[FIRE_DT] = dt
+    f[FIRE_ALPHA] = FIRE_PARAMS["alpha0"]
+    e.write(fire=f)
 
 
 FIRE_KEYS = ("dt", "alpha", "npos", "time", "restarts", "power")
@@ -496,10 +493,8 @@ def arm_piston(sim, dt: float, on: bool) -> None:
     """Set the piston servo up for a stage stepping by dt (s): the scene's load as its target
     (N), its speed cap (:func:`piston_speed`), its travel-cap growth back to 1, on or off."""
     e = sim.engine
-    e.piston_target[None] = sim.scene.walls["top"].load
-    e.piston_vmax[None] = piston_speed(sim, dt)
-    e.piston_boost[None] = 1.0
-    e.piston_on[None] = int(on)
+    e.write(piston_target=sim.scene.walls["top"].load, piston_vmax=piston_speed(sim, dt),
+            piston_boost=1.0, piston_on=int(on))
 
 
 def piston_mass(sim) -> float:
@@ -584,8 +579,7 @@ class HeatFrozen(Heat):
     def run(self, sim, resume: dict | None = None) -> dict:
         st, e = self.st, sim.engine
         row = HEAT_INTEGRATORS[st.integrator]  # how the scheme runs (tpd_taichi.models)
-        e.v_top[None] = 0.0
-        e.piston_on[None] = 0
+        e.write(v_top=0.0, piston_on=0)
         try:
             net = e.freeze()
         except OverflowError as ex:
