@@ -1180,17 +1180,6 @@ class Engine:
             self.push("springs", dict(nl_xi=0, xi_w=0, wall_mask=0))
 
     # ------------------------------------------------------------------ frozen network
-    @ti.kernel
-    def _count_contacts(self, cnt: ti.types.ndarray()):
-        for i in range(self.nlive[None]):
-            c = 0
-            xi_, ri = self.xf(i), self.r[i]
-            for k in range(self.nl.count[i]):
-                _, dist2, rsum = self.touching(xi_, ri, self.nl.nbr[i, k])
-                if dist2 < rsum * rsum:
-                    c += 1
-            cnt[i] = c
-
     @ti.func
     def _put_t(self, arr: ti.template(), s: ti.template(), val):
         """Entry s of a tangential column: a scalar in 2-D, 3 components in 3-D."""
@@ -1208,31 +1197,34 @@ class Engine:
                        wt: ti.types.ndarray(), wfn: ti.types.ndarray(),
                        wfd: ti.types.ndarray(), wft: ti.types.ndarray(),
                        wxi: ti.types.ndarray(), wa: ti.types.ndarray(),
-                       wH: ti.types.ndarray()):
+                       wH: ti.types.ndarray(), count: ti.i32):
         # every touching pair of the neighbour list (both directions; a half list: once),
         # particle i's rows at off[i]..off[i+1] in its list order (sorted by j); every wall
-        # at (i, w), wt = 1 if touching
+        # at (i, w), wt = 1 if touching. count = 1: only the number of touching pairs of
+        # each particle, into off[i] (the other arrays untouched: placeholders will do), so
+        # that counting and listing are one kernel to load
         for i in range(self.nlive[None]):
-            s = off[i]
+            s = 0 if count else off[i]
             xi_, vi, wi = self.xf(i), ti.cast(self.v[i], ti.f64), ti.cast(self.omega[i], ti.f64)
             ri, mi, ma = self.r[i], self.m[i], self.mat[i]
             for k in range(self.nl.count[i]):
                 j = self.nl.nbr[i, k]
                 d, dist2, rsum = self.touching(xi_, ri, j)
                 if dist2 < rsum * rsum:
-                    sp = self.spring(i, k)
-                    c = self.pair_contact(ri, mi, ma, vi, wi, j, d, dist2, sp, 0.0, True)
-                    pj[s], pfn[s], pfd[s], pa[s], pH[s] = j, c.fe, c.fd, c.a, c.H
-                    self._put_t(pft, (s,), c.ft)
-                    self._put_t(pxi, (s,), sp)
-                    pq[s] = c.H * (self.T[j] - self.T[i])  # heat from j into i (W)
+                    if not count:
+                        sp = self.spring(i, k)
+                        c = self.pair_contact(ri, mi, ma, vi, wi, j, d, dist2, sp, 0.0, True)
+                        pj[s], pfn[s], pfd[s], pa[s], pH[s] = j, c.fe, c.fd, c.a, c.H
+                        self._put_t(pft, (s,), c.ft)
+                        self._put_t(pxi, (s,), sp)
+                        pq[s] = c.H * (self.T[j] - self.T[i])  # heat from j into i (W)
                     s += 1
-            if ti.static(self.dim == 2):  # the walls as in the force pass (interact)
-                for w in ti.static(range(self.nw)):
-                    self._list_wall(i, w, xi_, ri, mi, ma, vi, wi, wt, wfn, wfd, wft, wxi, wa, wH)
+            if count:
+                off[i] = s
             else:
                 for w in range(self.nw):
-                    self._list_wall(i, w, xi_, ri, mi, ma, vi, wi, wt, wfn, wfd, wft, wxi, wa, wH)
+                    self._list_wall(i, w, xi_, ri, mi, ma, vi, wi, wt, wfn, wfd, wft, wxi, wa,
+                                    wH)
 
     @ti.func
     def _list_wall(self, i, w, xi_, ri, mi, ma, vi, wi, wt: ti.template(), wfn: ti.template(),
@@ -1253,23 +1245,30 @@ class Engine:
         (N, 2 dim) wall arrays (touch, fn, fd, ft, xi, a, H; zero where not touching)."""
         self.ensure_list()
         n, nw, D = self.n, self.nw, self.dim
-        cnt = np.zeros(n, np.int32)
-        if n:
-            self._count_contacts(cnt)
-        off = np.zeros(n + 1, np.int32)
-        np.cumsum(cnt, out=off[1:])
-        m = max(int(off[-1]), 1)
         tshape = (lambda *s: s + (3,)) if D == 3 else (lambda *s: s)
-        p = dict(j=np.zeros(m, np.int32), fn=np.zeros(m), fd=np.zeros(m),
-                 ft=np.zeros(tshape(m)), xi=np.zeros(tshape(m)), a=np.zeros(m),
-                 H=np.zeros(m), q=np.zeros(m))
-        w = dict(touch=np.zeros((n, nw), np.int32), fn=np.zeros((n, nw)),
-                 fd=np.zeros((n, nw)), ft=np.zeros(tshape(n, nw)), xi=np.zeros(tshape(n, nw)),
-                 a=np.zeros((n, nw)), H=np.zeros((n, nw)))
-        if n:
+
+        def columns(m, nr):  # the pair columns for m rows, the wall ones for nr particles
+            return (dict(j=np.zeros(m, np.int32), fn=np.zeros(m), fd=np.zeros(m),
+                         ft=np.zeros(tshape(m)), xi=np.zeros(tshape(m)), a=np.zeros(m),
+                         H=np.zeros(m), q=np.zeros(m)),
+                    dict(touch=np.zeros((nr, nw), np.int32), fn=np.zeros((nr, nw)),
+                         fd=np.zeros((nr, nw)), ft=np.zeros(tshape(nr, nw)),
+                         xi=np.zeros(tshape(nr, nw)), a=np.zeros((nr, nw)),
+                         H=np.zeros((nr, nw))))
+
+        def launch(off, p, w, count):
             self._list_contacts(off, p["j"], p["fn"], p["fd"], p["ft"], p["xi"], p["a"],
                                 p["H"], p["q"], w["touch"], w["fn"], w["fd"], w["ft"],
-                                w["xi"], w["a"], w["H"])
+                                w["xi"], w["a"], w["H"], count)
+
+        cnt = np.zeros(n, np.int32)
+        if n:
+            launch(cnt, *columns(1, 1), 1)
+        off = np.zeros(n + 1, np.int32)
+        np.cumsum(cnt, out=off[1:])
+        p, w = columns(max(int(off[-1]), 1), n)
+        if n:
+            launch(off, p, w, 0)
         k = int(off[-1])
         p = {key: v[:k] for key, v in p.items()}
         p["i"] = np.repeat(np.arange(n, dtype=np.int32), cnt)
