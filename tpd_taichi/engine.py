@@ -766,9 +766,11 @@ class Engine:
         return F, tq, q, delta > 0.0
 
     @ti.func
-    def interact(self, dt, heat: ti.template()):
+    def interact(self, dt, heat: ti.template(), serial: ti.template() = False):
         """The force pass: every particle's force, torque and heat flow (f, tau, Q) from
-        gravity, the background damping, its walls and its pair contacts."""
+        gravity, the background damping, its walls and its pair contacts. serial (static):
+        inside a serial kernel, where the two phases of the half list's sweep are one loop
+        (the same order of pairs, the pair code translated and compiled once, not twice)."""
         for w in ti.static(range(self.nw)):
             self.wall_force[w] = ti.Vector([0.0] * self.dim)
             self.wall_q[w] = 0.0
@@ -795,12 +797,21 @@ class Engine:
             # The order of the sums is fixed whatever the thread count. One block per
             # SLAB_GRAIN iterations: Taichi's CPU backend hands a parallel loop to its
             # threads in blocks of at least 512 iterations, whatever loop_config asks.
-            for p in ti.static(range(2)):  # a one-block sweep has no second phase
-                for t in range((self.nl.gi[GI_NBLOCK] - p + 1) // 2 * SLAB_GRAIN):
-                    if t % SLAB_GRAIN == 0:
-                        a, b = self.nl.block_range(p + 2 * (t // SLAB_GRAIN))
+            if ti.static(serial):  # blocks 0, 2, 4, ..., then 1, 3, 5, ...
+                for p in range(2):
+                    blk = p
+                    while blk < self.nl.gi[GI_NBLOCK]:
+                        a, b = self.nl.block_range(blk)
                         for q_ in range(a, b):
                             self._scatter_pairs(self.nl.slab_list[q_], dt, heat)
+                        blk += 2
+            else:
+                for p in ti.static(range(2)):  # a one-block sweep has no second phase
+                    for t in range((self.nl.gi[GI_NBLOCK] - p + 1) // 2 * SLAB_GRAIN):
+                        if t % SLAB_GRAIN == 0:
+                            a, b = self.nl.block_range(p + 2 * (t // SLAB_GRAIN))
+                            for q_ in range(a, b):
+                                self._scatter_pairs(self.nl.slab_list[q_], dt, heat)
             if ti.static(self.real != ti.f64):
                 for i in range(self.nlive[None]):
                     self.f[i] = ti.cast(self.fa[i], self.real)
@@ -932,7 +943,7 @@ class Engine:
             if self.nl.rebuild[None]:
                 self.nl.update(self.x, self.r)
             if nsteps != LIST_ONLY:
-                self.interact(dt, heat)
+                self.interact(dt, heat, True)
             if nsteps >= 0:
                 if s < nsteps - 1:
                     self.kick_drift(dt, heat)

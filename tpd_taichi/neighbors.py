@@ -196,8 +196,13 @@ class NeighborList:
             xi_, ri = x[i], r[i]
             c0 = self.cell_of_pos(xi_)
             cnt = 0
-            for off in ti.static(self.stencil):  # the 3^dim cells around (unrolled)
-                cc = c0 + ti.Vector(off)
+            # the 3^dim cells around, in a run-time loop (unrolled, the cell code was 9 or 27
+            # copies to translate and compile at every start-up); the cell order does not
+            # matter: the list is sorted by j below
+            for o in range(ti.static(len(self.stencil))):
+                cc = c0
+                for a in ti.static(range(self.dim)):
+                    cc[a] += (o // ti.static(3 ** (self.dim - 1 - a))) % 3 - 1
                 inside = True
                 for a in ti.static(range(self.dim)):
                     if cc[a] < 0 or cc[a] >= self.gi[GI_NC + a]:

@@ -48,22 +48,6 @@ def _index(k, shape: ti.template()):
     return I
 
 
-@ti.func
-def _move(f: ti.template(), I: ti.template(), comp: ti.template(), buf: ti.template(), k, out):
-    """One value between component comp (a static index tuple; () for a scalar field) of
-    f[I] (I None for a 0-D field) and buf[k]: into buf when out is nonzero, else from it."""
-    if ti.static(len(comp) == 0):
-        if out:
-            buf[k] = ti.cast(f[I], ti.f64)
-        else:
-            f[I] = ti.cast(buf[k], f.dtype)
-    else:
-        if out:
-            buf[k] = ti.cast(f[I][comp], ti.f64)
-        else:
-            f[I][comp] = ti.cast(buf[k], f.dtype)
-
-
 @ti.data_oriented
 class _Copier:
     """The one copy kernel of a set of bundles (see :func:`bundles`): bundle ``which`` to or
@@ -105,14 +89,34 @@ class _Copier:
                             if k == 0:
                                 for q in ti.static(range(len(items))):
                                     f, off, ncomp, comps = ti.static(items[q])
-                                    for c in ti.static(range(ncomp)):
-                                        _move(f, None, comps[c], buf, off + c, out)
+                                    if ti.static(len(comps[0]) == 0):
+                                        if out:
+                                            buf[off] = ti.cast(f[None], ti.f64)
+                                        else:
+                                            f[None] = ti.cast(buf[off], f.dtype)
+                                    elif out:
+                                        for c in ti.static(range(ncomp)):
+                                            buf[off + c] = ti.cast(f[None][comps[c]], ti.f64)
+                                    else:
+                                        for c in ti.static(range(ncomp)):
+                                            f[None][comps[c]] = ti.cast(buf[off + c], f.dtype)
                         elif k < ti.static(math.prod(shape)):
                             I = _index(k, shape)
                             for q in ti.static(range(len(items))):
                                 f, off, ncomp, comps = ti.static(items[q])
-                                for c in ti.static(range(ncomp)):
-                                    _move(f, I, comps[c], buf, off + k * ncomp + c, out)
+                                if ti.static(len(comps[0]) == 0):
+                                    if out:
+                                        buf[off + k] = ti.cast(f[I], ti.f64)
+                                    else:
+                                        f[I] = ti.cast(buf[off + k], f.dtype)
+                                elif out:
+                                    for c in ti.static(range(ncomp)):
+                                        buf[off + k * ncomp + c] = ti.cast(f[I][comps[c]],
+                                                                           ti.f64)
+                                else:
+                                    for c in ti.static(range(ncomp)):
+                                        f[I][comps[c]] = ti.cast(buf[off + k * ncomp + c],
+                                                                 f.dtype)
 
 
 def bundles(groups: dict, rows=()) -> dict:
