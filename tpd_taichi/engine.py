@@ -405,16 +405,24 @@ class Engine:
 
     # ------------------------------------------------------------------ contact geometry
     @ti.func
-    def wall_gap(self, w, p):
+    def wall_gap(self, w: ti.template(), p):
         """Distance (m) from the centre p to wall w along the wall's inward normal (wall 2a:
         the low side of axis a, 2a + 1: the high side). w may be a run-time index (3-D loops
-        over its walls, which keeps its kernels quicker to compile) or a static one (2-D)."""
-        pa = self.wall_axis_component(w, p)
+        over its walls, which keeps its kernels quicker to compile) or a static one (2-D,
+        passed as a template down to here and wall_nrm, so that their code is the wall's
+        own, not a generic selection folded away later: less to translate)."""
         g = 0.0
-        if w % 2 == 0:
-            g = pa - self.wall_pos[w]
+        if ti.static(isinstance(w, int)):  # a static wall (2-D): its axis and side known
+            if ti.static(w % 2 == 0):
+                g = p[w // 2] - self.wall_pos[w]
+            else:
+                g = self.wall_pos[w] - p[w // 2]
         else:
-            g = self.wall_pos[w] - pa
+            pa = self.wall_axis_component(w, p)
+            if w % 2 == 0:
+                g = pa - self.wall_pos[w]
+            else:
+                g = self.wall_pos[w] - pa
         return g
 
     @ti.func
@@ -428,13 +436,17 @@ class Engine:
         return pa
 
     @ti.func
-    def wall_nrm(self, w):
+    def wall_nrm(self, w: ti.template()):
         """Inward unit normal of wall w of the box: wall 2a is +e_a, wall 2a + 1 is -e_a."""
         nrm = ti.Vector([0.0] * self.dim)
-        sgn = 1.0 if w % 2 == 0 else -1.0
-        for b in ti.static(range(self.dim)):
-            if w // 2 == b:
-                nrm[b] = sgn
+        if ti.static(isinstance(w, int)):  # a static wall (2-D): a constant vector
+            nrm = ti.Vector([(1.0 if w % 2 == 0 else -1.0) if b == w // 2 else 0.0
+                             for b in range(self.dim)])
+        else:
+            sgn = 1.0 if w % 2 == 0 else -1.0
+            for b in ti.static(range(self.dim)):
+                if w // 2 == b:
+                    nrm[b] = sgn
         return nrm
 
     # ------------------------------------------------------------------ contact laws
@@ -522,8 +534,12 @@ class Engine:
 
     @ti.func
     def zero_t(self):
-        """A zero tangential quantity: a scalar along t in 2-D, a 3-vector in 3-D."""
-        return zero_tangent(self.dim)
+        """A zero tangential quantity: a scalar along t in 2-D, a 3-vector in 3-D (as
+        contact.zero_tangent, written out: it is called often, and each call is translated)."""
+        if ti.static(self.dim == 2):
+            return 0.0
+        else:
+            return ti.Vector([0.0, 0.0, 0.0])
 
     @ti.func
     def wall_spring(self, i, w):
@@ -584,7 +600,8 @@ class Engine:
                             H=h)
 
     @ti.func
-    def wall_contact(self, w, ri, mi, ma, vi, wi, delta, spring, dt, heat: ti.template()):
+    def wall_contact(self, w: ti.template(), ri, mi, ma, vi, wi, delta, spring, dt,
+                     heat: ti.template()):
         """The wall twin of :meth:`pair_contact` for particle i touching wall w with overlap
         delta = r_i - gap > 0 (m): the same laws with R* = r_i and m* = m_i; the wall moves
         with the piston speed when it is the top wall."""
@@ -736,7 +753,8 @@ class Engine:
             return c.n.cross(c.ft)
 
     @ti.func
-    def _wall_term(self, i, w, xi_, ri, mi, ma, vi, wi, Ti, dt, F, tq, q, heat: ti.template()):
+    def _wall_term(self, i, w: ti.template(), xi_, ri, mi, ma, vi, wi, Ti, dt, F, tq, q,
+                   heat: ti.template()):
         """Wall w's contribution to particle i in the force pass: returns F (N), tq (N m) and
         q (W) with it added; records the wall's force, heat, piston sums and spring."""
         delta = ri - self.wall_gap(w, xi_)
