@@ -351,6 +351,7 @@ class Engine:
         self._network = None  # the FrozenNetwork of the last freeze, reused by the next
         self._loaded = False
         self._variant = False  # the heat variant of the serial step kernel compiled last
+        self._serial_list = True  # the serial path rebuilds its list in the step kernel
         self.load(x=x, r=r, T=T, mass=mass, inertia=inertia, heat_cap=heat_cap, mat=mat,
                   pair=pair, wall=wall, width=width, height=height, depth=depth,
                   gravity=gravity, max_overlap=max_overlap, skin=skin, length=length,
@@ -378,6 +379,7 @@ class Engine:
         extent, skin = _extent(dict(width=width, height=height, depth=depth, dim=D)), float(skin)
         self.nl.configure(n, extent, cell_size(r, skin), skin, own_count=False)
         sizes = {"nl_" + k: v for k, v in self.nl.sizes.items()}
+        self._list_stale = True  # built by the first prime, or by ensure_list when read first
         if n == 0:  # nothing to step: the count (a pooled engine's was another bed's) and sizes
             self.push("setup", dict(sizes, nlive=0))
             return
@@ -401,7 +403,6 @@ class Engine:
             for g in ("history", "flags"):
                 self.push(g, {k: 0 for k in self.io[g].names})
         self._loaded = True
-        self._list_stale = True  # built by the first prime, or by ensure_list when read first
 
     # ------------------------------------------------------------------ contact geometry
     @ti.func
@@ -949,18 +950,22 @@ class Engine:
         # run's start-up); they return the overflow flag
         s = 0
         todo = nsteps
-        if nsteps < 0:
+        force = nsteps != LIST_ONLY
+        if nsteps < 0:  # the list is rebuilt even after a failure (as a build always was)
             todo = 1
             self.nl.rebuild[None] = 1
+            if self.fail[None] != 0:  # but a prime's force pass, as a step, not then
+                force = False
         else:
             self.drift(dt)
-        while s < todo and self.fail[None] == 0 and self.nl.overflow[None] == 0:
+        while s < todo and (nsteps < 0 or self.fail[None] == 0) and \
+                self.nl.overflow[None] == 0:
             if ti.static(self.always_rebuild):
                 if nsteps >= 0:
                     self.nl.rebuild[None] = 1
             if self.nl.rebuild[None]:
                 self.nl.update(self.x, self.r)
-            if nsteps != LIST_ONLY:
+            if force:
                 self.interact(dt, heat, True)
             if nsteps >= 0:
                 if s < nsteps - 1:
@@ -1178,28 +1183,29 @@ class Engine:
             if self._steps_serial(0.0, PRIME, heat):
                 self.nl.check_overflow()
 
-    def build_list(self, heat: bool | None = None) -> None:
+    def build_list(self, heat: bool | None = None, stepping: bool | None = None) -> None:
         """Rebuild the neighbour list now (OverflowError as NeighborList.build). A small bed
-        (the serial path) rebuilds it in the serial step kernel, in its heat variant `heat`
-        (None: the one compiled last, else without heat): no kernel of its own to load."""
+        (the serial path) whose run steps rebuilds it in the serial step kernel, in its heat
+        variant `heat` (None: the one compiled last, else without heat): no kernel of its
+        own to load. stepping (None: as set before, True at first): False for a run that
+        never steps (frozen heat alone), which then builds with the list's own kernel, much
+        smaller than the step kernel."""
         self._list_stale = False
         if heat is not None:
             self._variant = heat
-        if self.parallel:
+        if stepping is not None:
+            self._serial_list = stepping
+        if self.parallel or not self._serial_list:
             self.nl.build(self.x, self.r)
         elif self._steps_serial(0.0, LIST_ONLY, self._variant):
             self.nl.check_overflow()
 
     def ensure_list(self) -> None:
-        """Build the neighbour list if nothing has since the bed was loaded or its positions
-        replaced (:meth:`invalidate_list`); what reads the list calls this first."""
+        """Build the neighbour list if nothing has since the bed was loaded (a Simulation
+        builds it when it is made; an Engine used alone, on its first read); what reads the
+        list calls this first."""
         if self._list_stale:
             self.build_list()
-
-    def invalidate_list(self) -> None:
-        """The positions were replaced: the list is rebuilt by the next prime, or by the
-        first read of it (:meth:`ensure_list`)."""
-        self._list_stale = True
 
     def reset_history(self):
         """Forget all tangential springs (after positions were overwritten); none of the wall
@@ -1636,7 +1642,7 @@ def engine_for(**kw) -> Engine:
         e = idle.pop()
         try:
             e.load(**{k: kw[k] for k in RUNTIME_ARGS if k in kw})
-        except BaseException:  # e.g. a neighbour-list overflow: the next load resets it all
+        except BaseException:  # e.g. a bed past its capacity: the next load resets it all
             idle.append(e)
             raise
     else:

@@ -157,7 +157,8 @@ def _memoise_sources() -> None:
     if not all(hasattr(m, n) for m in (kernel_impl, checkers)
                for n in ("getsourcefile", "getsourcelines")) \
             or getattr(kernel_impl, "textwrap", None) is not textwrap \
-            or getattr(kernel_impl, "ast", None) is not ast:
+            or getattr(kernel_impl, "ast", None) is not ast \
+            or not callable(getattr(kernel_impl, "transform_tree", None)):
         return
 
     def memo(fn, unwrap: bool):
@@ -200,21 +201,42 @@ def _memoise_sources() -> None:
             s = dedents[text] = textwrap.dedent(text)
         return s
 
-    trees: dict = {}
+    trees = _AST_MEMO  # source text -> (tree, its Attribute nodes)
+    busy: set = set()  # ids of the trees being translated now
     inline = [False]  # parse() is serving an inlined ti.func's translation
 
     def parse(source, *args, **kw):
-        # an inlined ti.func's tree, parsed once per source text: its translation writes
-        # nothing into the tree but each node's result (node.ptr, set before it is read: the
-        # way a static loop's body, one tree, is translated once per iteration) and its
-        # emptied decorator list, so all its call sites can share one tree. A kernel's (or
-        # real function's) translation empties its argument list: parsed afresh each time.
+        # An inlined ti.func's tree, parsed once per source text. Its translation writes
+        # into the tree each node's result (node.ptr, always set before it is read: the way
+        # a static loop's body, one tree, is translated once per iteration), the emptied
+        # decorator list, and on an Attribute node whose receiver is a tensor the receiver
+        # (node.caller, which Taichi never clears: cleared here before the tree is reused).
+        # A tree being translated (a function translated inside its own translation) is not
+        # shared: that call gets a tree of its own. A kernel's (or real function's)
+        # translation empties its argument list: parsed afresh each time.
         if args or kw or not inline[0]:
             return ast.parse(source, *args, **kw)
-        t = trees.get(source)
-        if t is None:
-            t = trees[source] = ast.parse(source)
+        hit = trees.get(source)
+        if hit is None:
+            t = ast.parse(source)
+            hit = trees[source] = (t, [n for n in ast.walk(t) if isinstance(n, ast.Attribute)])
+        t, attrs = hit
+        if id(t) in busy:
+            return ast.parse(source)
+        for n in attrs:
+            n.__dict__.pop("caller", None)
         return t
+
+    transform = kernel_impl.transform_tree
+
+    def transform_tree(tree, ctx):
+        shared = id(tree) in busy
+        busy.add(id(tree))
+        try:
+            return transform(tree, ctx)
+        finally:
+            if not shared:
+                busy.discard(id(tree))
 
     tree_and_ctx = kernel_impl._get_tree_and_ctx
 
@@ -240,6 +262,10 @@ def _memoise_sources() -> None:
     kernel_impl.textwrap = wrap
     kernel_impl.ast = memo_ast
     kernel_impl._get_tree_and_ctx = get_tree_and_ctx
+    kernel_impl.transform_tree = transform_tree
+
+
+_AST_MEMO: dict = {}  # the parsed trees of _memoise_sources (emptied by reset)
 
 
 def reset() -> None:
@@ -251,6 +277,7 @@ def reset() -> None:
 
     if _state["arch"] is not None:
         ti.reset()
+    _AST_MEMO.clear()  # its trees hold the last translation's results (Exprs, objects)
     _forget_fields()
     _state.update(arch=None, threads=None, key=None, pinned=None)
 

@@ -170,10 +170,11 @@ class Simulation:
         # the list now, so that a full one is a scene error before anything runs; in the
         # variant of the step kernel the scene's stages step with (coupled heat stages
         # alone: the heat one), so that a run compiles one
-        heat_only = any(st.kind == "heat" and st.mechanics == "coupled" for st in sc.stages) \
-            and not any(st.kind in ("pack", "load") for st in sc.stages)
+        # (a run that never steps, frozen heat alone, with the list's own, smaller kernel)
+        moving = any(st.kind in ("pack", "load") for st in sc.stages)
+        coupled = any(st.kind == "heat" and st.mechanics == "coupled" for st in sc.stages)
         try:
-            self.engine.build_list(heat=heat_only)
+            self.engine.build_list(heat=coupled and not moving, stepping=moving or coupled)
         except OverflowError as ex:
             raise SceneError([f"{sc.source}: neighbors.capacity: {ex}"]) from None
 
@@ -264,9 +265,12 @@ class Simulation:
             e.push("motion", new)
         if T is not None:
             self._set_bounds(np.asarray(T, np.float64))
-        if x is not None:
+        if x is not None:  # contacts() and frames read the list: make it current now
             e.reset_history()  # springs of the old geometry do not carry over
-            e.invalidate_list()  # rebuilt by the next prime, or first read
+            try:
+                e.build_list()
+            except OverflowError as ex:
+                raise self._where().error(str(ex)) from None
         e.clear_failure()  # a new state: an earlier failure no longer applies
         self._mode = None
 
@@ -466,6 +470,7 @@ class Simulation:
                     T_bounds=list(self.T_bounds),
                     frozen_passes=self.engine.network.passes_done()
                     if self.engine.network is not None else None)
+        self._ensure_list()  # (current whenever the Simulation steps: a SimulationError else)
         state = self.engine.get_state()
         if progress is not None and self._heat_arrays:
             state.update(self._heat_arrays)  # the exponential window's start (resume rebuilds it)

@@ -430,8 +430,8 @@ class FrozenNetwork:
             self._cg_iteration(theta)
             k += 1
         self._cg_finish(dt, theta)
-        out = k  # the iterations, or -1 - k when CG stopped at maxit unconverged (one launch
-        if self.sc[0] > tol2 * self.sc[1]:  # returns both: no host read of sc after it)
+        out = k  # the iterations, or -1 - k when CG stopped unconverged (a NaN residual
+        if not self.sc[0] <= tol2 * self.sc[1]:  # too): one launch returns both
             out = -1 - k
         return out
 

@@ -71,3 +71,18 @@ def test_names_with_slashes_are_rejected():
     d = make_scene({"stages": [{"kind": "pack", "name": "a/b"}]})
     with pytest.raises(tpd_taichi.SceneError, match=r"stages\[0\].name"):
         tpd_taichi.Scene.from_dict(d)
+
+
+def test_positions_that_overflow_the_neighbour_list_are_refused_by_set_state(tmp_path):
+    """set_state(x=...) builds the list at once (on the serial path inside the step kernel),
+    so that positions the list cannot hold are a SimulationError naming the capacity there,
+    not later in whatever reads the list: 9 disks 7 r apart (none within the reach of
+    2 r + a skin of 2 r), then moved 1.99 r apart: disk 0 has 5 within reach, capacity 4."""
+    g = np.arange(3.0)
+    grid = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)
+    d = particle_scene(tmp_path, 0.005 + 7 * R0 * grid, [R0] * 9, width=0.03, height=0.03,
+                       **{"neighbors.capacity": 4, "neighbors.skin": 2.0})
+    sim = simulation(d)
+    assert len(sim.neighbors()["i"]) == 0
+    with pytest.raises(SimulationError, match="neighbors.capacity"):
+        sim.set_state(x=0.005 + 1.99 * R0 * grid)

@@ -99,3 +99,40 @@ def test_position_strings_equal_taichis_own_for_every_node_of_the_package():
             node = types.SimpleNamespace(lineno=1, end_lineno=1, col_offset=a,
                                          end_col_offset=b, body=None)
             assert fast(ctx, node) == orig(ctx, node), (line, a, b)
+
+
+def test_a_function_shared_by_its_call_sites_translates_as_if_parsed_afresh():
+    """The memo shares one parsed tree among all call sites of an inlined ti.func: a
+    function translated inside its own translation (static recursion) gets a tree of its
+    own (sharing would overwrite the outer node results: 30 instead of 60), and the
+    receiver Taichi records on a tensor method call (node.caller) does not leak into the
+    next call site, where the same attribute is an object's own method."""
+    import taichi as ti
+
+    runtime.init("cpu")
+
+    @ti.func
+    def tri(n: ti.template()):
+        r = 0.0
+        if ti.static(n > 0):
+            r = n * 10.0 + tri(n - 1)
+        return r
+
+    @ti.data_oriented
+    class Scale:
+        @ti.func
+        def dot(self, v):
+            return 2.0 * v[0]
+
+    @ti.func
+    def dot_of(a: ti.template(), b):
+        return a.dot(b)
+
+    sc = Scale()
+
+    @ti.kernel
+    def k() -> ti.f64:
+        v = ti.Vector([1.0, 2.0])
+        return tri(3) + dot_of(v, v) + dot_of(sc, v)   # 60 + 5 + 2
+
+    assert k() == 67.0
