@@ -167,10 +167,10 @@ class Simulation:
             self.engine.parallel = self.engine.frozen_parallel = False
         if self.arch not in runtime.CPU_ARCHES:  # a GPU: one thread per particle, never serial
             self.engine.parallel = self.engine.frozen_parallel = True
-        # the list now, so that a full one is a scene error before anything runs; in the
-        # variant of the step kernel the scene's stages step with (coupled heat stages
-        # alone: the heat one), so that a run compiles one
-        # (a run that never steps, frozen heat alone, with the list's own, smaller kernel)
+        # the list now, so that a full one is a scene error before anything runs: in the
+        # variant of the serial step kernel the scene's stages step with (coupled heat
+        # stages alone: the heat one), so that a run compiles one; a run that never steps
+        # (frozen heat alone) with the list's own, smaller kernel
         moving = any(st.kind in ("pack", "load") for st in sc.stages)
         coupled = any(st.kind == "heat" and st.mechanics == "coupled" for st in sc.stages)
         try:
