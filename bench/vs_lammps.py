@@ -38,6 +38,7 @@ compiles the new network's kernels).
 Usage::
 
     python bench/vs_lammps.py --dim 3 --sizes 20000 100000
+    python bench/vs_lammps.py --dim 3 --sizes 20000 --repeat 4   # median ratio of 4 runs
     python bench/vs_lammps.py --dim 2 --sizes 20000 --steps 2000
     python bench/vs_lammps.py --frozen
 """
@@ -314,6 +315,11 @@ def main() -> None:
     p.add_argument("--cache", default=str(ROOT / "outputs" / "bench" / "tradeoff"),
                    help="--frozen: bench/tradeoff.py's --out (the loaded paper bed is cached "
                    "there)")
+    p.add_argument("--repeat", type=int, default=1,
+                   help="measure each size this many times, the two codes alternating in order "
+                   "(tpd first, then LAMMPS first, ...), and print the median ratios with "
+                   "their range: on a machine whose speed drifts, one pair of runs can land "
+                   "in minutes that favour either code")
     p.add_argument("--worker", nargs=5, help=argparse.SUPPRESS)
     p.add_argument("--frozen-worker", nargs=3, help=argparse.SUPPRESS)
     a = p.parse_args()
@@ -333,21 +339,42 @@ def main() -> None:
           f"{'ratio':>5} | {'tpd frozen':>10} {'LAMMPS heat':>11} {'ratio':>6}   (particle-steps/s)")
     for n in a.sizes:
         steps = a.steps or max(int(4e7 / n), 50)
-        with tempfile.TemporaryDirectory() as d:
-            npz = str(Path(d) / "bed.npz")
-            r = subprocess.run([sys.executable, __file__, "--worker", str(n), str(a.dim),
-                                str(steps), str(a.threads), npz], capture_output=True, text=True,
-                               cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)))
-            if r.returncode:
-                raise RuntimeError(r.stderr[-3000:])
-            t = json.loads(r.stdout.strip().splitlines()[-1])
-            data = dict(np.load(npz))
-        lc = run_lammps(data, a.dim, steps, True, a.threads)
-        lh = run_lammps(data, a.dim, steps, False, a.threads)
-        print(f"{a.dim:>3} {t['n']:>7} {t['contacts_per_particle']:>5.2f} {steps:>6} | "
-              f"{t['coupled']:>11.3g} {lc:>9.3g} {t['coupled'] / lc:>5.2f} | "
-              f"{t['frozen']:>10.3g} {lh:>11.3g} {t['frozen'] / lh:>6.1f}   {t['rebuilds']}",
-              flush=True)
+
+        def tpd():
+            with tempfile.TemporaryDirectory() as d:
+                npz = str(Path(d) / "bed.npz")
+                r = subprocess.run([sys.executable, __file__, "--worker", str(n), str(a.dim),
+                                    str(steps), str(a.threads), npz], capture_output=True,
+                                   text=True, cwd=ROOT,
+                                   env=dict(os.environ, PYTHONPATH=str(ROOT)))
+                if r.returncode:
+                    raise RuntimeError(r.stderr[-3000:])
+                return json.loads(r.stdout.strip().splitlines()[-1]), dict(np.load(npz))
+
+        def lammps(data):
+            return (run_lammps(data, a.dim, steps, True, a.threads),
+                    run_lammps(data, a.dim, steps, False, a.threads))
+
+        ratios = []
+        data = None
+        for k in range(max(1, a.repeat)):
+            if k % 2 == 0 or data is None:  # tpd first (it writes the bed LAMMPS reads)
+                t, data = tpd()
+                lc, lh = lammps(data)
+            else:                           # LAMMPS first, on the same bed
+                lc, lh = lammps(data)
+                t, _ = tpd()
+            ratios.append((t["coupled"] / lc, t["frozen"] / lh))
+            print(f"{a.dim:>3} {t['n']:>7} {t['contacts_per_particle']:>5.2f} {steps:>6} | "
+                  f"{t['coupled']:>11.3g} {lc:>9.3g} {t['coupled'] / lc:>5.2f} | "
+                  f"{t['frozen']:>10.3g} {lh:>11.3g} {t['frozen'] / lh:>6.1f}   {t['rebuilds']}",
+                  flush=True)
+        if len(ratios) > 1:
+            c, f = (sorted(x) for x in zip(*ratios))
+            med = lambda v: float(np.median(v))  # noqa: E731
+            print(f"    {len(ratios)} runs: coupled ratio median {med(c):.2f} "
+                  f"({c[0]:.2f}-{c[-1]:.2f}), frozen ratio median {med(f):.1f} "
+                  f"({f[0]:.1f}-{f[-1]:.1f})", flush=True)
 
 
 def frozen_main(a) -> None:
