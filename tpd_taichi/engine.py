@@ -528,24 +528,15 @@ class Engine:
     @ti.func
     def spring(self, i, k):
         """Tangential spring (m) stored in neighbour slot k of particle i (0 without friction)."""
-        s = self.zero_t()
+        s = zero_tangent(self.dim)
         if ti.static(self.friction):
             s = self.nl.xi[i, k]
         return s
 
     @ti.func
-    def zero_t(self):
-        """A zero tangential quantity: a scalar along t in 2-D, a 3-vector in 3-D (as
-        contact.zero_tangent, written out: it is called often, and each call is translated)."""
-        if ti.static(self.dim == 2):
-            return 0.0
-        else:
-            return ti.Vector([0.0, 0.0, 0.0])
-
-    @ti.func
     def wall_spring(self, i, w):
         """Tangential spring (m) of particle i against wall w (0 without friction)."""
-        s = self.zero_t()
+        s = zero_tangent(self.dim)
         if ti.static(self.friction):
             s = self.xi_w[i, w]
         return s
@@ -581,7 +572,7 @@ class Engine:
         vrel = vi - ti.cast(self.v[j], ti.f64)
         fn = ti.max(fe + self.dashpot(self.pc[ma, mb], meff, self.pE[ma, mb], a_geo, kn,
                                       vrel.dot(nrm)), 0.0)
-        ft, xnew = self.zero_t(), self.zero_t()
+        ft, xnew = zero_tangent(self.dim), zero_tangent(self.dim)
         if ti.static(self.friction):
             if ti.static(self.dim == 2):
                 t = ti.Vector([-nrm[1], nrm[0]])
@@ -614,7 +605,7 @@ class Engine:
         vrel = vi - vw
         fn = ti.max(fe + self.dashpot(self.wc[w, ma], mi, self.wE[w, ma], a_geo, kn,
                                       vrel.dot(nrm)), 0.0)
-        ft, xnew = self.zero_t(), self.zero_t()
+        ft, xnew = zero_tangent(self.dim), zero_tangent(self.dim)
         if ti.static(self.friction):
             if ti.static(self.dim == 2):
                 t = ti.Vector([-nrm[1], nrm[0]])
@@ -781,7 +772,7 @@ class Engine:
             if delta > self.k[K_MAX_OVERLAP] * ri:
                 self.flag(FAIL_OVERLAP, i)
         elif ti.static(self.friction):
-            self.xi_w[i, w] = self.zero_t()
+            self.xi_w[i, w] = zero_tangent(self.dim)
         return F, tq, q, delta > 0.0
 
     @ti.func
@@ -851,7 +842,7 @@ class Engine:
         if ti.static(self.spin):
             return -self.spin_damping[None] * ti.cast(self.omega[i], ti.f64) / self.inv_I[i]
         else:
-            return self.zero_t()
+            return zero_tangent(self.dim)
 
     @ti.func
     def _walls(self, i, dt, F, tq, q, heat: ti.template()):
@@ -929,13 +920,14 @@ class Engine:
                 if c.delta > max_overlap * ti.min(ri, self.r[j]):
                     self.flag(FAIL_OVERLAP, i)
             elif ti.static(self.friction):
-                self.nl.xi[i, k] = self.zero_t()
+                self.nl.xi[i, k] = zero_tangent(self.dim)
         return F, tq, q
 
     @ti.func
     def _scatter_pairs(self, i, dt, heat: ti.template()):
         """Half list: particle i's pairs (j > i) once, each added to i and to j."""
-        F, tq, q = self._pairs(i, dt, ti.Vector([0.0] * self.dim), self.zero_t(), 0.0, heat)
+        F, tq, q = self._pairs(i, dt, ti.Vector([0.0] * self.dim), zero_tangent(self.dim),
+                               0.0, heat)
         self.fa[i] = self.fa[i] + F
         self.ta[i] = self.ta[i] + tq
         if ti.static(heat):
@@ -1482,20 +1474,20 @@ class Engine:
     def write(self, **values) -> None:
         """Set fields of the flags and walls groups by name (see :meth:`read`): a number or
         an array for the whole field, or {index: value} for some of its entries (e.g. one
-        wall's position); one read-back and one copy per group."""
+        wall's position, which reads the group first); a partial push per group (it reads
+        back the fields not named)."""
         by: dict = {}
         for name, v in values.items():
             by.setdefault(self._control_group(name), {})[name] = v
         for g, vals in by.items():
-            cur = self.pull(g)
-            for name, v in vals.items():
-                if isinstance(v, dict):
-                    a = cur[name].copy()
-                    for i, x in v.items():
-                        a[i] = x
-                    v = a
-                cur[name] = v
-            self.push(g, cur)
+            if any(isinstance(v, dict) for v in vals.values()):
+                cur = self.pull(g)
+                for name, v in vals.items():
+                    if isinstance(v, dict):
+                        for i, x in v.items():
+                            cur[name][i] = x
+                        vals[name] = cur[name]
+            self.push(g, vals)  # (the fields not named are read back by the push)
 
     def _unknown_wall_springs(self):
         self.push("masks", dict(wall_mask=-1))

@@ -144,6 +144,7 @@ def _memoise_sources() -> None:
     """
     try:
         import ast
+        import functools
         import inspect
         import textwrap
         import types
@@ -180,26 +181,14 @@ def _memoise_sources() -> None:
 
     lines = memo(kernel_impl.getsourcelines, unwrap=True)
     files = memo(kernel_impl.getsourcefile, unwrap=False)
-    fills: dict = {}
+    class _Proxy(types.ModuleType):  # a module with some functions replaced, the rest its own
+        def __init__(self, module, **replaced):
+            super().__init__(module.__name__)
+            self._module = module
+            self.__dict__.update(replaced)
 
-    def fill(text, width=70, **kw):
-        key = (text, width, tuple(sorted(kw.items())))
-        s = fills.get(key)
-        if s is None:
-            s = fills[key] = textwrap.fill(text, width, **kw)
-        return s
-
-    class _TextWrap(types.ModuleType):  # textwrap with fill memoised; the rest unchanged
         def __getattr__(self, name):
-            return getattr(textwrap, name)
-
-    dedents: dict = {}
-
-    def dedent(text):
-        s = dedents.get(text)
-        if s is None:
-            s = dedents[text] = textwrap.dedent(text)
-        return s
+            return getattr(self._module, name)
 
     trees = _AST_MEMO  # source text -> (tree, its Attribute nodes)
     busy: set = set()  # ids of the trees being translated now
@@ -248,19 +237,12 @@ def _memoise_sources() -> None:
         finally:
             inline[0] = False
 
-    class _Ast(types.ModuleType):  # ast with parse memoised; the rest unchanged
-        def __getattr__(self, name):
-            return getattr(ast, name)
-
-    wrap = _TextWrap("textwrap")
-    wrap.fill = fill
-    wrap.dedent = dedent
-    memo_ast = _Ast("ast")
-    memo_ast.parse = parse
+    pure = functools.lru_cache(maxsize=None)  # fill and dedent: text in, text out
     for m in (kernel_impl, checkers):
         m.getsourcelines, m.getsourcefile = lines, files
-    kernel_impl.textwrap = wrap
-    kernel_impl.ast = memo_ast
+    kernel_impl.textwrap = _Proxy(textwrap, fill=pure(textwrap.fill),
+                                  dedent=pure(textwrap.dedent))
+    kernel_impl.ast = _Proxy(ast, parse=parse)
     kernel_impl._get_tree_and_ctx = get_tree_and_ctx
     kernel_impl.transform_tree = transform_tree
 
